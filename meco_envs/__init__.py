@@ -1,0 +1,1 @@
+"""meco_envs package."""

@@ -1,0 +1,1 @@
+"""meco_policy package."""
