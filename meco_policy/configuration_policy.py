@@ -1,0 +1,192 @@
+"""Configs of the policy wrapper, training, and evaluation. Every default lives here, once.
+
+The CLIs (`python -m meco_policy.train`, `.evaluate`) build their argparse options from these
+dataclasses (`add_dataclass_args`), so a default is never repeated on the command line side.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any, Type, TypeVar
+
+T = TypeVar("T")
+
+
+@dataclass
+class PolicyConfig:
+    """How the deployed model is run as a closed-loop policy.
+
+    Attributes:
+        n_action_steps: actions executed from each predicted chunk before re-planning
+            (8 steps = 0.8 s at the 10 Hz control rate); must not exceed the chunk horizon.
+        num_inference_steps: Euler steps of the action flow at inference.
+        camera: the camera whose image is the visual context f0.
+        device: torch device for inference.
+    """
+
+    n_action_steps: int = 8
+    num_inference_steps: int = 10
+    camera: str = "front"
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.n_action_steps < 1:
+            raise ValueError(f"n_action_steps: expected >= 1, got {self.n_action_steps}")
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps: expected >= 1, got {self.num_inference_steps}")
+
+
+@dataclass
+class TrainConfig:
+    """Everything `python -m meco_policy.train` needs. With no arguments it is the embedded default.
+
+    Attributes:
+        env: env id; demonstrations are collected from it when the dataset is missing.
+        dataset: dataset folder; default `data/<env id>`.
+        episodes: demonstrations to collect when the dataset is missing.
+        preset: model preset (tiny / base / paper).
+        variant: model variant (fastwam, +4d, +read, +geo, +tem, full-uniform, meco).
+        model_overrides: JSON object of config overrides applied on top of the preset (tests shrink
+            the model with it), e.g. '{"transformer.num_layers": 2}'.
+        steps: optimisation steps; the cosine schedule spans exactly this many.
+        batch_size: windows per step per process (the global batch is batch_size x world size).
+        lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
+            tiny preset trains from scratch on CPU for a few thousand steps, where 1e-4 barely moves
+            the loss, so the default is 1e-3 (a standard small-transformer rate).
+        weight_decay: AdamW weight decay (the paper's 0.01).
+        warmup_steps: linear warm-up before the cosine decay.
+        grad_clip: max global gradient norm (the paper's 1.0).
+        seed: seeds data order, noise and parameter init.
+        out: run folder; default `runs/<env>-<variant>-<preset>-s<seed>`.
+        resume: continue the run in `out` from its latest checkpoint.
+        time_budget_min: stop after this many wall-clock minutes (summed over resumes) and
+            checkpoint; None means no budget.
+        log_every: steps between metrics lines.
+        ckpt_every: steps between checkpoints (one is always written at the end).
+        keep_checkpoints: how many step checkpoints to keep on disk.
+        holdout_episodes: fraction of episodes held out for validation (action MSE, video PSNR).
+        tokenizer_steps: tokenizer training steps when the tokenizer is missing.
+        device: "auto" (CUDA if available), "cpu" or "cuda".
+        num_threads: torch CPU threads per process; 0 means cores / processes.
+    """
+
+    env: str = "MecoStackCubes-v0"
+    dataset: str | None = None
+    episodes: int = 100
+    preset: str = "tiny"
+    variant: str = "meco"
+    model_overrides: str = "{}"
+    steps: int = 4000
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    seed: int = 0
+    out: str | None = None
+    resume: bool = False
+    time_budget_min: float | None = None
+    log_every: int = 10
+    ckpt_every: int = 500
+    keep_checkpoints: int = 2
+    holdout_episodes: float = 0.1
+    tokenizer_steps: int = 1500
+    device: str = "auto"
+    num_threads: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.grad_clip <= 0:
+            raise ValueError(f"lr and grad_clip must be > 0, got lr={self.lr}, grad_clip={self.grad_clip}")
+        if not 0.0 <= self.holdout_episodes < 1.0:
+            raise ValueError(f"holdout_episodes: expected in [0, 1), got {self.holdout_episodes}")
+        if self.time_budget_min is not None and self.time_budget_min <= 0:
+            raise ValueError(f"time_budget_min: expected > 0 or None, got {self.time_budget_min}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"device: expected auto, cpu or cuda, got {self.device!r}")
+        overrides = json.loads(self.model_overrides)
+        if not isinstance(overrides, dict):
+            raise ValueError(f"model_overrides: expected a JSON object, got {self.model_overrides!r}")
+
+    @property
+    def overrides(self) -> dict[str, Any]:
+        return json.loads(self.model_overrides)
+
+    def dataset_dir(self) -> str:
+        return self.dataset or f"data/{self.env}"
+
+    def out_dir(self) -> str:
+        slug = self.variant.replace("+", "plus")
+        return self.out or f"runs/{self.env}-{slug}-{self.preset}-s{self.seed}"
+
+
+@dataclass
+class EvalConfig:
+    """What `python -m meco_policy.evaluate` runs.
+
+    Attributes:
+        ckpt: run folder or checkpoint folder.
+        env: env id to evaluate in.
+        episodes: number of evaluation episodes; episode i uses seed `seed + i`.
+        seed: first env seed (disjoint from the collection seeds by default).
+        workers: parallel envs (gymnasium async vector env when > 1).
+        max_steps: per-episode step cap; None uses the env's registered limit.
+        videos: how many rollouts to save as mp4.
+        out: output folder; default `<ckpt>/eval/<env>`.
+        n_action_steps: override the checkpoint's re-planning interval.
+        label: method name in the printed table.
+    """
+
+    ckpt: str = ""
+    env: str = "MecoStackCubes-v0"
+    episodes: int = 20
+    seed: int = 100_000
+    workers: int = 1
+    max_steps: int | None = None
+    videos: int = 3
+    out: str | None = None
+    n_action_steps: int | None = None
+    label: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.workers < 1:
+            raise ValueError(f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}")
+        if self.videos < 0:
+            raise ValueError(f"videos: expected >= 0, got {self.videos}")
+
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls: Type, skip: tuple[str, ...] = ()) -> None:
+    """Add one `--field-name` option per dataclass field, with the dataclass default."""
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        if kind == "bool":
+            parser.add_argument(flag, action="store_true", default=default)
+        elif kind.startswith("int"):
+            parser.add_argument(flag, type=_optional(int), default=default)
+        elif kind.startswith("float"):
+            parser.add_argument(flag, type=_optional(float), default=default)
+        else:
+            parser.add_argument(flag, type=str, default=default)
+
+
+def _optional(conv):
+    def parse(text: str):
+        return None if text.lower() == "none" else conv(text)
+    parse.__name__ = conv.__name__
+    return parse
+
+
+def from_namespace(cls: Type[T], ns: argparse.Namespace, **extra: Any) -> T:
+    """Build a config dataclass from parsed args (fields not present keep their defaults)."""
+    kwargs = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
+    kwargs.update(extra)
+    return cls(**kwargs)
+
