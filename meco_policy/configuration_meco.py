@@ -1,0 +1,511 @@
+"""Configuration of the MECo-WAM model: one typed dataclass tree, every default stated once, here.
+
+The tree::
+
+    MecoConfig
+    ├── variant      VariantConfig        which ablation row of the paper (fastwam ... meco)
+    ├── tokenizer    TokenizerConfig      frozen conv-autoencoder video tokenizer (stands in for the Wan2.2 VAE)
+    ├── slots        SlotConfig           horizon, keyframes, patch grid -> token layout (see ``slots.py``)
+    ├── teacher      TeacherConfig        frozen geometry teacher (``sim`` points or ``vggt`` features)
+    ├── transformer  TransformerConfig    mixture-of-transformers: shared depth/heads, per-expert width
+    ├── language     LanguageConfig       word-hash instruction tokenizer + embedding
+    ├── flow         FlowMatchingConfig   y_r = (1-r) y + r eps, 1000 train timesteps, shift 5.0, Euler steps
+    ├── read         ReadScheduleConfig   decayed g0 read edge, p(s) linear from p_start to p_end over S_decay
+    ├── distill      DistillConfig        P_align, relations, action-aware weights (tau, eta), selected keyframes
+    └── loss         LossWeights          lambda_video, lambda_action, lambda_4d, alpha_geo, alpha_tem
+
+``MecoConfig.create(preset, variant, **overrides)`` builds a preset (``tiny``, ``base``, ``paper``) with the flags
+of an ablation variant. ``to_dict``/``from_dict`` round-trip through JSON (checkpoints store ``config.json``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from meco_policy.errors import ConfigError
+
+PRESETS = ("tiny", "base", "paper")
+
+# Rows of the paper's ablation table. "+geo" and "+tem" each add one relation loss on top of "+read";
+# "full-uniform" has both losses with uniform token weights (eta = 1); "meco" has both, action-aware.
+VARIANT_FLAGS: dict[str, dict[str, bool]] = {
+    "fastwam": dict(geo_expert=False, read_edge=False, geo_loss=False, tem_loss=False, action_aware=False),
+    "+4d": dict(geo_expert=True, read_edge=False, geo_loss=False, tem_loss=False, action_aware=False),
+    "+read": dict(geo_expert=True, read_edge=True, geo_loss=False, tem_loss=False, action_aware=False),
+    "+geo": dict(geo_expert=True, read_edge=True, geo_loss=True, tem_loss=False, action_aware=True),
+    "+tem": dict(geo_expert=True, read_edge=True, geo_loss=False, tem_loss=True, action_aware=True),
+    "full-uniform": dict(geo_expert=True, read_edge=True, geo_loss=True, tem_loss=True, action_aware=False),
+    "meco": dict(geo_expert=True, read_edge=True, geo_loss=True, tem_loss=True, action_aware=True),
+}
+VARIANTS = tuple(VARIANT_FLAGS)
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ConfigError(message)
+
+
+@dataclass
+class VariantConfig:
+    """Which parts of the method are switched on.
+
+    Attributes:
+        name: Variant name, one of ``VARIANTS`` (informational once the flags are set).
+        geo_expert: Instantiate the training-only 4D expert and its g0, g1, g2, gh slots.
+        read_edge: Use the decayed read edge from future video/action queries to g0 (schedule in ``read``).
+        geo_loss: Add L_geo^act (within-keyframe relation matching).
+        tem_loss: Add L_tem^act (relation change between consecutive keyframes).
+        action_aware: Weight tokens by action relevance; False means uniform weights (eta = 1).
+        future_geo_reads_video_action: Future 4D queries (g1, g2, gh) may read every video and action slot.
+            The paper leaves this open; it is the path by which the 4D loss shapes the shared video-action
+            representation, so it is on by default. Nothing in the video/action branches reads future 4D slots,
+            so it never leaks into deployed outputs.
+    """
+
+    name: str = "meco"
+    geo_expert: bool = True
+    read_edge: bool = True
+    geo_loss: bool = True
+    tem_loss: bool = True
+    action_aware: bool = True
+    future_geo_reads_video_action: bool = True
+
+    def __post_init__(self) -> None:
+        _check(self.name in VARIANT_FLAGS, f"variant.name: expected one of {VARIANTS}, got {self.name!r}")
+        if not self.geo_expert:
+            used = [k for k in ("read_edge", "geo_loss", "tem_loss", "action_aware") if getattr(self, k)]
+            _check(not used, f"variant: {used} need geo_expert=True (variant {self.name!r})")
+
+
+@dataclass
+class TokenizerConfig:
+    """Convolutional autoencoder video tokenizer.
+
+    Attributes:
+        image_hw: Input frame size (height, width) in pixels.
+        latent_channels: Channels of the latent map.
+        hidden_channels: Encoder conv widths, one stride-2 stage each; the spatial downsampling factor is
+            ``2 ** len(hidden_channels)``.
+    """
+
+    image_hw: tuple[int, int] = (96, 96)
+    latent_channels: int = 8
+    hidden_channels: tuple[int, ...] = (32, 64, 64)
+
+    @property
+    def downsample(self) -> int:
+        """Spatial downsampling factor, pixels per latent cell."""
+        return 2 ** len(self.hidden_channels)
+
+    @property
+    def latent_hw(self) -> tuple[int, int]:
+        """Latent map size (height, width)."""
+        return (self.image_hw[0] // self.downsample, self.image_hw[1] // self.downsample)
+
+    def __post_init__(self) -> None:
+        _check(len(self.hidden_channels) >= 1, "tokenizer.hidden_channels: need at least one stage")
+        for axis, size in zip("HW", self.image_hw):
+            _check(size % self.downsample == 0,
+                   f"tokenizer.image_hw: {axis}={size} is not divisible by the downsampling {self.downsample}")
+        _check(self.latent_channels >= 1, f"tokenizer.latent_channels: expected >= 1, got {self.latent_channels}")
+
+
+@dataclass
+class SlotConfig:
+    """Token layout of one training chunk.
+
+    Attributes:
+        horizon: Action horizon H (steps 1..H predicted; step 0 is the state anchor a0).
+        keyframes: Future frame offsets (in control steps) of the video/4D slots f1, f2, ..., fh; increasing,
+            the last equals ``horizon``. Action slot k covers steps (keyframes[k-1], keyframes[k]].
+        action_dim: Action vector size (six joint targets in rad + gripper width in m, normalised).
+        state_dim: Proprioceptive state size (agent_pos, normalised).
+        patch_size: Latent cells per token side; tokens per frame = (latent_h / p) * (latent_w / p).
+    """
+
+    horizon: int = 32
+    keyframes: tuple[int, ...] = (8, 16, 32)
+    action_dim: int = 7
+    state_dim: int = 7
+    patch_size: int = 3
+
+    def __post_init__(self) -> None:
+        ks = tuple(self.keyframes)
+        _check(len(ks) >= 1, "slots.keyframes: need at least one future keyframe")
+        _check(all(b > a for a, b in zip((0,) + ks, ks)), f"slots.keyframes: must increase from >0, got {ks}")
+        _check(ks[-1] == self.horizon, f"slots.keyframes: last keyframe must equal horizon {self.horizon}, got {ks}")
+        _check(self.patch_size >= 1, f"slots.patch_size: expected >= 1, got {self.patch_size}")
+
+
+@dataclass
+class TeacherConfig:
+    """Frozen geometry teacher that produces the 4D tokens g0, g1, g2, gh.
+
+    Attributes:
+        kind: ``sim`` (per-patch 3D points from recorded depth + cameras) or ``vggt`` (VGGT aggregator features).
+        subcells: Sim teacher: each patch is split into subcells x subcells cells; the token concatenates the
+            mean 3D point (m, world frame) of each cell, so its size is 3 * subcells**2.
+        max_depth_m: Sim teacher: depths beyond this (background, far plane) are invalid.
+        min_valid_fraction: Sim teacher: a patch is valid when at least this fraction of its pixels are.
+        vggt_token_dim: VGGT teacher: feature size of the aggregator tokens (2 x 1024 for VGGT-1B).
+        vggt_image_size: VGGT teacher: frames are resized to this square size (multiple of 14).
+        vggt_layer: VGGT teacher: which aggregator layer to read (-1 = final, as in the paper).
+    """
+
+    kind: str = "sim"
+    subcells: int = 2
+    max_depth_m: float = 5.0
+    min_valid_fraction: float = 0.5
+    vggt_token_dim: int = 2048
+    vggt_image_size: int = 518
+    vggt_layer: int = -1
+
+    @property
+    def geometry_dim(self) -> int:
+        """Size D_geo of one geometry token."""
+        return 3 * self.subcells**2 if self.kind == "sim" else self.vggt_token_dim
+
+    def __post_init__(self) -> None:
+        _check(self.kind in ("sim", "vggt"), f"teacher.kind: expected 'sim' or 'vggt', got {self.kind!r}")
+        _check(self.subcells >= 1, f"teacher.subcells: expected >= 1, got {self.subcells}")
+        _check(self.max_depth_m > 0, f"teacher.max_depth_m: expected > 0, got {self.max_depth_m}")
+        _check(0 < self.min_valid_fraction <= 1, f"teacher.min_valid_fraction: expected (0, 1], "
+               f"got {self.min_valid_fraction}")
+        _check(self.vggt_image_size % 14 == 0, f"teacher.vggt_image_size: expected a multiple of 14, "
+               f"got {self.vggt_image_size}")
+
+
+@dataclass
+class TransformerConfig:
+    """Mixture-of-transformers sizes. All experts share depth, head count and head size; widths differ.
+
+    Attributes:
+        num_layers: Transformer layers, shared by every expert.
+        num_heads: Attention heads, shared.
+        head_dim: Size of one head, shared; the joint attention width is num_heads * head_dim.
+        video_width: Residual width d_v of the video expert.
+        action_width: Residual width d_a of the action expert.
+        geo_width: Residual width d_4d of the 4D expert.
+        ffn_ratio: FFN hidden size as a multiple of each expert's width.
+        cond_dim: Size of the conditioning vector (flow-time embedding + pooled language).
+        time_freq_dim: Size of the sinusoidal flow-time features.
+        qk_norm: RMS-normalise queries and keys per head (as in Wan2.2), for stable joint attention.
+        norm_eps: Epsilon of the layer norms.
+    """
+
+    num_layers: int = 4
+    num_heads: int = 4
+    head_dim: int = 32
+    video_width: int = 128
+    action_width: int = 128
+    geo_width: int = 64
+    ffn_ratio: float = 4.0
+    cond_dim: int = 128
+    time_freq_dim: int = 128
+    qk_norm: bool = True
+    norm_eps: float = 1e-6
+
+    @property
+    def attn_dim(self) -> int:
+        """Joint attention width num_heads * head_dim."""
+        return self.num_heads * self.head_dim
+
+    def __post_init__(self) -> None:
+        for name in ("num_layers", "num_heads", "head_dim", "video_width", "action_width", "geo_width",
+                     "cond_dim", "time_freq_dim"):
+            _check(getattr(self, name) >= 1, f"transformer.{name}: expected >= 1, got {getattr(self, name)}")
+        _check(self.time_freq_dim % 2 == 0, f"transformer.time_freq_dim: expected even, got {self.time_freq_dim}")
+        _check(self.ffn_ratio > 0, f"transformer.ffn_ratio: expected > 0, got {self.ffn_ratio}")
+
+
+@dataclass
+class LanguageConfig:
+    """Instruction conditioning.
+
+    Attributes:
+        vocab_size: Hash buckets of the word tokenizer (ids 0 = padding, 1 = reserved).
+        max_tokens: Instructions are truncated/padded to this many words.
+        embed_dim: Word-embedding size before projection to ``transformer.cond_dim``.
+    """
+
+    vocab_size: int = 4096
+    max_tokens: int = 16
+    embed_dim: int = 64
+
+    def __post_init__(self) -> None:
+        _check(self.vocab_size >= 3, f"language.vocab_size: expected >= 3, got {self.vocab_size}")
+        _check(self.max_tokens >= 1, f"language.max_tokens: expected >= 1, got {self.max_tokens}")
+
+
+@dataclass
+class FlowMatchingConfig:
+    """Continuous flow matching (paper: 1000 training timesteps, shift 5.0, 10 denoising steps).
+
+    Attributes:
+        num_train_timesteps: Size of the discrete training time grid.
+        shift: Time shift sigma = shift * t / (1 + (shift - 1) * t); > 1 spends more steps at high noise.
+        num_inference_steps: Default number of Euler steps N at inference.
+    """
+
+    num_train_timesteps: int = 1000
+    shift: float = 5.0
+    num_inference_steps: int = 10
+
+    def __post_init__(self) -> None:
+        _check(self.num_train_timesteps >= 1, "flow.num_train_timesteps: expected >= 1")
+        _check(self.shift > 0, f"flow.shift: expected > 0, got {self.shift}")
+        _check(self.num_inference_steps >= 1, "flow.num_inference_steps: expected >= 1")
+
+
+@dataclass
+class ReadScheduleConfig:
+    """Decayed g0 read edge: gamma_s ~ Bernoulli(p(s)), p linear from p_start to p_end over decay_steps.
+
+    Attributes:
+        p_start: Read probability at step 0 (paper: 1.0).
+        p_end: Read probability from ``decay_steps`` on (paper: 0.0; deployment assumes 0).
+        decay_steps: S_decay in optimisation steps; the paper uses half of training, so set it to
+            total_steps // 2.
+    """
+
+    p_start: float = 1.0
+    p_end: float = 0.0
+    decay_steps: int = 5000
+
+    def __post_init__(self) -> None:
+        for name in ("p_start", "p_end"):
+            value = getattr(self, name)
+            _check(0.0 <= value <= 1.0, f"read.{name}: expected a probability in [0, 1], got {value}")
+        _check(self.decay_steps >= 1, f"read.decay_steps: expected >= 1, got {self.decay_steps}")
+
+
+@dataclass
+class DistillConfig:
+    """Action-aware temporal geometric distillation.
+
+    Attributes:
+        keyframes: Selected keyframe set K as 1-based indices of the future slots (1, 2, ..., h).
+        align_dim: Output size of P_align (student geometry features Z).
+        relevance_dim: Size of the W_v / W_a projections of the action-aware weights.
+        tau: Temperature of the cosine relevance s_i^k.
+        eta: Uniform-prior mixing weight of the token weights (1 = uniform).
+        relation_eps: Epsilon of the relation normalisation (division by the mean valid relation).
+        delta_eps: Epsilon in the denominator of the relation change Delta.
+        detach_relevance_inputs: Stop gradients from the weights into the video/action hidden tokens, so the
+            weights (trained through W_v, W_a) cannot reshape the shared representation to game the loss.
+    """
+
+    keyframes: tuple[int, ...] = (1, 2, 3)
+    align_dim: int = 64
+    relevance_dim: int = 64
+    tau: float = 0.2
+    eta: float = 0.5
+    relation_eps: float = 1e-6
+    delta_eps: float = 1e-6
+    detach_relevance_inputs: bool = True
+
+    def __post_init__(self) -> None:
+        ks = tuple(self.keyframes)
+        _check(len(ks) >= 1 and all(b > a for a, b in zip(ks, ks[1:])),
+               f"distill.keyframes: expected increasing indices, got {ks}")
+        _check(self.tau > 0, f"distill.tau: expected > 0, got {self.tau}")
+        _check(0.0 <= self.eta <= 1.0, f"distill.eta: expected [0, 1], got {self.eta}")
+
+
+@dataclass
+class LossWeights:
+    """Weights of L_total = lambda_video L_video + lambda_action L_action + lambda_4d L_4d.
+
+    Attributes:
+        video: lambda_video.
+        action: lambda_action.
+        four_d: lambda_4d on L_4d = alpha_geo L_geo + alpha_tem L_tem (+ geo_denoise L_4d-FM).
+        geo: alpha_geo.
+        tem: alpha_tem.
+        geo_denoise: Weight of the 4D expert's own flow-matching loss on g1, g2, gh, inside L_4d. The paper's
+            total loss does not list it, but its "+4D expert" ablation row trains the 4D expert with no relation
+            loss, which needs a denoising objective; 0 disables it.
+    """
+
+    video: float = 1.0
+    action: float = 1.0
+    four_d: float = 0.1
+    geo: float = 1.0
+    tem: float = 1.0
+    geo_denoise: float = 1.0
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            _check(value >= 0 and math.isfinite(value), f"loss.{f.name}: expected finite >= 0, got {value}")
+
+
+@dataclass
+class MecoConfig:
+    """Full model configuration; see the module docstring for the tree."""
+
+    preset: str = "tiny"
+    variant: VariantConfig = field(default_factory=VariantConfig)
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    slots: SlotConfig = field(default_factory=SlotConfig)
+    teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    language: LanguageConfig = field(default_factory=LanguageConfig)
+    flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
+    read: ReadScheduleConfig = field(default_factory=ReadScheduleConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
+    loss: LossWeights = field(default_factory=LossWeights)
+
+    def __post_init__(self) -> None:
+        _check(self.preset in PRESETS, f"preset: expected one of {PRESETS}, got {self.preset!r}")
+        lat_h, lat_w = self.tokenizer.latent_hw
+        p = self.slots.patch_size
+        _check(lat_h % p == 0 and lat_w % p == 0,
+               f"slots.patch_size: {p} must divide the latent map {lat_h}x{lat_w}")
+        n_future = len(self.slots.keyframes)
+        bad = [k for k in self.distill.keyframes if not 1 <= k <= n_future]
+        _check(not bad, f"distill.keyframes: indices must lie in 1..{n_future} (future slots), got {bad}")
+        if (self.variant.tem_loss and len(self.distill.keyframes) < 2):
+            raise ConfigError("distill.keyframes: L_tem needs at least two selected keyframes")
+
+    # ----------------------------------------------------------------------------------------------- derived
+    @property
+    def patch_grid(self) -> tuple[int, int]:
+        """Token grid (rows, cols) of one frame; shared by video and geometry tokens."""
+        lat_h, lat_w = self.tokenizer.latent_hw
+        return (lat_h // self.slots.patch_size, lat_w // self.slots.patch_size)
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """N_patch, tokens per frame."""
+        rows, cols = self.patch_grid
+        return rows * cols
+
+    @property
+    def latent_token_dim(self) -> int:
+        """D_lat, size of one patchified latent token (channels * p * p)."""
+        return self.tokenizer.latent_channels * self.slots.patch_size**2
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        """Tokenizer latent shape (C, h, w) of one frame."""
+        return (self.tokenizer.latent_channels, *self.tokenizer.latent_hw)
+
+    @property
+    def eta_effective(self) -> float:
+        """Uniform-prior weight actually used: eta, or 1 when the variant is not action-aware."""
+        return self.distill.eta if self.variant.action_aware else 1.0
+
+    # ---------------------------------------------------------------------------------------- construction
+    @classmethod
+    def create(cls, preset: str = "tiny", variant: str = "meco", /, **overrides: Any) -> "MecoConfig":
+        """Build a preset with a variant's flags, then apply overrides.
+
+        Args:
+            preset: One of ``PRESETS``.
+            variant: One of ``VARIANTS``.
+            **overrides: ``section={"field": value}`` dicts merged into a section, ``section=SectionConfig``
+                replacing it, or dotted keys ``**{"section.field": value}`` (``preset`` and ``variant`` are
+                positional-only, so ``variant={...}`` overrides the variant flags).
+
+        Returns:
+            The validated configuration.
+        """
+        _check(preset in PRESETS, f"preset: expected one of {PRESETS}, got {preset!r}")
+        _check(variant in VARIANT_FLAGS, f"variant: expected one of {VARIANTS}, got {variant!r}")
+        data = cls(preset=preset).to_dict()
+        _deep_merge(data, _PRESET_OVERRIDES[preset], "preset")
+        data["variant"].update(name=variant, **VARIANT_FLAGS[variant])
+        for key, value in overrides.items():
+            if dataclasses.is_dataclass(value):
+                value = dataclasses.asdict(value)
+            path = key.split(".")
+            target = data
+            for part in path[:-1]:
+                _check(isinstance(target.get(part), dict), f"override {key!r}: unknown section {part!r}")
+                target = target[part]
+            leaf = path[-1]
+            _check(leaf in target, f"override {key!r}: unknown field {leaf!r}")
+            if isinstance(target[leaf], dict) and isinstance(value, dict):
+                _deep_merge(target[leaf], value, key)
+            else:
+                target[leaf] = value
+        return cls.from_dict(data)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict (tuples become lists)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def to_json(self) -> str:
+        """JSON text of :meth:`to_dict`."""
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "MecoConfig":
+        """Rebuild (and validate) a config from :meth:`to_dict` output; unknown keys raise ConfigError."""
+        return _build_dataclass(cls, data, "config")
+
+    @classmethod
+    def from_json(cls, text: str) -> "MecoConfig":
+        """Inverse of :meth:`to_json`."""
+        return cls.from_dict(json.loads(text))
+
+
+def _deep_merge(target: dict[str, Any], update: dict[str, Any], where: str) -> None:
+    for key, value in update.items():
+        _check(key in target, f"{where}: unknown field {key!r}")
+        if isinstance(target[key], dict) and isinstance(value, dict):
+            _deep_merge(target[key], value, f"{where}.{key}")
+        else:
+            target[key] = value
+
+
+def _build_dataclass(cls: type, data: Any, where: str) -> Any:
+    _check(isinstance(data, dict), f"{where}: expected a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    _check(not unknown, f"{where}: unknown keys {unknown}")
+    kwargs = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _build_dataclass(hint, value, f"{where}.{name}")
+        elif typing.get_origin(hint) is tuple:
+            _check(isinstance(value, (list, tuple)), f"{where}.{name}: expected a list, got {value!r}")
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+# Preset deltas from the dataclass defaults (the defaults are the ``tiny`` preset: 2 CPU cores).
+_PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
+    "tiny": {},
+    # One GPU: 128x128 frames, 8x8 tokens per frame, 8 layers of 8 x 64 heads.
+    "base": {
+        "tokenizer": {"image_hw": [128, 128], "latent_channels": 16, "hidden_channels": [64, 128, 128]},
+        "slots": {"patch_size": 2},
+        "transformer": {"num_layers": 8, "num_heads": 8, "head_dim": 64, "video_width": 512,
+                        "action_width": 512, "geo_width": 256, "cond_dim": 512, "time_freq_dim": 256},
+        "language": {"embed_dim": 256},
+        "distill": {"align_dim": 256, "relevance_dim": 128},
+    },
+    # The paper's sizes: 30 layers, 24 heads x 128, action width 1024, 4D width 512, a Wan2.2-5B-wide video
+    # expert (3072) on a 48-channel, 16x-downsampled latent, VGGT-1B teacher features. Construct-only here.
+    "paper": {
+        "tokenizer": {"image_hw": [256, 256], "latent_channels": 48, "hidden_channels": [128, 256, 512, 512]},
+        "slots": {"patch_size": 2},
+        "teacher": {"kind": "vggt"},
+        "transformer": {"num_layers": 30, "num_heads": 24, "head_dim": 128, "video_width": 3072,
+                        "action_width": 1024, "geo_width": 512, "ffn_ratio": 4.0, "cond_dim": 1024,
+                        "time_freq_dim": 256},
+        "language": {"vocab_size": 32768, "max_tokens": 32, "embed_dim": 1024},
+        "distill": {"align_dim": 1024, "relevance_dim": 256},
+    },
+}

@@ -1,0 +1,241 @@
+"""Mixture of transformers: per-expert weights, one joint masked attention per layer.
+
+Each expert (video, action, 4D) owns its residual width, AdaLN modulation, QKV and output projections, norms and
+FFN. In every layer the experts' queries, keys and values are concatenated along the sequence (in layout order
+X = [X_v, X_a, X_4d]), attended jointly under the expert-level boolean mask of ``mask.py``, and split back:
+
+    Q_e = X_e W_e^Q,  K_e = X_e W_e^K,  V_e = X_e W_e^V,  Y = softmax(Q K^T / sqrt(d) + M) V.
+
+All experts share the number of layers, heads and the head size, so their q/k/v live in one attention space.
+AdaLN follows Wan2.2: one conditioning projection per expert (shared by its layers) plus a learned per-layer
+offset. Conditioning is per token group: anchors (f0, a0, g0) use flow time r = 0, noisy futures use r, so an
+anchor's keys and values never change across denoising steps and can be cached (``prefix_kv``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from meco_policy.configuration_meco import TransformerConfig
+from meco_policy.errors import ShapeError
+
+# Modulation rows of one block: attention (shift, scale, gate), FFN (shift, scale, gate).
+_SHIFT1, _SCALE1, _GATE1, _SHIFT2, _SCALE2, _GATE2 = range(6)
+
+
+def sinusoidal_embedding(timesteps: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
+    """Sinusoidal features of flow timesteps.
+
+    Args:
+        timesteps: (B,) or (B, G) float timesteps in [0, num_train_timesteps].
+        dim: Even feature size.
+
+    Returns:
+        (*timesteps.shape, dim) features, cos then sin.
+    """
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=timesteps.device, dtype=torch.float32) / half)
+    angles = timesteps.to(torch.float32).unsqueeze(-1) * freqs
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1)
+
+
+class TimestepEmbedder(nn.Module):
+    """Flow time -> conditioning vector: sinusoidal features and a two-layer MLP."""
+
+    def __init__(self, freq_dim: int, cond_dim: int) -> None:
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, cond_dim), nn.SiLU(), nn.Linear(cond_dim, cond_dim))
+
+    def forward(self, timesteps: torch.Tensor) -> torch.Tensor:
+        """(B, G) timesteps -> (B, G, cond_dim)."""
+        return self.mlp(sinusoidal_embedding(timesteps, self.freq_dim))
+
+
+class ExpertBlock(nn.Module):
+    """One expert's share of a MoT layer: AdaLN -> QKV -> (joint attention) -> out proj -> AdaLN -> FFN."""
+
+    def __init__(self, width: int, config: TransformerConfig) -> None:
+        super().__init__()
+        self.num_heads, self.head_dim = config.num_heads, config.head_dim
+        attn_dim = config.attn_dim
+        # Per-layer offset added to the expert's shared conditioning projection (Wan2.2 style).
+        self.modulation = nn.Parameter(torch.randn(6, width) / math.sqrt(width))
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=config.norm_eps)
+        self.qkv = nn.Linear(width, 3 * attn_dim)
+        self.q_norm = nn.RMSNorm(config.head_dim, eps=config.norm_eps) if config.qk_norm else nn.Identity()
+        self.k_norm = nn.RMSNorm(config.head_dim, eps=config.norm_eps) if config.qk_norm else nn.Identity()
+        self.out = nn.Linear(attn_dim, width)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=config.norm_eps)
+        hidden = int(round(width * config.ffn_ratio))
+        self.ffn = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+
+    def project_qkv(self, x: torch.Tensor, mod: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Queries, keys and values of this expert's tokens.
+
+        Args:
+            x: (B, T_e, width) residual stream.
+            mod: (B, T_e or 1, 6, width) modulation.
+
+        Returns:
+            q, k, v, each (B, heads, T_e, head_dim).
+        """
+        batch, tokens, _ = x.shape
+        h = torch.addcmul(mod[:, :, _SHIFT1], self.norm1(x), 1 + mod[:, :, _SCALE1])
+        qkv = self.qkv(h).view(batch, tokens, 3, self.num_heads, self.head_dim)  # (B, T, 3, H, hd)
+        q, k, v = qkv.unbind(2)
+        q, k = self.q_norm(q), self.k_norm(k)
+        return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
+
+    def finish(self, x: torch.Tensor, attended: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        """Gated residual updates from the attention output and the FFN.
+
+        Args:
+            x: (B, T_e, width) residual stream entering the layer.
+            attended: (B, T_e, heads * head_dim) joint-attention output for this expert's queries.
+            mod: (B, T_e or 1, 6, width) modulation.
+
+        Returns:
+            (B, T_e, width) residual stream leaving the layer.
+        """
+        x = torch.addcmul(x, mod[:, :, _GATE1], self.out(attended))
+        h = torch.addcmul(mod[:, :, _SHIFT2], self.norm2(x), 1 + mod[:, :, _SCALE2])
+        return torch.addcmul(x, mod[:, :, _GATE2], self.ffn(h))
+
+
+class MoTLayer(nn.Module):
+    """One layer: every expert's block around a single joint masked attention call."""
+
+    def __init__(self, widths: dict[str, int], config: TransformerConfig) -> None:
+        super().__init__()
+        self.blocks = nn.ModuleDict({name: ExpertBlock(width, config) for name, width in widths.items()})
+
+    def forward(
+        self,
+        tokens: dict[str, torch.Tensor],
+        mods: dict[str, torch.Tensor],
+        mask: torch.Tensor | None,
+        prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        """Run the layer.
+
+        Args:
+            tokens: Expert name -> (B, T_e, width_e), in sequence order.
+            mods: Expert name -> (B, T_e or 1, 6, width_e) conditioning (without this layer's offset).
+            mask: (T_q, T_prefix + T_q) bool, True = may attend; None = full attention.
+            prefix_kv: Cached (keys, values), each (B, heads, T_prefix, head_dim), placed before the new keys.
+
+        Returns:
+            (new tokens per expert, this layer's (keys, values) of the new tokens).
+        """
+        qs, ks, vs, layer_mods = [], [], [], {}
+        for name, x in tokens.items():
+            block = self.blocks[name]
+            layer_mods[name] = mods[name] + block.modulation
+            q, k, v = block.project_qkv(x, layer_mods[name])
+            qs.append(q), ks.append(k), vs.append(v)
+        q, k, v = torch.cat(qs, dim=2), torch.cat(ks, dim=2), torch.cat(vs, dim=2)  # (B, H, T_q, hd)
+        if prefix_kv is not None:
+            keys, values = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
+        else:
+            keys, values = k, v
+        attended = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)  # (B, H, T_q, hd)
+        batch, heads, t_q, head_dim = attended.shape
+        attended = attended.transpose(1, 2).reshape(batch, t_q, heads * head_dim)  # (B, T_q, H * hd)
+        out, start = {}, 0
+        for name, x in tokens.items():
+            stop = start + x.shape[1]
+            out[name] = self.blocks[name].finish(x, attended[:, start:stop], layer_mods[name])
+            start = stop
+        return out, (k, v)
+
+
+@dataclass(frozen=True)
+class MoTOutput:
+    """Result of :meth:`MixtureOfTransformers.forward`.
+
+    Attributes:
+        tokens: Expert name -> (B, T_e, width_e) final-layer tokens.
+        hidden: Per layer, expert name -> (B, T_e, width_e) output tokens; None unless requested.
+        kv: Per layer, (keys, values) of the processed tokens, each (B, heads, T, head_dim); None unless
+            requested.
+    """
+
+    tokens: dict[str, torch.Tensor]
+    hidden: tuple[dict[str, torch.Tensor], ...] | None
+    kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None
+
+
+class MixtureOfTransformers(nn.Module):
+    """Stack of MoT layers plus each expert's AdaLN conditioning projection.
+
+    Args:
+        config: Shared depth, heads and head size.
+        widths: Expert name -> residual width, in sequence order.
+    """
+
+    def __init__(self, config: TransformerConfig, widths: dict[str, int]) -> None:
+        super().__init__()
+        self.widths = dict(widths)
+        self.adaln = nn.ModuleDict(
+            {name: nn.Sequential(nn.SiLU(), nn.Linear(config.cond_dim, 6 * w)) for name, w in widths.items()}
+        )
+        self.layers = nn.ModuleList(MoTLayer(self.widths, config) for _ in range(config.num_layers))
+
+    def modulation(self, name: str, cond: torch.Tensor, groups: torch.Tensor | None) -> torch.Tensor:
+        """Expert conditioning per token.
+
+        Args:
+            name: Expert name.
+            cond: (B, G, cond_dim) one conditioning vector per time group (e.g. G=2: anchor r=0, futures r).
+            groups: (T_e,) int64 group of each token, or None when G == 1 (broadcast over tokens).
+
+        Returns:
+            (B, T_e or 1, 6, width) modulation.
+        """
+        batch, n_groups, _ = cond.shape
+        mod = self.adaln[name](cond).view(batch, n_groups, 6, self.widths[name])
+        if groups is None:
+            if n_groups != 1:
+                raise ShapeError(f"cond[{name!r}]: expected 1 group without a group index, got {n_groups}")
+            return mod
+        return mod[:, groups]  # (B, T_e, 6, width)
+
+    def forward(
+        self,
+        tokens: dict[str, torch.Tensor],
+        mods: dict[str, torch.Tensor],
+        mask: torch.Tensor | None,
+        prefix_kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None,
+        return_hidden: bool = False,
+        return_kv: bool = False,
+    ) -> MoTOutput:
+        """Run all layers.
+
+        Args:
+            tokens: Expert name -> (B, T_e, width_e) input tokens, in sequence order.
+            mods: Expert name -> modulation from :meth:`modulation`.
+            mask: (T_q, T_prefix + T_q) bool attention mask or None.
+            prefix_kv: Per-layer cached (keys, values) of earlier tokens (e.g. the f0/a0 prefill).
+            return_hidden: Also return every layer's output tokens.
+            return_kv: Also return every layer's keys and values of ``tokens``.
+
+        Returns:
+            :class:`MoTOutput`.
+        """
+        if prefix_kv is not None and len(prefix_kv) != len(self.layers):
+            raise ShapeError(f"prefix_kv: expected {len(self.layers)} layers, got {len(prefix_kv)}")
+        hidden, kv = [], []
+        for i, layer in enumerate(self.layers):
+            tokens, layer_kv = layer(tokens, mods, mask, None if prefix_kv is None else prefix_kv[i])
+            if return_hidden:
+                hidden.append(tokens)
+            if return_kv:
+                kv.append(layer_kv)
+        return MoTOutput(tokens=tokens, hidden=tuple(hidden) if return_hidden else None,
+                         kv=tuple(kv) if return_kv else None)
