@@ -93,6 +93,29 @@ MASTER_ID_OFFSET: int = 0x10
 
 TCP_SITE: str = "tcp"
 """Name of the tool-centre-point site (MJCF) and frame (URDF)."""
+TCP_OFFSET_IN_LINK6_M: np.ndarray = np.array([0.155, 0.0, 0.0])
+"""Position of the tcp in the link6 frame (m): 0.155 m along link6 x."""
+TCP_OFFSET_IN_LINK6_M.setflags(write=False)
+
+LINK_MASSES_KG: Mapping[str, float] = MappingProxyType(
+    {
+        "base_link": 0.423,
+        "link1": 0.097,
+        "link2": 1.148,
+        "link3": 0.741,
+        "link4": 0.117,
+        "link5": 0.635,
+        "link6": 0.50,
+        "finger_left_link": 0.04,
+        "finger_right_link": 0.04,
+    }
+)
+"""Mass of every body (kg), identical in the MJCF and the URDF. link6 plus the
+two fingers make the facts' 0.58 kg link6 (the gripper unit)."""
+GRIPPER_MASS_KG: float = (
+    LINK_MASSES_KG["link6"] + LINK_MASSES_KG["finger_left_link"] + LINK_MASSES_KG["finger_right_link"]
+)
+"""Gripper unit carried by joint 6 (housing + fingers), kg."""
 
 # Vendor controller defaults (gains used by the real-arm driver).
 DRIVER_KP: np.ndarray = np.array([80.0, 70.0, 70.0, 30.0, 30.0, 20.0])
@@ -121,6 +144,7 @@ __all__ = [
     "GRIPPER_JOINT_NAMES",
     "GRIPPER_KD",
     "GRIPPER_KP",
+    "GRIPPER_MASS_KG",
     "GRIPPER_MOTOR_ID",
     "GRIPPER_MOTOR_MODEL",
     "GRIPPER_MOTOR_RAD_AT_FULL_STROKE",
@@ -134,10 +158,12 @@ __all__ = [
     "JOINT_UPPER_RAD",
     "JOINT_VMAX_RAD_S",
     "JointSpec",
+    "LINK_MASSES_KG",
     "MASTER_ID_OFFSET",
     "MJCF_PATH",
     "MOTOR_IDS",
     "NUM_ARM_JOINTS",
+    "TCP_OFFSET_IN_LINK6_M",
     "TCP_SITE",
     "URDF_PATH",
     "gripper_motor_rad_to_width",
