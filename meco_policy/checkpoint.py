@@ -108,6 +108,7 @@ def save_checkpoint(
     config: Mapping,
     normalization: Mapping,
     training_state: Mapping | None = None,
+    extra_files: Mapping[str, Path] | None = None,
 ) -> Path:
     """Write a checkpoint folder atomically; an existing folder of that name is replaced.
 
@@ -117,6 +118,8 @@ def save_checkpoint(
         config: JSON-serialisable model/policy config.
         normalization: JSON-serialisable normalisation stats.
         training_state: optional resumable state for `torch.save` (tensors, numbers, strings).
+        extra_files: name -> source file copied into the folder (e.g. the frozen tokenizer), so a
+            checkpoint is self-contained.
 
     Returns:
         The final checkpoint folder.
@@ -131,6 +134,10 @@ def save_checkpoint(
         (tmp_dir / NORM_FILE).write_text(json.dumps(dict(normalization), indent=2, sort_keys=True) + "\n")
         if training_state is not None:
             torch.save(dict(training_state), tmp_dir / STATE_FILE)
+        for name, src in (extra_files or {}).items():
+            if name in (MODEL_FILE, CONFIG_FILE, NORM_FILE, STATE_FILE, MANIFEST_FILE):
+                raise ValueError(f"extra_files: {name!r} collides with a checkpoint file")
+            shutil.copyfile(src, tmp_dir / name)
         files = sorted(p.name for p in tmp_dir.iterdir())
         manifest = {
             "format_version": FORMAT_VERSION,

@@ -1,0 +1,52 @@
+"""Small synthetic demonstration datasets in the env's HDF5 format, for fast policy tests.
+
+Each episode moves a bright square across a 96x96 image while the joints follow a smooth ramp, so
+frames, depth, state and actions are consistent and learnable but cost nothing to generate.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from meco_envs.dataset import EpisodeBuffer, episode_filename
+
+TASK = "Stack the three sponge cubes vertically."
+HW = 96
+
+
+def _intrinsics(hw: int = HW) -> np.ndarray:
+    f = hw * 1.2
+    return np.array([[f, 0, hw / 2], [0, f, hw / 2], [0, 0, 1]], dtype=np.float64)
+
+
+def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 40, seed: int = 0) -> Path:
+    """Write `episodes` episodes of `length` steps under `root`; returns `root`."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    extr = np.eye(4)
+    extr[:3, 3] = [0.0, -0.6, 0.5]
+    for e in range(episodes):
+        buf = EpisodeBuffer(cameras=("front",), with_depth=True)
+        start = rng.uniform(-0.5, 0.5, size=7).astype(np.float32)
+        goal = rng.uniform(-0.5, 0.5, size=7).astype(np.float32)
+        start[6], goal[6] = 0.04, 0.0
+        for t in range(length):
+            a = min(1.0, (t + 1) / (length - 5))
+            pos = start + (goal - start) * min(1.0, t / (length - 5))
+            action = start + (goal - start) * a
+            img = np.full((HW, HW, 3), 40, dtype=np.uint8)
+            cx = int(20 + 50 * (pos[0] + 0.5))
+            cy = int(20 + 50 * (pos[1] + 0.5))
+            img[cy:cy + 16, cx:cx + 16] = (230, 60 + 30 * e, 40)
+            depth = np.full((HW, HW), 1.0, dtype=np.float32)
+            depth[cy:cy + 16, cx:cx + 16] = 0.8
+            obs = {"agent_pos": pos, "pixels": {"front": img}, "depth": {"front": depth},
+                   "camera": {"front": {"intrinsics": _intrinsics(), "extrinsics": extr}}}
+            info = {"progress": 0.5 * (t > length // 2), "is_success": t == length - 1, "corrections": 0}
+            buf.add(obs, action, info)
+        buf.write(root / episode_filename(e), {
+            "task": TASK, "episode_index": e, "env_id": "MecoStackCubes-v0", "seed": e, "success": True,
+            "control_hz": 10})
+    return root
