@@ -83,6 +83,17 @@ def load_arm_only_model(mjcf_path: Path = MJCF_PATH) -> mujoco.MjModel:
     return model
 
 
+def _positive_seconds(value: object, name: str) -> float:
+    """Validate a duration: a finite number > 0 (s)."""
+    try:
+        seconds = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name}: expected a number of seconds, got {value!r}") from exc
+    if not (np.isfinite(seconds) and seconds > 0.0):
+        raise InvalidInputError(f"{name}: expected a finite value > 0 s, got {value}")
+    return seconds
+
+
 def pose_errors(reached: np.ndarray, target: np.ndarray) -> tuple[float, float]:
     """Position (m) and rotation-angle (rad) error between two (4, 4) poses."""
     pos_err = float(np.linalg.norm(reached[:3, 3] - target[:3, 3]))
@@ -117,8 +128,7 @@ class IKSolver:
         posture_target: object = HOME_QPOS_RAD,
         solve_dt: float = 0.05,
     ) -> None:
-        if not solve_dt > 0.0:
-            raise InvalidInputError(f"solve_dt: expected > 0 s, got {solve_dt}")
+        solve_dt = _positive_seconds(solve_dt, "solve_dt")
         self.model = load_arm_only_model(mjcf_path)
         self.configuration = mink.Configuration(self.model)
         self.frame_task = mink.FrameTask(
@@ -132,7 +142,7 @@ class IKSolver:
             mink.ConfigurationLimit(self.model),
             mink.VelocityLimit(self.model, dict(zip(JOINT_NAMES, JOINT_VMAX_RAD_S))),
         ]
-        self.solve_dt = float(solve_dt)
+        self.solve_dt = solve_dt
 
     def set_posture_target(self, q: object) -> None:
         """Set the joint positions (6,), rad, that the posture task pulls towards."""
@@ -166,12 +176,11 @@ class IKSolver:
             Next arm joint positions (6,), rad, within the joint limits.
         """
         target = as_transform(tcp_in_base, "tcp_in_base")
-        if not (np.isfinite(dt) and dt > 0.0):
-            raise InvalidInputError(f"dt: expected a finite value > 0 s, got {dt}")
+        dt = _positive_seconds(dt, "dt")
         q = np.clip(as_joint_vector(q), JOINT_LOWER_RAD, JOINT_UPPER_RAD)
         self.configuration.update(q)
         self.frame_task.set_target(mink.SE3.from_matrix(target))
-        return self._qp_step(float(dt))
+        return self._qp_step(dt)
 
     def solve(
         self,
