@@ -32,6 +32,10 @@ STANDARD_GRAVITY_M_S2: float = 9.81
 """Gravity magnitude (m/s^2); matches MuJoCo's default ``option/gravity``."""
 
 
+_EYE3 = np.eye(3)
+_BOTTOM_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
+
 def as_joint_vector(q: object, name: str = "q") -> np.ndarray:
     """Validate and convert a six-joint vector.
 
@@ -80,9 +84,10 @@ def as_transform(transform: object, name: str = "transform", atol: float = 1e-6)
     if not np.all(np.isfinite(arr)):
         raise InvalidInputError(f"{name}: expected finite values")
     rot = arr[:3, :3]
-    if not np.allclose(rot.T @ rot, np.eye(3), atol=atol) or np.linalg.det(rot) < 0.0:
+    # Plain max-abs checks: np.allclose costs more than an IK step needs to.
+    if float(np.max(np.abs(rot.T @ rot - _EYE3))) > atol or np.linalg.det(rot) < 0.0:
         raise InvalidInputError(f"{name}: rotation block is not a proper rotation matrix")
-    if not np.allclose(arr[3], (0.0, 0.0, 0.0, 1.0), atol=atol):
+    if float(np.max(np.abs(arr[3] - _BOTTOM_ROW))) > atol:
         raise InvalidInputError(f"{name}: bottom row must be (0, 0, 0, 1), got {arr[3]}")
     return arr
 
