@@ -1,0 +1,292 @@
+"""Closed-loop evaluation with the paper's real-world metrics, in (vector) gymnasium envs.
+
+    python -m meco_policy.evaluate --ckpt RUN --env MecoStackCubes-v0 --episodes 20 [--seed S] [--workers K]
+
+Metrics, per episode and aggregated (keys of results.json):
+    success_rate     SR, % of episodes with `info["is_success"]` at the end.
+    progress_rate    PR, mean final `info["progress"]` (fraction of sub-goals reached), in %.
+    corrections      CR, mean final `info["corrections"]` (re-grasps/drops beyond the minimum), count.
+    completion_time  CT, mean seconds to success over the successful episodes (None if none).
+
+Episode i runs with env seed `seed + i`, so two checkpoints evaluated with the same arguments face
+the same initial scenes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+
+from meco_policy.checkpoint import atomic_write_json
+from meco_policy.configuration_policy import EvalConfig, add_dataclass_args, from_namespace
+
+METRIC_KEYS = ("success_rate", "progress_rate", "corrections", "completion_time")
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one rollout.
+
+    Attributes:
+        seed: env seed of the episode.
+        success: task solved at the end of the episode.
+        progress: fraction of sub-goals reached, in [0, 1].
+        corrections: re-grasps/drops beyond the minimum, count.
+        completion_time: sim seconds to success, or None if not solved.
+        steps: env steps taken.
+    """
+
+    seed: int
+    success: bool
+    progress: float
+    corrections: float
+    completion_time: float | None
+    steps: int
+
+
+def aggregate(episodes: Sequence[EpisodeResult]) -> dict:
+    """Aggregate episodes into the four metrics with means and per-episode values.
+
+    CT is averaged over successful episodes only: an unsolved episode has no completion time.
+    """
+    if not episodes:
+        raise ValueError("episodes: expected at least one EpisodeResult, got none")
+    times = [e.completion_time for e in episodes if e.success and e.completion_time is not None]
+    per = {
+        "success_rate": [100.0 * float(e.success) for e in episodes],
+        "progress_rate": [100.0 * float(e.progress) for e in episodes],
+        "corrections": [float(e.corrections) for e in episodes],
+        "completion_time": [e.completion_time if e.success else None for e in episodes],
+    }
+    means = {
+        "success_rate": float(np.mean(per["success_rate"])),
+        "progress_rate": float(np.mean(per["progress_rate"])),
+        "corrections": float(np.mean(per["corrections"])),
+        "completion_time": float(np.mean(times)) if times else None,
+    }
+    return {k: {"mean": means[k], "per_episode": per[k]} for k in METRIC_KEYS}
+
+
+def _cell(value: float | None, digits: int) -> str:
+    return "--" if value is None else f"{value:.{digits}f}"
+
+
+def format_table(rows: dict[str, dict], task: str, max_tests: int = 3) -> str:
+    """Markdown table in the layout of the paper's real-world table (SR/PR/CR/CT, tests then Avg).
+
+    Args:
+        rows: method name -> results dict (as returned by `aggregate` / stored in results.json).
+        task: instruction shown as the section header.
+        max_tests: per-episode columns shown before the average (the rest only enter the average).
+    """
+    n = min(max_tests, min(len(r["success_rate"]["per_episode"]) for r in rows.values()))
+    tests = [f"T{i + 1}" for i in range(n)]
+    groups = (("SR (%) ↑", "success_rate", 0, 1), ("PR (%) ↑", "progress_rate", 0, 1),
+              ("CR (#) ↓", "corrections", 0, 2), ("CT (s) ↓", "completion_time", 2, 2))
+    header = ["Method"] + [f"{g[0]} {t}" for g in groups for t in tests + ["Avg"]]
+    lines = [f"*{task}*", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, res in rows.items():
+        solved = [v > 0 for v in res["success_rate"]["per_episode"]]
+        cells = [name]
+        for _, key, d_test, d_avg in groups:
+            per = res[key]["per_episode"]
+            # As in the paper, CR and CT of a failed test are shown as "--".
+            hide = key in ("corrections", "completion_time")
+            cells += ["--" if hide and not solved[i] else _cell(per[i], d_test) for i in range(n)]
+            cells.append(_cell(res[key]["mean"], d_avg))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_video(path: Path, frames: Sequence[np.ndarray], fps: float = 10.0, min_size: int = 256) -> None:
+    """Write RGB uint8 frames (H, W, 3) to an mp4 with OpenCV, upscaled to at least `min_size` px."""
+    import cv2
+
+    if not frames:
+        raise ValueError("frames: expected at least one frame")
+    h, w = frames[0].shape[:2]
+    scale = max(1, math.ceil(min_size / min(h, w)))
+    size = (w * scale, h * scale)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    if not writer.isOpened():
+        raise RuntimeError(f"OpenCV could not open an mp4 writer for {path}")
+    try:
+        for frame in frames:
+            big = cv2.resize(np.ascontiguousarray(frame), size, interpolation=cv2.INTER_NEAREST)
+            writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+    finally:
+        writer.release()
+
+
+def _info_value(info: dict, key: str, k: int):
+    """Value of `key` for sub-env k in a vector-env info dict (None when absent for that env)."""
+    if key not in info:
+        return None
+    mask = info.get("_" + key)
+    if mask is not None and not bool(mask[k]):
+        return None
+    return info[key][k]
+
+
+def _episode_from_info(info: dict, k: int, seed: int, steps: int) -> EpisodeResult:
+    ct = _info_value(info, "completion_time", k)
+    success = bool(_info_value(info, "is_success", k))
+    return EpisodeResult(
+        seed=seed,
+        success=success,
+        progress=float(_info_value(info, "progress", k) or 0.0),
+        corrections=float(_info_value(info, "corrections", k) or 0.0),
+        completion_time=None if ct is None or not success else float(ct),
+        steps=steps,
+    )
+
+
+def _frame(obs: dict, camera: str, k: int) -> np.ndarray:
+    return np.asarray(obs["pixels"][camera][k])
+
+
+def run_rollouts(
+    make_vec: Callable[[int], "object"],
+    policy,
+    seeds: Sequence[int],
+    workers: int,
+    max_steps: int,
+    video_episodes: int = 0,
+    camera: str = "front",
+    progress: Callable[[int], None] | None = None,
+) -> tuple[list[EpisodeResult], list[list[np.ndarray]]]:
+    """Run one episode per seed, `workers` at a time, with a batched policy.
+
+    Each round resets all sub-envs with the next seeds and steps until every sub-env has ended its
+    first episode; steps after a sub-env ended (gymnasium autoresets it) are ignored.
+
+    Args:
+        make_vec: builds a vector env with the given number of sub-envs.
+        policy: object with `reset()` and batched `select_action(obs) -> (K, 7)`.
+        seeds: one env seed per episode.
+        workers: sub-envs per round.
+        max_steps: step cap per episode; an episode hitting it counts as ended.
+        video_episodes: record the first this many episodes' camera frames.
+        progress: called with the number of finished episodes.
+
+    Returns:
+        (per-episode results in seed order, recorded frame lists).
+    """
+    k_envs = max(1, min(workers, len(seeds)))
+    venv = make_vec(k_envs)
+    results: list[EpisodeResult] = []
+    videos: list[list[np.ndarray]] = []
+    try:
+        for start in range(0, len(seeds), k_envs):
+            chunk = list(seeds[start:start + k_envs])
+            # Pad the last round with fresh seeds; their episodes are run but not recorded.
+            round_seeds = chunk + [seeds[-1] + 1 + i for i in range(k_envs - len(chunk))]
+            obs, _ = venv.reset(seed=round_seeds)
+            policy.reset()
+            done = np.zeros(k_envs, dtype=bool)
+            done[len(chunk):] = True
+            ended: dict[int, EpisodeResult] = {}
+            frames = {k: [_frame(obs, camera, k)] for k in range(len(chunk)) if start + k < video_episodes}
+            steps = 0
+            while not done.all():
+                action = np.asarray(policy.select_action(obs), dtype=np.float32)
+                obs, _, terminated, truncated, info = venv.step(action)
+                steps += 1
+                for k in range(len(chunk)):
+                    if done[k]:
+                        continue
+                    if k in frames:
+                        frames[k].append(_frame(obs, camera, k))
+                    if terminated[k] or truncated[k] or steps >= max_steps:
+                        ended[k] = _episode_from_info(info, k, chunk[k], steps)
+                        done[k] = True
+                        if progress:
+                            progress(start + len(ended))
+            results += [ended[k] for k in range(len(chunk))]
+            videos += [frames[k] for k in sorted(frames)]
+    finally:
+        venv.close()
+    return results, videos
+
+
+def _make_vec_factory(env_id: str, max_steps: int | None, camera: str):
+    import gymnasium as gym
+
+    import meco_envs  # noqa: F401  (registers the ids)
+
+    def make(num_envs: int):
+        kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
+        mode = "async" if num_envs > 1 else "sync"
+        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, **kwargs)
+
+    return make
+
+
+def _registered_max_steps(env_id: str) -> int:
+    import gymnasium as gym
+
+    import meco_envs  # noqa: F401
+
+    spec = gym.spec(env_id)
+    return int(spec.max_episode_steps or 300)
+
+
+def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
+    """Evaluate a checkpoint (or a given policy) and write results.json plus a few mp4 rollouts.
+
+    Returns:
+        The results dict that was written (metrics, per-episode values, config, timing).
+    """
+    from tqdm import tqdm
+
+    from meco_policy.modeling_policy import load_policy
+
+    if policy is None:
+        policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps)
+    camera = policy.config.camera
+    out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
+    max_steps = cfg.max_steps or _registered_max_steps(cfg.env)
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)
+    t0 = time.monotonic()
+    episodes, videos = run_rollouts(
+        _make_vec_factory(cfg.env, cfg.max_steps, camera), policy, seeds, cfg.workers, max_steps,
+        video_episodes=cfg.videos, camera=camera, progress=lambda n: bar.update(n - bar.n))
+    bar.close()
+    results = aggregate(episodes)
+    results.update({
+        "env": cfg.env, "ckpt": str(cfg.ckpt), "label": cfg.label or Path(cfg.ckpt).name,
+        "episodes": [asdict(e) for e in episodes], "config": asdict(cfg),
+        "wall_time_s": time.monotonic() - t0,
+    })
+    out.mkdir(parents=True, exist_ok=True)
+    for i, frames in enumerate(videos):
+        write_video(out / f"rollout_{i:02d}_seed{seeds[i]}.mp4", frames)
+    atomic_write_json(out / "results.json", results)
+    if not quiet:
+        print(format_table({results["label"]: results}, task=cfg.env))
+        print(f"wrote {out / 'results.json'}")
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m meco_policy.evaluate", description=__doc__.split("\n")[0])
+    add_dataclass_args(parser, EvalConfig)
+    cfg = from_namespace(EvalConfig, parser.parse_args(argv))
+    if not cfg.ckpt:
+        parser.error("--ckpt RUN is required")
+    return evaluate(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""Results tables and plots, generated from results.json files and never typed by hand.
+
+    python -m meco_policy.report --runs runs/A runs/B [--readme README.md] [--out report.md]
+
+For every run folder it reads `RUN/eval/<env>/results.json` (written by `meco_policy.evaluate`)
+and `RUN/train_config.json` + `RUN/metrics.jsonl` (training budget). It prints one table per env
+in the paper's real-world layout, plus a compact summary, and with `--readme` replaces the block
+between `<!-- meco-results:start -->` and `<!-- meco-results:end -->` (appended if absent).
+`--ablation FILE` and `--depth-probe FILE` add the tables written by `ablate` and `depth_probe`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Sequence
+
+START_MARK = "<!-- meco-results:start -->"
+END_MARK = "<!-- meco-results:end -->"
+
+
+def read_metrics(path: Path) -> list[dict]:
+    """Records of a metrics.jsonl file (empty list if missing)."""
+    if not Path(path).is_file():
+        return []
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def plot_loss_curve(metrics_path: Path, png_path: Path) -> Path | None:
+    """Plot every loss component of a metrics.jsonl against step (log y) into a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = read_metrics(metrics_path)
+    if not records:
+        return None
+    steps = [r["step"] for r in records]
+    keys = sorted(k for k in records[0] if k == "loss" or k.startswith("loss_") or k.startswith("l_"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for k in keys:
+        vals = [r.get(k) for r in records]
+        if all(v is not None and v > 0 for v in vals):
+            axes[0].plot(steps, vals, label=k, lw=1.5 if k == "loss" else 1.0)
+    axes[0].set_yscale("log")
+    axes[0].set_xlabel("step")
+    axes[0].set_ylabel("loss")
+    axes[0].legend(fontsize=7)
+    for k in ("read_prob", "lr"):
+        if k in records[0]:
+            vals = [r[k] for r in records]
+            top = max(vals) or 1.0
+            axes[1].plot(steps, [v / top for v in vals], label=f"{k} (max {top:.3g})")
+    axes[1].set_xlabel("step")
+    axes[1].set_ylabel("relative value")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return png_path
+
+
+def run_summary(run_dir: Path) -> dict:
+    """Training budget of a run: variant, preset, steps, wall-clock minutes, final loss."""
+    run_dir = Path(run_dir)
+    cfg = json.loads((run_dir / "train_config.json").read_text()) if (run_dir / "train_config.json").is_file() else {}
+    metrics = read_metrics(run_dir / "metrics.jsonl")
+    last = metrics[-1] if metrics else {}
+    return {
+        "run": run_dir.name, "variant": cfg.get("variant"), "preset": cfg.get("preset"), "env": cfg.get("env"),
+        "seed": cfg.get("seed"), "steps": last.get("step"), "train_minutes": (last.get("elapsed_s") or 0) / 60.0,
+        "final_loss": last.get("loss"),
+    }
+
+
+def collect_eval_results(run_dirs: Sequence[Path]) -> dict[str, dict[str, dict]]:
+    """env id -> method label -> results dict, from RUN/eval/*/results.json."""
+    table: dict[str, dict[str, dict]] = {}
+    for run in run_dirs:
+        for res_path in sorted(Path(run).glob("eval/*/results.json")):
+            res = json.loads(res_path.read_text())
+            summary = run_summary(Path(run))
+            label = f"{summary['variant'] or Path(run).name} (train {summary['env']})"
+            table.setdefault(res["env"], {})[label] = res
+    return table
+
+
+def summary_table(table: dict[str, dict[str, dict]]) -> str:
+    """Compact markdown: one row per (env, method) with SR/PR/CR/CT means and episode count."""
+    lines = ["| Eval env | Method | Episodes | SR (%) | PR (%) | CR (#) | CT (s) |", "|---|---|---|---|---|---|---|"]
+    for env, rows in table.items():
+        for label, res in rows.items():
+            n = len(res["success_rate"]["per_episode"])
+            ct = res["completion_time"]["mean"]
+            lines.append(f"| {env} | {label} | {n} | {res['success_rate']['mean']:.1f} | "
+                         f"{res['progress_rate']['mean']:.1f} | {res['corrections']['mean']:.2f} | "
+                         f"{'--' if ct is None else f'{ct:.2f}'} |")
+    return "\n".join(lines)
+
+
+def budget_table(run_dirs: Sequence[Path]) -> str:
+    """Markdown: the training budget behind each run."""
+    lines = ["| Run | Variant | Preset | Train env | Steps | CPU minutes | Final loss |", "|---|---|---|---|---|---|---|"]
+    for run in run_dirs:
+        s = run_summary(Path(run))
+        loss = "--" if s["final_loss"] is None else f"{s['final_loss']:.4f}"
+        lines.append(f"| {s['run']} | {s['variant']} | {s['preset']} | {s['env']} | {s['steps']} | "
+                     f"{s['train_minutes']:.1f} | {loss} |")
+    return "\n".join(lines)
+
+
+def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None) -> str:
+    """The full markdown results section."""
+    from meco_policy.evaluate import format_table
+
+    table = collect_eval_results(run_dirs)
+    parts = ["### Closed-loop results (generated by `python -m meco_policy.report`)", "", summary_table(table), ""]
+    for env, rows in table.items():
+        parts += [format_table(rows, task=env), ""]
+    parts += ["Training budgets:", "", budget_table(run_dirs), ""]
+    if ablation is not None:
+        parts += [json.loads(Path(ablation).read_text())["table_markdown"], ""]
+    if depth_probe is not None:
+        parts += [json.loads(Path(depth_probe).read_text())["table_markdown"], ""]
+    return "\n".join(parts)
+
+
+def replace_block(text: str, block: str) -> str:
+    """Replace the marked results block in `text` (append it when the markers are absent)."""
+    body = f"{START_MARK}\n{block.rstrip()}\n{END_MARK}"
+    if START_MARK in text and END_MARK in text:
+        head, rest = text.split(START_MARK, 1)
+        _, tail = rest.split(END_MARK, 1)
+        return head + body + tail
+    return text.rstrip() + "\n\n" + body + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> str:
+    parser = argparse.ArgumentParser(prog="python -m meco_policy.report", description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", nargs="+", required=True, help="run folders with eval/<env>/results.json")
+    parser.add_argument("--ablation", default=None, help="ablation results.json from meco_policy.ablate")
+    parser.add_argument("--depth-probe", default=None, help="results.json from meco_policy.depth_probe")
+    parser.add_argument("--readme", default=None, help="markdown file whose marked block is replaced")
+    parser.add_argument("--out", default=None, help="also write the report to this markdown file")
+    args = parser.parse_args(argv)
+    report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe)
+    print(report)
+    if args.out:
+        Path(args.out).write_text(report + "\n")
+    if args.readme:
+        path = Path(args.readme)
+        path.write_text(replace_block(path.read_text() if path.is_file() else "", report))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""Evaluation: metric aggregation, the paper-format table, vector-env rollouts, results.json."""
+import json
+
+import numpy as np
+import pytest
+
+from meco_policy.configuration_policy import EvalConfig, PolicyConfig
+from meco_policy.evaluate import EpisodeResult, aggregate, evaluate, format_table, run_rollouts, write_video
+
+
+def _eps():
+    return [EpisodeResult(1, True, 1.0, 2, 25.5, 260), EpisodeResult(2, False, 0.5, 1, None, 300),
+            EpisodeResult(3, True, 1.0, 0, 20.5, 210)]
+
+
+def test_aggregate_means_and_ct_over_successes_only():
+    res = aggregate(_eps())
+    assert res["success_rate"]["mean"] == pytest.approx(200 / 3)
+    assert res["progress_rate"]["mean"] == pytest.approx(250 / 3)
+    assert res["corrections"]["mean"] == pytest.approx(1.0)
+    assert res["completion_time"]["mean"] == pytest.approx(23.0)
+    assert res["completion_time"]["per_episode"] == [25.5, None, 20.5]
+    none_solved = aggregate([EpisodeResult(1, False, 0.0, 0, None, 300)])
+    assert none_solved["completion_time"]["mean"] is None
+    with pytest.raises(ValueError):
+        aggregate([])
+
+
+def test_table_has_paper_layout_and_dashes_for_failed_tests():
+    table = format_table({"MECo-WAM": aggregate(_eps())}, task="Stack", max_tests=3)
+    header, row = table.splitlines()[2], table.splitlines()[4]
+    assert header.count("Avg") == 4 and "SR (%) ↑ T1" in header and "CT (s) ↓ T3" in header
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[0] == "MECo-WAM" and cells[1:5] == ["100", "0", "100", "66.7"]
+    assert cells[9:13] == ["2", "--", "0", "1.00"] and cells[13:17] == ["25.50", "--", "20.50", "23.00"]
+
+
+class _HoldPolicy:
+    """Holds the first observed joint targets: a policy with the batched API and no model."""
+
+    config = PolicyConfig()
+
+    def __init__(self):
+        self.resets, self.hold = 0, None
+
+    def reset(self):
+        self.resets += 1
+        self.hold = None
+
+    def select_action(self, obs):
+        if self.hold is None:
+            self.hold = np.asarray(obs["agent_pos"], dtype=np.float32).copy()
+        return self.hold
+
+
+def test_vector_rollouts_and_results_json(tmp_path):
+    cfg = EvalConfig(ckpt=str(tmp_path), env="MecoStackCubes-v0", episodes=3, workers=2, max_steps=12,
+                     videos=1, out=str(tmp_path / "eval"), label="hold")
+    policy = _HoldPolicy()
+    res = evaluate(cfg, policy=policy, quiet=True)
+    saved = json.loads((tmp_path / "eval" / "results.json").read_text())
+    for key in ("success_rate", "progress_rate", "corrections", "completion_time"):
+        assert len(saved[key]["per_episode"]) == 3 and "mean" in saved[key]
+    assert saved["success_rate"]["mean"] == 0.0  # holding still never stacks
+    assert [e["seed"] for e in saved["episodes"]] == [100000, 100001, 100002]
+    assert all(e["steps"] == 12 for e in saved["episodes"])
+    assert policy.resets == 2  # two rounds of two envs
+    assert res["label"] == "hold" and len(list((tmp_path / "eval").glob("*.mp4"))) == 1
+
+
+def test_write_video_rejects_empty(tmp_path):
+    with pytest.raises(ValueError):
+        write_video(tmp_path / "x.mp4", [])
+    write_video(tmp_path / "x.mp4", [np.zeros((8, 8, 3), np.uint8)] * 3)
+    assert (tmp_path / "x.mp4").stat().st_size > 0
