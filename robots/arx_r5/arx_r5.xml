@@ -23,7 +23,7 @@
     <default class="arx_r5">
       <geom contype="2" conaffinity="1" condim="3" friction="0.8 0.02 0.0001"
             solref="0.005 1" solimp="0.95 0.99 0.001" rgba="0.22 0.22 0.24 1"/>
-      <joint type="hinge" limited="true"/>
+      <joint type="hinge" limited="true" actuatorgravcomp="true"/>
       <default class="big_joint">
         <joint armature="0.1" damping="5" frictionloss="0"/>
       </default>
@@ -49,34 +49,34 @@
 
       <body name="link1" pos="0 0 0.0565" gravcomp="1">
         <inertial pos="0.01 0 0.025" mass="0.097" diaginertia="5.0e-5 5.0e-5 5.9e-5"/>
-        <joint name="joint1" class="big_joint" axis="0 0 1" range="-3.14 2.618"/>
+        <joint name="joint1" class="big_joint" axis="0 0 1" range="-3.14 2.618" actuatorfrcrange="-30 30"/>
         <geom name="link1_geom" type="cylinder" pos="0.01 0 0.02" size="0.038 0.02"/>
 
         <body name="link2" pos="0.02 0 0.047" gravcomp="1">
           <inertial pos="-0.132 0 0" mass="1.148" diaginertia="5.17e-4 6.93e-3 6.93e-3"/>
-          <joint name="joint2" class="big_joint" axis="0 1 0" range="-0.05 3.5"/>
+          <joint name="joint2" class="big_joint" axis="0 1 0" range="-0.05 3.5" actuatorfrcrange="-40 40"/>
           <geom name="link2_hub" type="cylinder" quat="0.7071068 0.7071068 0 0" size="0.035 0.04"/>
           <geom name="link2_geom" type="capsule" fromto="-0.03 0 0 -0.234 0 0" size="0.028"/>
 
           <body name="link3" pos="-0.264 0 0" quat="0 1 0 0" gravcomp="1">
             <inertial pos="0.12 0 -0.03" mass="0.741" diaginertia="2.32e-4 3.98e-3 3.98e-3"/>
-            <joint name="joint3" class="big_joint" axis="0 1 0" range="-0.1 3.2"/>
+            <joint name="joint3" class="big_joint" axis="0 1 0" range="-0.1 3.2" actuatorfrcrange="-30 30"/>
             <geom name="link3_hub" type="cylinder" quat="0.7071068 0.7071068 0 0" size="0.032 0.035"/>
             <geom name="link3_geom" type="capsule" fromto="0.03 0 -0.01 0.215 0 -0.055" size="0.024"/>
 
             <body name="link4" pos="0.245 0 -0.06" gravcomp="1">
               <inertial pos="0.034 0 -0.043" mass="0.117" diaginertia="1.0e-4 1.0e-4 6.0e-5"/>
-              <joint name="joint4" class="wrist_joint" axis="0 1 0" range="-1.6 1.55"/>
+              <joint name="joint4" class="wrist_joint" axis="0 1 0" range="-1.6 1.55" actuatorfrcrange="-15 15"/>
               <geom name="link4_geom" type="capsule" fromto="0 0 0 0.06775 0 -0.06" size="0.026"/>
 
               <body name="link5" pos="0.06775 -5e-05 -0.0865" gravcomp="1">
                 <inertial pos="0.015 0 0.045" mass="0.635" diaginertia="5.7e-4 5.7e-4 2.86e-4"/>
-                <joint name="joint5" class="wrist_joint" axis="0 0 1" range="-1.57 1.57"/>
+                <joint name="joint5" class="wrist_joint" axis="0 0 1" range="-1.57 1.57" actuatorfrcrange="-10 10"/>
                 <geom name="link5_geom" type="cylinder" pos="0.005 0 0.04" size="0.03 0.035"/>
 
                 <body name="link6" pos="0.02895 0 0.0865" quat="0 1 0 0" gravcomp="1">
                   <inertial pos="0.05 0 0" mass="0.5" diaginertia="3.7e-4 5.2e-4 6.8e-4"/>
-                  <joint name="joint6" class="hand_joint" axis="1 0 0" range="-2.0 2.0"/>
+                  <joint name="joint6" class="hand_joint" axis="1 0 0" range="-2.0 2.0" actuatorfrcrange="-10 10"/>
                   <geom name="link6_geom" type="box" pos="0.045 0 0" size="0.045 0.05 0.025"/>
                   <site name="tcp" pos="0.155 0 0"/>
 

@@ -143,7 +143,11 @@ def test_mjcf_contract_names_keyframe_and_actuators(mj_model):
         act = mj_model.actuator(f"act_{name}")
         assert mj_model.joint(act.trnid[0]).name == name
         np.testing.assert_allclose(act.ctrlrange, (JOINT_LOWER_RAD[k], JOINT_UPPER_RAD[k]))
-        np.testing.assert_allclose(act.forcerange, (-JOINT_TORQUE_MAX_NM[k], JOINT_TORQUE_MAX_NM[k]))
+        torque_range = (-JOINT_TORQUE_MAX_NM[k], JOINT_TORQUE_MAX_NM[k])
+        np.testing.assert_allclose(act.forcerange, torque_range)
+        # PD + gravity feed-forward together stay within the motor's peak torque.
+        np.testing.assert_allclose(mj_model.jnt_actfrcrange[mj_model.joint(name).id], torque_range)
+        assert mj_model.jnt_actgravcomp[mj_model.joint(name).id] == 1
     np.testing.assert_allclose(mj_model.actuator("act_gripper").ctrlrange, (0.0, GRIPPER_STROKE_M))
     home = mj_model.key("home")
     np.testing.assert_allclose(home.qpos, np.r_[HOME_QPOS_RAD, FINGER_TRAVEL_M, FINGER_TRAVEL_M])

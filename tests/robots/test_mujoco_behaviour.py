@@ -45,8 +45,11 @@ def test_home_pose_is_held_under_gravity_for_5_s(mj_model):
         drift = max(drift, float(np.linalg.norm(data.site_xpos[site] - start)))
     assert drift < 1e-3
     np.testing.assert_allclose(data.qpos[:6], HOME_QPOS_RAD, atol=1e-3)
-    # Gravity really acts on the arm: the hold is the actuators' and gravcomp's work.
+    # Gravity really acts on the arm, and the motors (PD + gravity feed-forward,
+    # routed through the actuators by actuatorgravcomp) carry all of it.
     assert np.linalg.norm(data.qfrc_bias[:6]) > 1.0
+    np.testing.assert_allclose(data.qfrc_actuator[:6], data.qfrc_bias[:6], atol=1e-3)
+    assert np.all(np.abs(data.qfrc_passive[:6]) < 1e-3)
 
 
 @pytest.mark.parametrize("width_m", [0.0, 0.03, 0.07, GRIPPER_STROKE_M])
