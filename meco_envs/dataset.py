@@ -1,0 +1,301 @@
+"""Demonstration datasets: one compressed, chunked HDF5 file per episode.
+
+Layout of ``<root>/episode_XXXXXX.h5`` (T control steps, see docs/CONTRACTS.md)::
+
+    /obs/pixels/<cam>          uint8   (T, H, W, 3)   lzf, chunks of 16 frames
+    /obs/depth/<cam>           float32 (T, H, W)      metres, shuffle + lzf
+    /obs/agent_pos             float32 (T, 7)         six joints (rad) + gripper width (m)
+    /action                    float32 (T, 7)         action taken after observation t
+    /camera/<cam>/intrinsics   float64 (3, 3)
+    /camera/<cam>/extrinsics   float64 (T, 4, 4)      camera-to-world, OpenCV axes
+    /info/progress             float32 (T,)
+    /info/is_success           bool    (T,)
+    /info/corrections          int32   (T,)
+    attrs: task, episode_index, env_id, seed, success, control_hz
+
+HDF5 rather than zarr: h5py is already a dependency, one file per episode makes
+atomic writes a single `os.replace`, and lzf decompresses fast enough that a
+CPU data loader reading 33-frame windows is not the bottleneck.
+Files are written under a hidden ``.part`` name and renamed when complete, so
+a killed writer never leaves a half episode under an ``episode_*.h5`` name.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import h5py
+import numpy as np
+
+from meco_envs.errors import DatasetError
+
+EPISODE_GLOB = "episode_*.h5"
+_EPISODE_RE = re.compile(r"^episode_(\d{6})\.h5$")
+FRAME_CHUNK = 16
+"""Frames per HDF5 chunk of the image and depth datasets."""
+
+
+def episode_filename(index: int) -> str:
+    """File name of episode `index` (``episode_000042.h5``)."""
+    if index < 0 or index > 999_999:
+        raise DatasetError(f"episode index must be in [0, 999999], got {index}")
+    return f"episode_{index:06d}.h5"
+
+
+def list_episodes(root: str | os.PathLike) -> list[Path]:
+    """Complete episode files under `root`, sorted by index."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"dataset folder {root} does not exist")
+    return sorted(p for p in root.iterdir() if _EPISODE_RE.match(p.name))
+
+
+@dataclass
+class EpisodeBuffer:
+    """Accumulates one episode step by step, then writes it atomically.
+
+    Args:
+        cameras: Camera names whose images (and optionally depth) are stored.
+        with_depth: Whether observations carry ``depth`` and ``camera`` entries.
+    """
+
+    cameras: Sequence[str]
+    with_depth: bool = True
+    _steps: list[dict[str, Any]] = field(default_factory=list, repr=False)
+
+    def __len__(self) -> int:
+        return len(self._steps)
+
+    def add(self, obs: Mapping[str, Any], action: np.ndarray, info: Mapping[str, Any]) -> None:
+        """Record observation `obs`, the `action` taken from it and the `info` it came with."""
+        step = {
+            "agent_pos": np.asarray(obs["agent_pos"], dtype=np.float32),
+            "action": np.asarray(action, dtype=np.float32),
+            "progress": float(info["progress"]),
+            "is_success": bool(info["is_success"]),
+            "corrections": int(info["corrections"]),
+        }
+        for cam in self.cameras:
+            step[f"pixels/{cam}"] = np.asarray(obs["pixels"][cam], dtype=np.uint8)
+            if self.with_depth:
+                step[f"depth/{cam}"] = np.asarray(obs["depth"][cam], dtype=np.float32)
+                step[f"intr/{cam}"] = np.asarray(obs["camera"][cam]["intrinsics"])
+                step[f"extr/{cam}"] = np.asarray(obs["camera"][cam]["extrinsics"])
+        self._steps.append(step)
+
+    def _stack(self, key: str) -> np.ndarray:
+        return np.stack([s[key] for s in self._steps])
+
+    def write(self, path: str | os.PathLike, attrs: Mapping[str, Any]) -> Path:
+        """Write the episode to `path` atomically (temp file + `os.replace`).
+
+        Args:
+            path: Final file path (``.../episode_XXXXXX.h5``).
+            attrs: File attributes: task, episode_index, env_id, seed, success, control_hz.
+
+        Returns:
+            The final path.
+        """
+        if not self._steps:
+            raise DatasetError("cannot write an empty episode")
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
+        try:
+            with h5py.File(tmp, "w") as f:
+                self._write_arrays(f)
+                for key, value in attrs.items():
+                    f.attrs[key] = value
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return path
+
+    def _write_arrays(self, f: h5py.File) -> None:
+        n = len(self._steps)
+        chunk = min(FRAME_CHUNK, n)
+        for cam in self.cameras:
+            px = self._stack(f"pixels/{cam}")
+            f.create_dataset(
+                f"obs/pixels/{cam}", data=px, chunks=(chunk, *px.shape[1:]), compression="lzf"
+            )
+            if self.with_depth:
+                dp = self._stack(f"depth/{cam}")
+                f.create_dataset(
+                    f"obs/depth/{cam}", data=dp, chunks=(chunk, *dp.shape[1:]),
+                    compression="lzf", shuffle=True,
+                )
+                f.create_dataset(f"camera/{cam}/intrinsics", data=self._steps[0][f"intr/{cam}"])
+                f.create_dataset(f"camera/{cam}/extrinsics", data=self._stack(f"extr/{cam}"))
+        f.create_dataset("obs/agent_pos", data=self._stack("agent_pos"))
+        f.create_dataset("action", data=self._stack("action"))
+        f.create_dataset("info/progress", data=self._stack("progress").astype(np.float32))
+        f.create_dataset("info/is_success", data=self._stack("is_success").astype(bool))
+        f.create_dataset("info/corrections", data=self._stack("corrections").astype(np.int32))
+
+
+@dataclass(frozen=True)
+class _EpisodeIndex:
+    path: Path
+    length: int
+    task: str
+    episode_index: int
+
+
+class EpisodeDataset:
+    """Serves fixed-length windows from a folder of episode files.
+
+    Window ``i`` starts at some step t of some episode and covers steps
+    t .. t+window-1; steps past the episode's end repeat its last step, and
+    the ``valid`` mask marks which steps are real.
+
+    Args:
+        root: Dataset folder holding ``episode_XXXXXX.h5`` files.
+        window: Steps per window (33 for the policy: 1 context + 32 future).
+        cameras: Cameras to load. With one camera, image arrays have no camera
+            axis; with several, the camera axis follows the time axis.
+        load_depth: Whether to return ``depth``, ``intrinsics`` and ``extrinsics``.
+        episodes: Optional subset of episode indices (for train/validation splits).
+
+    Items are dicts of numpy arrays: ``pixels`` (window, H, W, 3) uint8, ``depth``
+    (window, H, W) float32 in m, ``intrinsics`` (3, 3), ``extrinsics`` (window, 4, 4)
+    camera-to-world, ``agent_pos`` and ``action`` (window, 7) float32,
+    ``progress`` (window,), ``valid`` (window,) bool, ``task`` str, ``episode_index`` int.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        window: int = 33,
+        cameras: Sequence[str] = ("front",),
+        load_depth: bool = True,
+        episodes: Sequence[int] | None = None,
+    ) -> None:
+        if window < 1:
+            raise DatasetError(f"window must be >= 1, got {window}")
+        if not cameras:
+            raise DatasetError("cameras must name at least one camera")
+        self.root = Path(root)
+        self.window = int(window)
+        self.cameras = tuple(cameras)
+        self.load_depth = bool(load_depth)
+        self._episodes = self._index(list_episodes(self.root), episodes)
+        if not self._episodes:
+            raise DatasetError(f"no episodes found under {self.root}")
+        lengths = np.array([e.length for e in self._episodes])
+        self._starts = np.concatenate([[0], np.cumsum(lengths)])
+        self._files: dict[int, h5py.File] = {}
+        self._pid = os.getpid()
+
+    def _index(self, paths: list[Path], subset: Sequence[int] | None) -> list[_EpisodeIndex]:
+        wanted = None if subset is None else set(int(i) for i in subset)
+        out = []
+        for path in paths:
+            with h5py.File(path, "r") as f:
+                idx = int(f.attrs["episode_index"])
+                if wanted is not None and idx not in wanted:
+                    continue
+                for cam in self.cameras:
+                    if f"obs/pixels/{cam}" not in f:
+                        raise DatasetError(f"{path.name} has no camera {cam!r}")
+                    if self.load_depth and f"obs/depth/{cam}" not in f:
+                        raise DatasetError(f"{path.name} has no depth for camera {cam!r}")
+                out.append(_EpisodeIndex(path, int(f["action"].shape[0]), str(f.attrs["task"]), idx))
+        return out
+
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes served."""
+        return len(self._episodes)
+
+    @property
+    def num_steps(self) -> int:
+        """Total number of control steps over all episodes."""
+        return int(self._starts[-1])
+
+    def __len__(self) -> int:
+        return self.num_steps
+
+    def _file(self, k: int) -> h5py.File:
+        # A file handle opened before a fork must not be shared with the child.
+        if os.getpid() != self._pid:
+            self._files, self._pid = {}, os.getpid()
+        if k not in self._files:
+            self._files[k] = h5py.File(self._episodes[k].path, "r")
+        return self._files[k]
+
+    def locate(self, i: int) -> tuple[int, int]:
+        """Map window index `i` to (episode position, start step)."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"window index {i} out of range [0, {len(self)})")
+        k = int(np.searchsorted(self._starts, i, side="right") - 1)
+        return k, int(i - self._starts[k])
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        k, t0 = self.locate(int(i))
+        ep = self._episodes[k]
+        f = self._file(k)
+        t1 = min(t0 + self.window, ep.length)
+        # Indices into the read slice, clamped so padding repeats the last step.
+        take = np.minimum(np.arange(self.window), t1 - t0 - 1)
+
+        def read(key: str) -> np.ndarray:
+            return f[key][t0:t1][take]
+
+        item: dict[str, Any] = {
+            "agent_pos": read("obs/agent_pos"),
+            "action": read("action"),
+            "progress": read("info/progress"),
+            "valid": np.arange(self.window) < (t1 - t0),
+            "task": ep.task,
+            "episode_index": ep.episode_index,
+        }
+        per_cam = {"pixels": [], "depth": [], "intrinsics": [], "extrinsics": []}
+        for cam in self.cameras:
+            per_cam["pixels"].append(read(f"obs/pixels/{cam}"))
+            if self.load_depth:
+                per_cam["depth"].append(read(f"obs/depth/{cam}"))
+                per_cam["intrinsics"].append(f[f"camera/{cam}/intrinsics"][()])
+                per_cam["extrinsics"].append(read(f"camera/{cam}/extrinsics"))
+        time_axis = {"pixels": 1, "depth": 1, "intrinsics": 0, "extrinsics": 1}
+        for key, arrays in per_cam.items():
+            if arrays:
+                item[key] = arrays[0] if len(arrays) == 1 else np.stack(arrays, axis=time_axis[key])
+        return item
+
+    def sample_windows(self, rng: np.random.Generator, n: int) -> dict[str, Any]:
+        """Draw `n` windows uniformly at random and stack them on a new leading axis.
+
+        Returns:
+            The item dict with a batch axis on every array; ``task`` becomes a
+            list of str and ``episode_index`` an int64 array.
+        """
+        if n < 1:
+            raise DatasetError(f"n must be >= 1, got {n}")
+        items = [self[int(i)] for i in rng.integers(0, len(self), size=n)]
+        batch: dict[str, Any] = {}
+        for key in items[0]:
+            values = [it[key] for it in items]
+            if key == "task":
+                batch[key] = values
+            else:
+                batch[key] = np.stack([np.asarray(v) for v in values])
+        batch["episode_index"] = batch["episode_index"].astype(np.int64)
+        return batch
+
+    def close(self) -> None:
+        """Close open file handles."""
+        for f in self._files.values():
+            f.close()
+        self._files = {}
+
+    def __del__(self) -> None:
+        # Interpreter shutdown may already have torn h5py down; closing is best effort there.
+        files = getattr(self, "_files", {})
+        for f in files.values():
+            if f.id.valid:
+                f.close()

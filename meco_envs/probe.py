@@ -1,0 +1,107 @@
+"""Read task-relevant state from any (model, data) pair of a task scene.
+
+`SceneProbe` is what the env uses to fill `agent_pos`, the privileged cube
+state and the contact-based grasp flags; the CAN virtual arm, which runs the
+same scene physics itself, can use it to score episodes identically.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from meco_envs.errors import SceneError
+from meco_envs.scene import SceneHandles
+from meco_envs.tasks import CUBE_SETS, CubeState, require_task
+from robots.arx_r5 import GRIPPER_JOINT_NAMES, JOINT_NAMES, TCP_SITE
+
+GRIPPER_TENDON = "gripper_width"
+ARM_ACTUATORS = tuple(f"act_{name}" for name in JOINT_NAMES)
+GRIPPER_ACTUATOR = "act_gripper"
+
+
+def _require_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise SceneError(f"scene model has no {kind.name} named {name!r}")
+    return i
+
+
+class SceneProbe:
+    """Name-resolved accessors into a task scene.
+
+    Args:
+        model: A model from `meco_envs.scene.build_task_model`.
+        task: ``"stack"`` or ``"sort"``.
+    """
+
+    def __init__(self, model: mujoco.MjModel, task: str) -> None:
+        self.task = require_task(task)
+        self.handles = SceneHandles.from_model(model, task)
+        self.half_sizes_m = np.asarray(CUBE_SETS[task].half_sizes_m, dtype=float)
+        joints = [_require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+        self.arm_qpos = np.array([model.jnt_qposadr[j] for j in joints])
+        self.arm_qvel = np.array([model.jnt_dofadr[j] for j in joints])
+        fingers = [_require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in GRIPPER_JOINT_NAMES]
+        self.finger_qpos = np.array([model.jnt_qposadr[j] for j in fingers])
+        self.gripper_tendon = _require_id(model, mujoco.mjtObj.mjOBJ_TENDON, GRIPPER_TENDON)
+        self.arm_actuators = np.array(
+            [_require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in ARM_ACTUATORS]
+        )
+        self.gripper_actuator = _require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, GRIPPER_ACTUATOR)
+        self.tcp_site = _require_id(model, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
+        # Geoms of each finger body, to tell one-finger touches from two-finger grasps.
+        self.finger_geoms = [
+            np.flatnonzero(model.geom_bodyid == model.jnt_bodyid[j]) for j in fingers
+        ]
+        self._geom_to_cube = np.full(model.ngeom, -1, dtype=int)
+        for k, g in enumerate(self.handles.cube_geoms):
+            self._geom_to_cube[g] = k
+        self._geom_to_finger = np.full(model.ngeom, -1, dtype=int)
+        for side, geoms in enumerate(self.finger_geoms):
+            self._geom_to_finger[geoms] = side
+
+    def agent_pos(self, data: mujoco.MjData) -> np.ndarray:
+        """Six joint positions (rad) and the gripper width (m), float32 (7,)."""
+        out = np.empty(7, dtype=np.float32)
+        out[:6] = data.qpos[self.arm_qpos]
+        out[6] = data.ten_length[self.gripper_tendon]
+        return out
+
+    def tcp_in_base(self, data: mujoco.MjData) -> np.ndarray:
+        """Pose (4, 4) of the tcp site in the world (= base) frame, metres."""
+        pose = np.eye(4)
+        pose[:3, :3] = data.site_xmat[self.tcp_site].reshape(3, 3)
+        pose[:3, 3] = data.site_xpos[self.tcp_site]
+        return pose
+
+    def cube_poses(self, data: mujoco.MjData) -> np.ndarray:
+        """Cube centres and orientations, (3, 7): x, y, z (m), qw, qx, qy, qz."""
+        return np.stack([data.qpos[a : a + 7] for a in self.handles.cube_qpos])
+
+    def finger_contacts(self, data: mujoco.MjData) -> np.ndarray:
+        """Which finger touches which cube: bool (3 cubes, 2 fingers)."""
+        touch = np.zeros((3, 2), dtype=bool)
+        if data.ncon == 0:
+            return touch
+        pairs = data.contact.geom[: data.ncon]
+        for a, b in ((0, 1), (1, 0)):
+            cube = self._geom_to_cube[pairs[:, a]]
+            finger = self._geom_to_finger[pairs[:, b]]
+            hit = (cube >= 0) & (finger >= 0)
+            touch[cube[hit], finger[hit]] = True
+        return touch
+
+    def cube_state(self, data: mujoco.MjData) -> CubeState:
+        """The `CubeState` the task rules evaluate."""
+        touch = self.finger_contacts(data)
+        speeds = np.array(
+            [np.linalg.norm(data.qvel[a : a + 3]) for a in self.handles.cube_qvel]
+        )
+        return CubeState(
+            positions_m=np.stack([data.qpos[a : a + 3] for a in self.handles.cube_qpos]),
+            half_sizes_m=self.half_sizes_m,
+            touched=touch.any(axis=1),
+            held=touch.all(axis=1),
+            speeds_m_s=speeds,
+        )

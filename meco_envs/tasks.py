@@ -1,0 +1,314 @@
+"""Task definitions: instructions, cube sets, start-state samplers and success logic.
+
+Everything here is pure numpy on cube positions (world frame, metres), so the
+rules are testable without physics. The env feeds a `CubeState` per control
+step into a `TaskTracker`, which turns it into the paper's metrics:
+
+* SR ``is_success``: the goal configuration held continuously for
+  `SUCCESS_HOLD_S` with the gripper off every cube and all cubes still.
+* PR ``progress``: fraction of sub-goals reached (0, 0.5, 1), never decreasing.
+* CR ``corrections``: grasps beyond the minimum the task needs (two for both
+  tasks); a drop or a failed grasp always costs an extra grasp.
+* CT ``completion_time``: sim seconds from reset to success, or None.
+
+Stack goal: one vertical tower of the three cubes, each cube resting on the
+one below (centre height within `Z_TOL_M` of touching, centre offset within
+`STACK_XY_TOL_FRAC` of the lower cube's half side), the bottom cube on the
+table. Sub-goal 0.5: any cube resting on another with the gripper off it.
+
+Sort goal: the three cubes on the table in one line along the world +y axis,
+ordered by increasing size (smallest at the most negative y: left to right in
+the front camera image). Neighbours count as lined up when their centres
+differ by at most `SORT_X_TOL_M` in x, they are in size order along +y, and the
+free gap between their faces lies in [`SORT_GAP_MIN_M`, `SORT_GAP_MAX_M`].
+Sub-goal 0.5: one of the two neighbour pairs lined up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import permutations
+from typing import NamedTuple
+
+import numpy as np
+
+from meco_envs.errors import MecoEnvError
+
+STACK_INSTRUCTION = "Stack the three sponge cubes vertically."
+SORT_INSTRUCTION = "Sort the three cubes into a line by size."
+
+SUCCESS_HOLD_S = 0.5
+"""The goal must hold this long (s) before it counts as success."""
+Z_TOL_M = 0.008
+"""Tolerance (m) on a resting cube's centre height (soft cubes compress)."""
+STACK_XY_TOL_FRAC = 0.5
+"""Max horizontal offset of a stacked cube, as a fraction of the lower cube's half side."""
+SORT_X_TOL_M = 0.02
+"""Max x offset (m) between neighbours of the sorted line."""
+SORT_GAP_MIN_M = -0.002
+"""Smallest free gap (m) between neighbouring faces (slightly negative: contact)."""
+SORT_GAP_MAX_M = 0.05
+"""Largest free gap (m) between neighbouring faces."""
+STILL_SPEED_M_S = 0.03
+"""Cubes moving faster than this (m/s) are not at rest."""
+REGRASP_GAP_STEPS = 3
+"""A cube must be out of the fingers this many control steps before a new grasp counts."""
+MIN_GRASPS = 2
+"""Fewest grasps either task needs (the samplers guarantee it)."""
+
+WORKSPACE_X_M = (0.20, 0.38)
+"""Range (m) of cube start centres along x (forward from the arm base)."""
+WORKSPACE_Y_M = (-0.16, 0.16)
+"""Range (m) of cube start centres along y."""
+START_CLEARANCE_M = 0.05
+"""Least free distance (m) between start cube footprints, room for a finger."""
+
+
+@dataclass(frozen=True)
+class CubeSet:
+    """Physical description of a task's three cubes.
+
+    Attributes:
+        half_sizes_m: Half side length of each cube (m), shape (3,).
+        masses_kg: Mass of each cube (kg), shape (3,).
+        solref: MuJoCo contact solref of the cubes (time constant s, damping ratio).
+        names: Body names of the cubes in the scene.
+    """
+
+    half_sizes_m: tuple[float, float, float]
+    masses_kg: tuple[float, float, float]
+    solref: tuple[float, float]
+    names: tuple[str, str, str] = ("cube_0", "cube_1", "cube_2")
+
+
+# Sponge cubes: 4.4 cm, 25 g, a longer contact time constant than the MuJoCo
+# default (0.02 s) so they yield a little under the fingers and under each other.
+STACK_CUBES = CubeSet(
+    half_sizes_m=(0.022, 0.022, 0.022), masses_kg=(0.025, 0.025, 0.025), solref=(0.03, 1.0)
+)
+# Wooden cubes of 3, 4 and 5 cm (about 600 kg/m^3), stiff default contacts.
+SORT_CUBES = CubeSet(
+    half_sizes_m=(0.015, 0.020, 0.025), masses_kg=(0.016, 0.038, 0.075), solref=(0.02, 1.0)
+)
+
+
+class CubeState(NamedTuple):
+    """What the success rules see of the cubes at one instant.
+
+    Attributes:
+        positions_m: Cube centres in the world frame (m), shape (3, 3).
+        half_sizes_m: Half side lengths (m), shape (3,).
+        touched: Whether any gripper finger touches each cube, shape (3,) bool.
+        held: Whether both fingers touch each cube, shape (3,) bool.
+        speeds_m_s: Linear speed of each cube (m/s), shape (3,).
+    """
+
+    positions_m: np.ndarray
+    half_sizes_m: np.ndarray
+    touched: np.ndarray
+    held: np.ndarray
+    speeds_m_s: np.ndarray
+
+
+class GoalCheck(NamedTuple):
+    """Instantaneous goal evaluation.
+
+    Attributes:
+        subgoals: Number of sub-goals currently met (0, 1 or 2).
+        goal: Whether the full goal configuration is met (released, at rest).
+    """
+
+    subgoals: int
+    goal: bool
+
+
+class TaskMetrics(NamedTuple):
+    """The paper's metrics after the latest update.
+
+    Attributes:
+        is_success: SR, latched once reached.
+        progress: PR in {0, 0.5, 1}, the running maximum.
+        corrections: CR, grasps beyond `MIN_GRASPS`.
+        completion_time: CT, sim seconds from reset to success, or None.
+        grasps: Number of grasps so far.
+    """
+
+    is_success: bool
+    progress: float
+    corrections: int
+    completion_time: float | None
+    grasps: int
+
+
+def resting_on(upper: int, lower: int, state: CubeState) -> bool:
+    """Whether cube `upper` rests on cube `lower` (geometry only)."""
+    p_up, p_lo = state.positions_m[upper], state.positions_m[lower]
+    h_up, h_lo = state.half_sizes_m[upper], state.half_sizes_m[lower]
+    dz = p_up[2] - p_lo[2]
+    dxy = float(np.linalg.norm(p_up[:2] - p_lo[:2]))
+    return abs(dz - (h_up + h_lo)) <= Z_TOL_M and dxy <= STACK_XY_TOL_FRAC * h_lo
+
+
+def on_table(i: int, state: CubeState) -> bool:
+    """Whether cube `i` rests on the table top (z = 0)."""
+    return abs(state.positions_m[i, 2] - state.half_sizes_m[i]) <= Z_TOL_M
+
+
+def _released_and_still(state: CubeState) -> bool:
+    return not bool(np.any(state.touched)) and bool(np.all(state.speeds_m_s <= STILL_SPEED_M_S))
+
+
+def check_stack(state: CubeState) -> GoalCheck:
+    """Evaluate the stack goal: sub-goal = a released cube resting on another."""
+    tower = any(
+        on_table(a, state) and resting_on(b, a, state) and resting_on(c, b, state)
+        for a, b, c in permutations(range(3))
+    )
+    pair = any(
+        resting_on(i, j, state) and not state.touched[i]
+        for i, j in permutations(range(3), 2)
+    )
+    released = _released_and_still(state)
+    subgoals = 2 if (tower and released) else int(pair)
+    return GoalCheck(subgoals=subgoals, goal=tower and released)
+
+
+def sort_pair_ok(small: int, large: int, state: CubeState) -> bool:
+    """Whether neighbours `small` (-y side) and `large` (+y side) are lined up."""
+    p_s, p_l = state.positions_m[small], state.positions_m[large]
+    gap = (p_l[1] - p_s[1]) - (state.half_sizes_m[small] + state.half_sizes_m[large])
+    return (
+        on_table(small, state)
+        and on_table(large, state)
+        and abs(p_l[0] - p_s[0]) <= SORT_X_TOL_M
+        and SORT_GAP_MIN_M <= gap <= SORT_GAP_MAX_M
+    )
+
+
+def check_sort(state: CubeState) -> GoalCheck:
+    """Evaluate the sort goal: sub-goal = one released neighbour pair lined up."""
+    s, m, l = (int(k) for k in np.argsort(state.half_sizes_m))
+    pairs = [sort_pair_ok(s, m, state), sort_pair_ok(m, l, state)]
+    released = _released_and_still(state)
+    goal = all(pairs) and released
+    n_ok = sum(
+        ok and not (state.touched[a] or state.touched[b])
+        for ok, (a, b) in zip(pairs, ((s, m), (m, l)))
+    )
+    return GoalCheck(subgoals=2 if goal else min(n_ok, 1), goal=goal)
+
+
+GOAL_CHECKS = {"stack": check_stack, "sort": check_sort}
+INSTRUCTIONS = {"stack": STACK_INSTRUCTION, "sort": SORT_INSTRUCTION}
+CUBE_SETS = {"stack": STACK_CUBES, "sort": SORT_CUBES}
+
+
+def task_names() -> tuple[str, ...]:
+    """Names of the tasks this module defines."""
+    return tuple(GOAL_CHECKS)
+
+
+def require_task(task: str) -> str:
+    """Return `task` if known, else raise `MecoEnvError` listing the choices."""
+    if task not in GOAL_CHECKS:
+        raise MecoEnvError(f"task must be one of {task_names()}, got {task!r}")
+    return task
+
+
+class TaskTracker:
+    """Turns a stream of `CubeState` into the paper's metrics for one episode.
+
+    Args:
+        task: ``"stack"`` or ``"sort"``.
+    """
+
+    def __init__(self, task: str) -> None:
+        self._check = GOAL_CHECKS[require_task(task)]
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode so far (call on env reset)."""
+        self._progress = 0.0
+        self._grasps = 0
+        self._goal_since_s: float | None = None
+        self._completion_s: float | None = None
+        self._free_steps = np.full(3, REGRASP_GAP_STEPS, dtype=int)
+
+    def _count_grasps(self, held: np.ndarray) -> None:
+        for i in range(3):
+            if held[i]:
+                if self._free_steps[i] >= REGRASP_GAP_STEPS:
+                    self._grasps += 1
+                self._free_steps[i] = 0
+            else:
+                self._free_steps[i] += 1
+
+    def update(self, state: CubeState, time_s: float) -> TaskMetrics:
+        """Advance with the cube state at sim time `time_s` (s since reset)."""
+        self._count_grasps(np.asarray(state.held, dtype=bool))
+        check = self._check(state)
+        if self._completion_s is None:
+            if check.goal:
+                if self._goal_since_s is None:
+                    self._goal_since_s = time_s
+                if time_s - self._goal_since_s >= SUCCESS_HOLD_S - 1e-9:
+                    self._completion_s = time_s
+            else:
+                self._goal_since_s = None
+        reached = 1.0 if self._completion_s is not None else 0.5 * min(check.subgoals, 1)
+        self._progress = max(self._progress, reached)
+        return self.metrics()
+
+    def metrics(self) -> TaskMetrics:
+        """The metrics after the latest update."""
+        return TaskMetrics(
+            is_success=self._completion_s is not None,
+            progress=self._progress,
+            corrections=max(0, self._grasps - MIN_GRASPS),
+            completion_time=self._completion_s,
+            grasps=self._grasps,
+        )
+
+
+def _footprints_clear(xy: np.ndarray, half: np.ndarray) -> bool:
+    """Whether start footprints keep `START_CLEARANCE_M` (bounding circles)."""
+    radius = half * np.sqrt(2.0)
+    for i, j in permutations(range(len(half)), 2):
+        if np.linalg.norm(xy[i] - xy[j]) < radius[i] + radius[j] + START_CLEARANCE_M:
+            return False
+    return True
+
+
+def _sort_start_ok(xy: np.ndarray) -> bool:
+    """No two cubes x-aligned, so no pair starts lined up and two grasps are needed."""
+    return all(abs(xy[i, 0] - xy[j, 0]) > 1.5 * SORT_X_TOL_M for i, j in permutations(range(3), 2))
+
+
+def sample_start_poses(
+    task: str, rng: np.random.Generator, max_tries: int = 1000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sample scattered cube start poses on the table.
+
+    Args:
+        task: ``"stack"`` or ``"sort"``.
+        rng: Random generator (the env's ``np_random``).
+        max_tries: Rejection-sampling budget.
+
+    Returns:
+        positions (3, 3) in m (resting on the table) and yaw angles (3,) in rad.
+
+    Raises:
+        MecoEnvError: If no valid arrangement is found within `max_tries`.
+    """
+    half = np.asarray(CUBE_SETS[require_task(task)].half_sizes_m)
+    lo = np.array([WORKSPACE_X_M[0], WORKSPACE_Y_M[0]])
+    hi = np.array([WORKSPACE_X_M[1], WORKSPACE_Y_M[1]])
+    for _ in range(max_tries):
+        xy = rng.uniform(lo, hi, size=(3, 2))
+        if not _footprints_clear(xy, half):
+            continue
+        if task == "sort" and not _sort_start_ok(xy):
+            continue
+        yaw = rng.uniform(-np.pi / 4, np.pi / 4, size=3)
+        return np.column_stack([xy, half]), yaw
+    raise MecoEnvError(f"no {task} start arrangement found in {max_tries} tries")

@@ -1,0 +1,105 @@
+"""Episode writer and window reader on synthetic episodes."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from meco_envs.dataset import EpisodeBuffer, EpisodeDataset, episode_filename, list_episodes
+from meco_envs.errors import DatasetError
+
+H, W = 8, 10
+
+
+def _obs(t: int, cams: tuple[str, ...]) -> dict:
+    extr = np.eye(4)
+    extr[0, 3] = t  # a per-step marker to check the time alignment
+    return {
+        "agent_pos": np.full(7, t, dtype=np.float32),
+        "pixels": {c: np.full((H, W, 3), (t + 10 * k) % 256, dtype=np.uint8) for k, c in enumerate(cams)},
+        "depth": {c: np.full((H, W), 0.5 + t, dtype=np.float32) for c in cams},
+        "camera": {c: {"intrinsics": np.diag([50.0, 50.0, 1.0]), "extrinsics": extr} for c in cams},
+    }
+
+
+def _write(root: Path, index: int, length: int, cams=("front",)) -> Path:
+    buf = EpisodeBuffer(cameras=cams)
+    for t in range(length):
+        info = {"progress": t / length, "is_success": t == length - 1, "corrections": 0}
+        buf.add(_obs(t, cams), np.full(7, 100 + t, dtype=np.float32), info)
+    attrs = {"task": "Stack it.", "episode_index": index, "env_id": "X-v0", "seed": index,
+             "success": True, "control_hz": 10.0}
+    return buf.write(root / episode_filename(index), attrs)
+
+
+def test_roundtrip_layout(tmp_path: Path) -> None:
+    path = _write(tmp_path, 0, 20)
+    with h5py.File(path) as f:
+        assert f["obs/pixels/front"].shape == (20, H, W, 3)
+        assert f["obs/pixels/front"].compression == "lzf"
+        assert f["obs/depth/front"].dtype == np.float32
+        assert f["camera/front/extrinsics"].shape == (20, 4, 4)
+        assert f["info/is_success"][-1] and not f["info/is_success"][0]
+        assert f.attrs["task"] == "Stack it."
+    assert [p.name for p in tmp_path.iterdir()] == ["episode_000000.h5"]
+
+
+def test_windows_align_and_pad(tmp_path: Path) -> None:
+    _write(tmp_path, 0, 20)
+    _write(tmp_path, 1, 5)
+    ds = EpisodeDataset(tmp_path, window=8)
+    assert len(ds) == 25 and ds.num_episodes == 2
+    item = ds[3]
+    np.testing.assert_array_equal(item["action"][:, 0], 103 + np.arange(8))
+    np.testing.assert_array_equal(item["agent_pos"][:, 0], 3 + np.arange(8))
+    np.testing.assert_array_equal(item["extrinsics"][:, 0, 3], 3 + np.arange(8))
+    assert item["pixels"].shape == (8, H, W, 3) and item["depth"].shape == (8, H, W)
+    assert item["intrinsics"].shape == (3, 3)
+    # Window starting 2 steps before the end of episode 1: the last step repeats.
+    last = ds[20 + 3]
+    assert last["episode_index"] == 1
+    np.testing.assert_array_equal(last["action"][:, 0], [103, 104] + [104] * 6)
+    np.testing.assert_array_equal(last["valid"], [True, True] + [False] * 6)
+    with pytest.raises(IndexError):
+        ds[25]
+
+
+def test_multi_camera_axis_and_sampling(tmp_path: Path) -> None:
+    _write(tmp_path, 0, 12, cams=("front", "wrist"))
+    ds = EpisodeDataset(tmp_path, window=4, cameras=("front", "wrist"))
+    item = ds[0]
+    assert item["pixels"].shape == (4, 2, H, W, 3)
+    assert item["pixels"][0, 1, 0, 0, 0] == 10  # wrist marker
+    assert item["intrinsics"].shape == (2, 3, 3)
+    batch = ds.sample_windows(np.random.default_rng(0), 5)
+    assert batch["pixels"].shape == (5, 4, 2, H, W, 3)
+    assert batch["episode_index"].dtype == np.int64 and len(batch["task"]) == 5
+
+
+def test_subset_and_errors(tmp_path: Path) -> None:
+    for i in range(3):
+        _write(tmp_path, i, 4)
+    assert EpisodeDataset(tmp_path, window=2, episodes=[2]).num_episodes == 1
+    with pytest.raises(DatasetError, match="camera 'wrist'"):
+        EpisodeDataset(tmp_path, cameras=("wrist",))
+    with pytest.raises(DatasetError, match="does not exist"):
+        EpisodeDataset(tmp_path / "nope")
+    with pytest.raises(DatasetError, match="empty"):
+        EpisodeBuffer(cameras=("front",)).write(tmp_path / "episode_000009.h5", {})
+
+
+def test_partial_files_are_ignored(tmp_path: Path) -> None:
+    _write(tmp_path, 0, 4)
+    (tmp_path / ".episode_000001.h5.123.part").write_bytes(b"half an episode")
+    assert [p.name for p in list_episodes(tmp_path)] == ["episode_000000.h5"]
+
+
+def test_failed_write_leaves_no_file(tmp_path: Path) -> None:
+    buf = EpisodeBuffer(cameras=("front",))
+    buf.add(_obs(0, ("front",)), np.zeros(7), {"progress": 0, "is_success": False, "corrections": 0})
+    with pytest.raises(TypeError):
+        buf.write(tmp_path / "episode_000000.h5", {"bad": object()})
+    assert os.listdir(tmp_path) == []
