@@ -71,6 +71,9 @@ def make_cube_scene(
         The compiled model; its keyframe `home` puts the arm at home and the
         cube at `cube_pos_m`.
     """
+    cube_pos = np.asarray(cube_pos_m, dtype=np.float64)
+    if cube_pos.shape != (3,) or not np.all(np.isfinite(cube_pos)):
+        raise InvalidInputError(f"cube_pos_m: expected 3 finite values (m), got {cube_pos_m}")
     if not (0.0 < cube_size_m < 0.088 and cube_mass_kg > 0.0 and timestep_s > 0.0):
         raise InvalidInputError(
             "cube_size_m in (0, 0.088) m, cube_mass_kg > 0 and timestep_s > 0 expected, got "
@@ -82,7 +85,7 @@ def make_cube_scene(
     world = spec.worldbody
     world.add_light(pos=(0.0, 0.0, 2.0), dir=(0.0, 0.0, -1.0))
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=(2.0, 2.0, 0.1))
-    cube = world.add_body(name=CUBE_BODY, pos=tuple(cube_pos_m))
+    cube = world.add_body(name=CUBE_BODY, pos=cube_pos)
     cube.add_freejoint(name="cube_free")
     half = cube_size_m / 2.0
     cube.add_geom(
@@ -90,7 +93,7 @@ def make_cube_scene(
         mass=cube_mass_kg, condim=4, friction=(1.0, 0.02, 0.0001), rgba=(0.8, 0.2, 0.2, 1.0),
     )
     home = spec.key("home")
-    home.qpos = [*home.qpos, *cube_pos_m, 1.0, 0.0, 0.0, 0.0]
+    home.qpos = [*home.qpos, *cube_pos, 1.0, 0.0, 0.0, 0.0]
     return spec.compile()
 
 

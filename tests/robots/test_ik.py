@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import mink
 import numpy as np
 import pytest
 
 from robots.arx_r5 import HOME_QPOS_RAD, JOINT_LOWER_RAD, JOINT_NAMES, JOINT_UPPER_RAD, JOINT_VMAX_RAD_S
-from robots.arx_r5.errors import InvalidInputError, RobotModelError
+from robots.arx_r5.errors import IKError, InvalidInputError, RobotModelError
 from robots.arx_r5.ik import IKSolver, pose_errors
 
 
@@ -97,3 +98,12 @@ def test_bad_solve_input_raises_typed_error(ik_solver):
         ik_solver.solve(np.eye(4), HOME_QPOS_RAD, max_iters=0)
     with pytest.raises(InvalidInputError, match="q_init"):
         ik_solver.solve(np.eye(4), [0.0] * 3)
+
+
+def test_qp_failure_is_reported_as_ik_error(ik_solver, monkeypatch):
+    def no_solution(*args, **kwargs):
+        raise mink.NoSolutionFound("daqp")
+
+    monkeypatch.setattr(mink, "solve_ik", no_solution)
+    with pytest.raises(IKError, match="no solution"):
+        ik_solver.step(np.eye(4), HOME_QPOS_RAD, 0.01)
