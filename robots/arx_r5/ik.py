@@ -131,11 +131,14 @@ class IKSolver:
         solve_dt = _positive_seconds(solve_dt, "solve_dt")
         self.model = load_arm_only_model(mjcf_path)
         self.configuration = mink.Configuration(self.model)
-        self.frame_task = mink.FrameTask(
-            TCP_SITE, "site", position_cost=position_cost, orientation_cost=orientation_cost,
-            lm_damping=lm_damping,
-        )
-        self.posture_task = mink.PostureTask(self.model, cost=posture_cost)
+        try:
+            self.frame_task = mink.FrameTask(
+                TCP_SITE, "site", position_cost=position_cost, orientation_cost=orientation_cost,
+                lm_damping=lm_damping,
+            )
+            self.posture_task = mink.PostureTask(self.model, cost=posture_cost)
+        except mink.MinkError as exc:
+            raise InvalidInputError(f"IK task costs/damping rejected by mink: {exc}") from exc
         self.posture_task.set_target(as_joint_vector(posture_target, "posture_target"))
         self.tasks = [self.frame_task, self.posture_task]
         self.limits = [

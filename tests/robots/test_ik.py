@@ -100,6 +100,13 @@ def test_bad_solve_input_raises_typed_error(ik_solver):
         ik_solver.solve(np.eye(4), [0.0] * 3)
 
 
+def test_bad_solver_settings_raise_typed_error():
+    with pytest.raises(InvalidInputError, match="mink"):
+        IKSolver(position_cost=-1.0)
+    with pytest.raises(InvalidInputError, match="solve_dt"):
+        IKSolver(solve_dt=0.0)
+
+
 def test_qp_failure_is_reported_as_ik_error(ik_solver, monkeypatch):
     def no_solution(*args, **kwargs):
         raise mink.NoSolutionFound("daqp")
