@@ -50,3 +50,26 @@ def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 40, see
             "task": TASK, "episode_index": e, "env_id": "MecoStackCubes-v0", "seed": e, "success": True,
             "control_hz": 10})
     return root
+
+
+# A model small enough that tens of optimisation steps take about a second on one CPU core.
+SMALL_MODEL = {
+    "transformer.num_layers": 2, "transformer.num_heads": 2, "transformer.head_dim": 8,
+    "transformer.video_width": 32, "transformer.action_width": 32, "transformer.geo_width": 16,
+    "transformer.cond_dim": 32, "transformer.time_freq_dim": 32,
+    "tokenizer.hidden_channels": [8, 8, 8], "tokenizer.latent_channels": 4,
+    "language.embed_dim": 16, "distill.align_dim": 16, "distill.relevance_dim": 16,
+}
+
+
+def small_train_config(dataset: Path, out: Path, **kw):
+    """A TrainConfig for tests: small model, few steps, 1 thread."""
+    import json
+
+    from meco_policy.configuration_policy import TrainConfig
+
+    base = dict(dataset=str(dataset), out=str(out), steps=8, batch_size=4, log_every=2, ckpt_every=4,
+                keep_checkpoints=5, tokenizer_steps=4, num_threads=1, warmup_steps=2,
+                model_overrides=json.dumps(SMALL_MODEL), holdout_episodes=0.3)
+    base.update(kw)
+    return TrainConfig(**base)

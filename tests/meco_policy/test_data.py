@@ -15,7 +15,7 @@ def _encode(frames):
     return torch.stack([f[:, :, :48].mean((1, 2)), f[:, :, 48:].mean((1, 2))], dim=1)
 
 
-def _teacher(depth, intr, extr):
+def _teacher(pixels, depth, intr, extr):
     d = torch.from_numpy(depth)
     tokens = torch.stack([d[:, :, :48].mean((1, 2)), d[:, :, 48:].mean((1, 2))], dim=1)[..., None]
     return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool)

@@ -1,0 +1,88 @@
+"""`make demo`: the whole pipeline on a short CPU budget, end to end.
+
+    python -m meco_policy.demo [--out outputs/demo] [--episodes 30] [--train-minutes 8] [--eval-episodes 6]
+
+1. collect a small MecoStackCubes-v0 demonstration set (skipped when it exists),
+2. train the video tokenizer and MECo-WAM tiny for a short wall-clock budget,
+3. evaluate the policy in closed loop (SR/PR/CR/CT, mp4 rollouts),
+4. write a report folder: report.md with the tables, the loss curve and the videos,
+5. drive the simulated arm through the CAN driver stack with `drivers.run_arm --can sim` when that
+   module exists (skipped with a message otherwise).
+
+The demo's budget is far below the results runs of the README, so its success rate is not the
+method's: it shows that every stage runs and connects.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Sequence
+
+
+def _run_arm(run_dir: Path, out: Path, timeout_s: float) -> str:
+    """Run `python -m drivers.run_arm --can sim --policy RUN`; returns a one-line outcome."""
+    if importlib.util.find_spec("drivers.run_arm") is None:
+        return "skipped: drivers.run_arm does not exist yet"
+    cmd = [sys.executable, "-m", "drivers.run_arm", "--can", "sim", "--policy", str(run_dir)]
+    log = out / "run_arm.log"
+    try:
+        with open(log, "w") as f:
+            proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return f"stopped after {timeout_s:.0f} s (log: {log})"
+    return f"exit code {proc.returncode} (log: {log})"
+
+
+def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int, steps: int,
+             arm_timeout_s: float) -> Path:
+    """Run the demo pipeline; returns the report file."""
+    from meco_policy.configuration_policy import EvalConfig, TrainConfig
+    from meco_policy.evaluate import evaluate
+    from meco_policy.report import build_report
+    from meco_policy.train import train
+
+    out.mkdir(parents=True, exist_ok=True)
+    run_dir = out / "run"
+    cfg = TrainConfig(env="MecoStackCubes-v0", dataset=str(out / "data" / "stack"), episodes=episodes,
+                      steps=steps, time_budget_min=train_minutes, out=str(run_dir),
+                      resume=(run_dir / "checkpoints" / "latest").is_file(), ckpt_every=max(1, steps // 4))
+    result = train(cfg)
+    results = evaluate(EvalConfig(ckpt=str(run_dir), env=cfg.env, episodes=eval_episodes, workers=2,
+                                  videos=2, label="MECo-WAM tiny (demo)"))
+    arm = _run_arm(run_dir, out, arm_timeout_s)
+    report = build_report([run_dir])
+    media = sorted((run_dir / "eval" / cfg.env).glob("*.mp4"))
+    shutil.copyfile(run_dir / "loss_curve.png", out / "loss_curve.png")
+    lines = [
+        "# MECo-WAM demo", "",
+        f"Trained {result.steps_done} steps in {result.elapsed_s / 60:.1f} min "
+        f"(budget {train_minutes} min) on {episodes} demonstrations; evaluated on {eval_episodes} episodes.", "",
+        report, "", "![loss curve](loss_curve.png)", "",
+        "Rollouts: " + ", ".join(str(p.relative_to(out)) for p in media), "",
+        f"drivers.run_arm --can sim: {arm}", "",
+        f"SR {results['success_rate']['mean']:.1f}% - the demo budget is minutes, not the README's runs.",
+    ]
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    print(f"demo report: {out / 'report.md'}  |  drivers.run_arm: {arm}")
+    return out / "report.md"
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(prog="python -m meco_policy.demo", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", default="outputs/demo", help="demo folder (data, run, report)")
+    parser.add_argument("--episodes", type=int, default=30, help="demonstrations to collect")
+    parser.add_argument("--train-minutes", type=float, default=8.0, help="wall-clock training budget")
+    parser.add_argument("--steps", type=int, default=1500, help="cosine schedule length (budget may stop it first)")
+    parser.add_argument("--eval-episodes", type=int, default=6, help="closed-loop evaluation episodes")
+    parser.add_argument("--arm-timeout-s", type=float, default=120.0, help="cap on the drivers.run_arm stage")
+    args = parser.parse_args(argv)
+    return run_demo(Path(args.out), args.episodes, args.train_minutes, args.eval_episodes, args.steps,
+                    args.arm_timeout_s)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,173 @@
+"""The deployable policy: a thin LeRobot-style wrapper around the deployed MECo-WAM graph.
+
+    policy = meco_policy.load_policy("runs/MecoStackCubes-v0-meco-tiny-s0")
+    policy.reset()
+    action = policy.select_action(obs)        # obs: the env observation dict, action: float32[7]
+
+`select_action` keeps a bounded queue of actions. When it is empty the policy predicts one chunk of
+H = 32 actions from the current observation and queues the first `n_action_steps` of them (8 by
+default: re-plan every 0.8 s at 10 Hz). Actions come out in raw units (rad, m), un-normalised with
+the stats stored in the checkpoint.
+
+Observations may be a single env's dict (`agent_pos` (7,), `pixels[cam]` (H, W, 3)) or a vector
+env's batched dict (`agent_pos` (B, 7), `pixels[cam]` (B, H, W, 3)); outputs follow the same
+batching. An optional `obs["task"]` (str or list of str) overrides the instruction stored with the
+checkpoint.
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections import deque
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+
+from meco_policy.configuration_policy import PolicyConfig
+from meco_policy.errors import ShapeError
+from meco_policy.normalization import Normalizer
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyInputs:
+    """One observation converted to model inputs.
+
+    Attributes:
+        frame_tokens: (B, N_patch, D_lat) tokenizer latents of the current frame f0.
+        state: (B, 7) normalised agent_pos.
+        instruction_ids: (B, L) token ids.
+        batched: whether the observation carried a batch axis.
+    """
+
+    frame_tokens: torch.Tensor
+    state: torch.Tensor
+    instruction_ids: torch.Tensor
+    batched: bool
+
+
+class MecoPolicy:
+    """Closed-loop policy over a deployed MECo-WAM (video + action experts only).
+
+    Args:
+        deployed: the inference graph from `MecoWAM.deploy()`.
+        encode_frames: uint8 (B, H, W, 3) frames -> (B, N_patch, D_lat) latent tokens (the frozen
+            tokenizer, same function as the training cache uses).
+        tokenize: instruction -> (L,) int64 ids.
+        normalizer: the checkpoint's state/action statistics.
+        config: re-planning and inference settings.
+        default_task: instruction used when the observation does not carry one.
+    """
+
+    def __init__(
+        self,
+        deployed: torch.nn.Module,
+        encode_frames: Callable[[np.ndarray], torch.Tensor],
+        tokenize: Callable[[str], torch.Tensor],
+        normalizer: Normalizer,
+        config: PolicyConfig,
+        default_task: str | None,
+    ) -> None:
+        self.deployed = deployed.eval()
+        self.encode_frames = encode_frames
+        self.tokenize = tokenize
+        self.normalizer = normalizer
+        self.config = config
+        self.default_task = default_task
+        self.device = torch.device(config.device)
+        self._queue: deque[np.ndarray] = deque(maxlen=config.n_action_steps)
+
+    # ------------------------------------------------------------------ LeRobot-style API
+    def reset(self) -> None:
+        """Forget queued actions; call at every episode start."""
+        self._queue.clear()
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """Predict a full chunk from one observation.
+
+        Returns:
+            float32 (H, 7) for a single observation, (B, H, 7) for a batched one; raw units.
+        """
+        inputs = self.prepare_inputs(obs)
+        actions = self.deployed.predict_actions(
+            inputs.frame_tokens, inputs.state, inputs.instruction_ids,
+            num_steps=self.config.num_inference_steps)  # (B, H, 7) normalised
+        raw = self.normalizer.unnormalize_action(actions.float()).cpu().numpy().astype(np.float32)
+        return raw if inputs.batched else raw[0]
+
+    def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """Next action to execute: float32 (7,), or (B, 7) for batched observations."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(obs)  # (H, 7) or (B, H, 7)
+            steps = chunk if chunk.ndim == 2 else np.swapaxes(chunk, 0, 1)  # (H, ...) time first
+            for action in steps[: self.config.n_action_steps]:
+                self._queue.append(action)
+        return self._queue.popleft()
+
+    # ------------------------------------------------------------------ observation handling
+    def prepare_inputs(self, obs: Mapping[str, Any]) -> PolicyInputs:
+        """Validate an env observation dict and convert it to model inputs."""
+        if "agent_pos" not in obs or "pixels" not in obs:
+            raise ShapeError(f"obs: expected keys 'agent_pos' and 'pixels', got {sorted(obs)}")
+        cam = self.config.camera
+        if cam not in obs["pixels"]:
+            raise ShapeError(f"obs['pixels']: expected camera {cam!r}, got {sorted(obs['pixels'])}")
+        state = np.asarray(obs["agent_pos"], dtype=np.float32)
+        frames = np.asarray(obs["pixels"][cam])
+        batched = state.ndim == 2
+        if state.ndim == 1:
+            state, frames = state[None], frames[None]
+        if state.ndim != 2 or state.shape[1] != self.normalizer.state.mean.shape[0]:
+            raise ShapeError(f"obs['agent_pos']: expected (7,) or (B, 7), got {np.shape(obs['agent_pos'])}")
+        if frames.ndim != 4 or frames.shape[0] != state.shape[0] or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ShapeError(f"obs['pixels'][{cam!r}]: expected uint8 (H, W, 3) or (B, H, W, 3) matching "
+                             f"agent_pos, got {frames.dtype} {frames.shape}")
+        if not np.all(np.isfinite(state)):
+            raise ShapeError("obs['agent_pos']: contains non-finite values")
+        tasks = self._tasks(obs.get("task"), state.shape[0])
+        ids = torch.stack([torch.as_tensor(self.tokenize(t), dtype=torch.long).reshape(-1) for t in tasks])
+        return PolicyInputs(
+            frame_tokens=self.encode_frames(frames).to(self.device),
+            state=self.normalizer.normalize_state(torch.from_numpy(state)).to(self.device),
+            instruction_ids=ids.to(self.device),
+            batched=batched,
+        )
+
+    def _tasks(self, task: Any, batch: int) -> list[str]:
+        if task is None:
+            if self.default_task is None:
+                raise ShapeError("obs: no 'task' given and the checkpoint was trained on several instructions")
+            return [self.default_task] * batch
+        if isinstance(task, str):
+            return [task] * batch
+        tasks = [str(t) for t in task]
+        if len(tasks) != batch:
+            raise ShapeError(f"obs['task']: expected {batch} instructions, got {len(tasks)}")
+        return tasks
+
+
+def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> MecoPolicy:
+    """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder.
+
+    Args:
+        path: run folder or checkpoint folder.
+        device: torch device for inference.
+        **overrides: `PolicyConfig` fields to override (e.g. n_action_steps=4); None values are ignored.
+
+    Raises:
+        CheckpointNotFound, CheckpointCorrupt, CheckpointMismatch: see checkpoint.py.
+    """
+    from meco_policy.checkpoint import load_checkpoint
+    from meco_policy.precompute import load_run_encoders, rebuild_model
+
+    ckpt = load_checkpoint(path)
+    model, model_cfg = rebuild_model(ckpt)
+    policy_fields = dict(ckpt.config.get("policy", {}))
+    policy_fields.update({k: v for k, v in overrides.items() if v is not None}, device=device)
+    config = PolicyConfig(**policy_fields)
+    encoders = load_run_encoders(ckpt, model_cfg, with_teacher=False)
+    tasks = sorted(set(ckpt.config.get("tasks", [])))
+    deployed = model.deploy().to(config.device)
+    return MecoPolicy(deployed, encoders.encode, encoders.tokenize, Normalizer.from_dict(ckpt.normalization),
+                      config, default_task=tasks[0] if len(tasks) == 1 else None)

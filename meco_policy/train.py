@@ -1,0 +1,484 @@
+"""Train MECo-WAM: `python -m meco_policy.train` (single process) or under `torchrun` (DDP).
+
+With no arguments this is the embedded default: it collects demonstrations for MecoStackCubes-v0
+if the dataset is missing, trains the video tokenizer if that is missing, encodes every frame once
+(frozen tokenizer latents + geometry-teacher tokens, cached next to the dataset), trains the `tiny`
+preset of the `meco` variant on the CPU and writes a run folder:
+
+    RUN/train_config.json    the TrainConfig of the run
+    RUN/metrics.jsonl        one JSON line per `log_every` steps: losses, read probability, lr, speed
+    RUN/loss_curve.png       loss components against step
+    RUN/checkpoints/step_XXXXXX/  see checkpoint.py;  RUN/checkpoints/latest names the newest
+
+Optimiser (the paper's): AdamW, weight decay 0.01, linear warm-up then cosine decay to 0 over
+`--steps`, global grad-norm clip 1.0, bf16 autocast on CUDA devices that support it (fp32 on CPU).
+`--resume` restores weights, optimizer, scheduler, every rank's RNG states, the read-decay step and
+the sampler position, so a resumed run takes exactly the steps the uninterrupted run would have.
+
+Multi-GPU / multi-node: `torchrun --nproc_per_node N -m meco_policy.train ...` (NCCL on GPU, gloo on
+CPU). `--batch-size` is per process; only rank 0 logs and writes checkpoints.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import random
+import shutil
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from meco_policy import checkpoint as ckpt_io
+from meco_policy.configuration_policy import PolicyConfig, TrainConfig, add_dataclass_args, from_namespace
+from meco_policy.data import ShardedSampler, WindowIndex, make_batch, split_episodes, window_index
+from meco_policy.normalization import Normalizer
+from meco_policy.precompute import FrameCache
+
+METRICS_FILE = "metrics.jsonl"
+CURVE_FILE = "loss_curve.png"
+TRAIN_CONFIG_FILE = "train_config.json"
+
+
+# ------------------------------------------------------------------------------------------ processes
+@dataclass(frozen=True)
+class DistInfo:
+    """Where this process sits in the job."""
+
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device: str) -> DistInfo:
+    """Initialise torch.distributed from torchrun's environment (no-op for a single process)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    dev = torch.device(f"cuda:{local}" if use_cuda else "cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if use_cuda else "gloo", rank=rank, world_size=world)
+    return DistInfo(rank, world, local, dev)
+
+
+def set_threads(requested: int, local_world: int) -> int:
+    """Torch CPU threads per process: `requested`, or the cores split evenly across local processes."""
+    n = requested or max(1, (os.cpu_count() or 1) // max(1, local_world))
+    torch.set_num_threads(n)
+    return n
+
+
+def _barrier(info: DistInfo) -> None:
+    if info.world_size > 1:
+        dist.barrier()
+
+
+# ------------------------------------------------------------------------------------------ schedules
+def lr_factor(step: int, total: int, warmup: int) -> float:
+    """LR multiplier: linear warm-up over `warmup` steps, then cosine from 1 to 0 at `total`."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def build_optimizer(model: torch.nn.Module, cfg: TrainConfig):
+    """AdamW with no decay on norms, biases and embeddings-free scalars; LambdaLR warm-up + cosine."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (no_decay if p.ndim < 2 else decay).append(p)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_steps))
+    return opt, sched
+
+
+# ------------------------------------------------------------------------------------------ RNG state
+def rng_state() -> dict:
+    """Every RNG stream this process draws from."""
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(tuple(state["numpy"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def seed_process(seed: int, rank: int) -> None:
+    """Per-rank streams, so ranks draw different flow times and noise."""
+    s = seed * 1000 + rank
+    torch.manual_seed(s)
+    np.random.seed(s % (2**32))
+    random.seed(s)
+
+
+def gather_rng_states(info: DistInfo) -> list[dict]:
+    """All ranks' RNG states (rank order) on every rank."""
+    mine = rng_state()
+    if info.world_size == 1:
+        return [mine]
+    out: list = [None] * info.world_size
+    dist.all_gather_object(out, mine)
+    return out
+
+
+def _pack_rng(state: dict) -> dict:
+    """RNG state in types `torch.load(weights_only=True)` accepts (numpy's key array -> tensor)."""
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    out = dict(state)
+    out["numpy"] = [name, torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss), float(cached)]
+    return out
+
+
+def _unpack_rng(state: dict) -> dict:
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    out = dict(state)
+    out["numpy"] = (name, keys.numpy().astype(np.uint32), pos, has_gauss, cached)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ metrics
+class MetricsLog:
+    """Append-only JSONL metrics (rank 0); on resume, lines past the resumed step are dropped."""
+
+    def __init__(self, path: Path, resume_step: int | None) -> None:
+        self.path = path
+        if resume_step is not None and path.is_file():
+            keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= resume_step]
+            ckpt_io.atomic_write_bytes(path, ("\n".join(keep) + "\n" if keep else "").encode())
+        elif resume_step is None and path.is_file():
+            path.unlink()
+
+    def write(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+
+
+# ------------------------------------------------------------------------------------------ the loop
+@dataclass(frozen=True)
+class TrainResult:
+    """What a finished (or budget-stopped) run left behind."""
+
+    run_dir: Path
+    checkpoint: Path
+    steps_done: int
+    final_loss: float
+    stopped_early: bool
+    elapsed_s: float
+    model: torch.nn.Module = dataclasses.field(repr=False, compare=False, default=None)
+
+
+class _StopFlag:
+    """Set by SIGINT/SIGTERM so the loop can checkpoint at the next step boundary."""
+
+    def __init__(self) -> None:
+        self.set = False
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread (e.g. a test harness); signals stay as they are
+                pass
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.set = True
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+def _autocast(device: torch.device):
+    if device.type == "cuda" and torch.cuda.is_bf16_supported():
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return torch.autocast("cpu", enabled=False)
+
+
+def _agree(flag: bool, info: DistInfo) -> bool:
+    """True on every rank if any rank raised the flag."""
+    if info.world_size == 1:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0], device=info.device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
+def _mean_logs(logs: dict[str, float], info: DistInfo) -> dict[str, float]:
+    if info.world_size == 1 or not logs:
+        return logs
+    keys = sorted(logs)
+    t = torch.tensor([logs[k] for k in keys], dtype=torch.float64, device=info.device)
+    dist.all_reduce(t)
+    return {k: float(v) / info.world_size for k, v in zip(keys, t.tolist())}
+
+
+@dataclass
+class _Session:
+    """Objects the loop works on, built by `_setup`."""
+
+    cfg: TrainConfig
+    info: DistInfo
+    run_dir: Path
+    assets: "TrainingAssets"
+    model: torch.nn.Module
+    wrapped: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    sampler: ShardedSampler
+    train_index: WindowIndex
+    start_step: int
+    elapsed_s: float
+
+
+def _save(s: _Session, step: int, elapsed_s: float) -> Path:
+    """Checkpoint after `step` steps (collective: every rank must call it)."""
+    rngs = [_pack_rng(r) for r in gather_rng_states(s.info)]
+    path = s.run_dir / ckpt_io.CHECKPOINTS_DIR / f"step_{step:06d}"
+    if s.info.is_main:
+        state = {
+            "step": step, "elapsed_s": elapsed_s, "world_size": s.info.world_size, "rng": rngs,
+            "optimizer": s.optimizer.state_dict(), "scheduler": s.scheduler.state_dict(),
+            "sampler": s.sampler.state_dict(),
+        }
+        ckpt_io.save_checkpoint(path, s.model.state_dict(), checkpoint_config(s.assets, s.cfg, step),
+                                s.assets.normalizer.to_dict(), training_state=state,
+                                extra_files=s.assets.extra_files())
+        ckpt_io.set_latest(s.run_dir, path)
+        ckpt_io.prune_checkpoints(s.run_dir, s.cfg.keep_checkpoints)
+    _barrier(s.info)
+    return path
+
+
+def _run_loop(s: _Session, quiet: bool) -> TrainResult:
+    from tqdm import tqdm
+
+    cfg, info = s.cfg, s.info
+    metrics = MetricsLog(s.run_dir / METRICS_FILE, s.start_step if cfg.resume else None) if info.is_main else None
+    bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True)
+    t_start, window_t, window_logs = time.monotonic(), time.monotonic(), []
+    step, loss_value, stopped, path = s.start_step, float("nan"), False, None
+    budget_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
+    with _StopFlag() as flag:
+        while step < cfg.steps:
+            batch = make_batch(s.assets.cache, s.train_index, s.sampler.next_rows(), s.assets.normalizer,
+                               s.assets.keyframe_offsets, s.assets.horizon, info.device)
+            with _autocast(info.device):
+                loss, logs = model_step(s.wrapped, batch, step)
+            s.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
+            s.optimizer.step()
+            s.scheduler.step()
+            step += 1
+            loss_value = float(loss.detach())
+            window_logs.append({**logs, "loss": loss_value, "grad_norm": float(grad_norm)})
+            elapsed = s.elapsed_s + time.monotonic() - t_start
+            stop = _agree(flag.set or (budget_s is not None and elapsed >= budget_s), info)
+            if step % cfg.log_every == 0 or step == cfg.steps or stop:
+                mean = _mean_logs({k: float(np.mean([w[k] for w in window_logs])) for k in window_logs[0]}, info)
+                now = time.monotonic()
+                record = {"step": step, "lr": s.scheduler.get_last_lr()[0], "elapsed_s": elapsed,
+                          "steps_per_s": len(window_logs) / max(1e-9, now - window_t), **mean}
+                window_t, window_logs = now, []
+                if metrics:
+                    metrics.write(record)
+                bar.set_postfix({k: f"{v:.3g}" for k, v in mean.items() if k != "grad_norm"}, refresh=False)
+            bar.update(1)
+            if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
+                path = _save(s, step, elapsed)
+            if stop:
+                stopped = True
+                break
+    bar.close()
+    if path is None:  # nothing left to train (resumed a finished run): point at the latest checkpoint
+        path = ckpt_io.resolve_checkpoint(s.run_dir)
+    elapsed = s.elapsed_s + time.monotonic() - t_start
+    if info.is_main:
+        from meco_policy.report import plot_loss_curve
+
+        plot_loss_curve(s.run_dir / METRICS_FILE, s.run_dir / CURVE_FILE)
+    return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed, s.model)
+
+
+# ------------------------------------------------------------------------------------------ setup
+@dataclass
+class TrainingAssets:
+    """Data-side objects shared by all ranks: the frame cache, splits, stats and encoder files."""
+
+    model_config: "MecoConfig"
+    cache: FrameCache
+    normalizer: Normalizer
+    train_episodes: list[int]
+    held_episodes: list[int]
+    tokenizer_dir: Path
+    tokenizer_hash: str
+    camera: str
+
+    @property
+    def keyframe_offsets(self) -> tuple[int, ...]:
+        return (0, *self.model_config.slots.keyframes)
+
+    @property
+    def horizon(self) -> int:
+        return self.model_config.slots.horizon
+
+    def extra_files(self) -> dict[str, Path]:
+        """The frozen tokenizer's files, copied into every checkpoint so it is self-contained."""
+        from meco_policy.precompute import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
+
+        return {name: self.tokenizer_dir / name for name in (TOKENIZER_FILE, TOKENIZER_CONFIG_FILE)}
+
+
+def model_config_for(cfg: TrainConfig) -> "MecoConfig":
+    """The model config of a run: preset + variant + overrides; S_decay defaults to half the steps."""
+    from meco_policy.configuration_meco import MecoConfig
+
+    overrides = cfg.overrides
+    if not any(k == "read" or k.startswith("read.") for k in overrides):
+        overrides["read.decay_steps"] = max(1, cfg.steps // 2)  # the paper's "first half of training"
+    return MecoConfig.create(cfg.preset, cfg.variant, **overrides)
+
+
+def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> TrainingAssets:
+    """Dataset, tokenizer and frame cache, built on rank 0 when missing and loaded on every rank."""
+    from meco_policy import precompute
+
+    model_cfg = model_config_for(cfg)
+    dataset = Path(cfg.dataset_dir())
+    camera = PolicyConfig().camera
+    if info.is_main:
+        precompute.ensure_dataset(dataset, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
+        precompute.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed, quiet=quiet)
+        precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
+    _barrier(info)
+    tok_dir = precompute.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
+    cache = precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
+    train_eps, held_eps = split_episodes(cache.num_episodes, cfg.holdout_episodes, cfg.seed)
+    rows = np.concatenate([np.arange(cache.episode_start[e], cache.episode_start[e] + cache.episode_length[e])
+                           for e in train_eps])
+    normalizer = Normalizer.fit(cache.agent_pos[rows].numpy(), cache.action[rows].numpy())
+    return TrainingAssets(model_cfg, cache, normalizer, train_eps, held_eps, tok_dir,
+                          precompute.file_hash(tok_dir / precompute.TOKENIZER_FILE), camera)
+
+
+def checkpoint_config(assets: TrainingAssets, cfg: TrainConfig, step: int) -> dict:
+    """config.json of a checkpoint: enough to rebuild the model, tokenizer and policy."""
+    from meco_policy.precompute import TOKENIZER_FILE
+
+    return {
+        "model": assets.model_config.to_dict(),
+        "policy": dataclasses.asdict(PolicyConfig(camera=assets.camera)),
+        "tokenizer_file": TOKENIZER_FILE, "tokenizer_hash": assets.tokenizer_hash,
+        "tasks": sorted(set(assets.cache.tasks)), "env": cfg.env, "variant": cfg.variant, "preset": cfg.preset,
+        "step": step, "train": dataclasses.asdict(cfg),
+        "held_out_episode_index": [assets.cache.episode_index[e] for e in assets.held_episodes],
+    }
+
+
+def model_step(model: torch.nn.Module, batch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+    """One forward pass: the total loss and the scalars to log (loss components, read probability)."""
+    out = model(batch, step)
+    return out.loss, {k: float(v) for k, v in out.components.items()}
+
+
+def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
+    fixed = ("preset", "variant", "model_overrides", "batch_size", "seed", "dataset", "env", "lr",
+             "weight_decay", "warmup_steps", "holdout_episodes")
+    changed = [f"{k}: checkpoint {saved.get(k)!r} vs now {getattr(cfg, k)!r}" for k in fixed
+               if saved.get(k) != getattr(cfg, k)]
+    if changed:
+        raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))
+
+
+def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
+    from meco_policy.modeling_meco import MecoWAM
+
+    run_dir = Path(cfg.out_dir())
+    resume = ckpt_io.load_checkpoint(run_dir, load_training_state=True) if cfg.resume else None
+    if resume is None and (run_dir / ckpt_io.CHECKPOINTS_DIR).exists():
+        raise ckpt_io.CheckpointMismatch(f"{run_dir} already holds checkpoints; pass --resume or another --out")
+    if resume is not None:
+        _check_resume_compatible(resume.config["train"], cfg)
+    assets = prepare_assets(cfg, info, quiet)
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank
+    model = MecoWAM(assets.model_config).to(info.device)
+    optimizer, scheduler = build_optimizer(model, cfg)
+    train_index = window_index(assets.cache, assets.train_episodes)
+    sampler = ShardedSampler(len(train_index), cfg.batch_size, cfg.seed, info.rank, info.world_size)
+    seed_process(cfg.seed, info.rank)
+    start_step, elapsed = 0, 0.0
+    if resume is not None:
+        ts = resume.training_state
+        ckpt_io.load_weights_strict(model, resume.state_dict, str(resume.path))
+        optimizer.load_state_dict(ts["optimizer"])
+        scheduler.load_state_dict(ts["scheduler"])
+        sampler.load_state_dict(ts["sampler"])
+        if ts["world_size"] != info.world_size:
+            raise ckpt_io.CheckpointMismatch(f"saved with {ts['world_size']} processes, now {info.world_size}")
+        set_rng_state(_unpack_rng(ts["rng"][info.rank]))
+        start_step, elapsed = int(ts["step"]), float(ts["elapsed_s"])
+    wrapped = model
+    if info.world_size > 1:
+        wrapped = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[info.device.index] if info.device.type == "cuda" else None,
+            find_unused_parameters=True)  # e.g. the read-edge path is idle on steps with gamma_s = 0
+    if info.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        ckpt_io.atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
+    return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, sampler, train_index,
+                    start_step, elapsed)
+
+
+def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
+    """Run (or resume) training as configured; returns where the final checkpoint is."""
+    info = setup_distributed(cfg.device)
+    set_threads(cfg.num_threads, int(os.environ.get("LOCAL_WORLD_SIZE", info.world_size)))
+    session = _setup(cfg, info, quiet)
+    result = _run_loop(session, quiet)
+    if info.is_main and not quiet:
+        why = "time budget / signal" if result.stopped_early else "done"
+        print(f"{why}: {result.steps_done} steps in {result.elapsed_s / 60:.1f} min, "
+              f"loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> TrainResult:
+    parser = argparse.ArgumentParser(prog="python -m meco_policy.train", description=__doc__.split("\n")[0])
+    add_dataclass_args(parser, TrainConfig)
+    cfg = from_namespace(TrainConfig, parser.parse_args(argv))
+    try:
+        return train(cfg)
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""Training runs: a short run leaves a loadable checkpoint; killed + resumed equals straight; budget stop."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from _policy_fixtures import small_train_config, write_synthetic_dataset
+from meco_policy.checkpoint import CheckpointMismatch, load_checkpoint, set_latest
+from meco_policy.train import lr_factor, main, train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic_dataset(tmp_path_factory.mktemp("ds"), episodes=4, length=40)
+
+
+def test_lr_schedule_warms_up_then_decays_to_zero():
+    assert lr_factor(0, 100, 10) == pytest.approx(0.1)
+    assert lr_factor(9, 100, 10) == pytest.approx(1.0)
+    assert lr_factor(55, 100, 10) == pytest.approx(0.5)
+    assert lr_factor(100, 100, 10) == pytest.approx(0.0)
+
+
+def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
+    result = main(["--dataset", str(dataset), "--out", str(tmp_path / "run"), "--steps", "12", "--batch-size", "4",
+                   "--log-every", "3", "--ckpt-every", "6", "--tokenizer-steps", "4", "--num-threads", "1",
+                   "--model-overrides", small_train_config(dataset, tmp_path).model_overrides])
+    run = tmp_path / "run"
+    assert result.steps_done == 12 and result.checkpoint.name == "step_000012"
+    ckpt = load_checkpoint(run)
+    assert ckpt.path == result.checkpoint and ckpt.config["variant"] == "meco"
+    assert ckpt.config["model"]["read"]["decay_steps"] == 6  # half of training, as in the paper
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [3, 6, 9, 12]
+    assert all(np.isfinite(r["loss"]) and "read_prob" in r for r in lines)
+    assert (run / "loss_curve.png").stat().st_size > 1000
+
+    from meco_policy import load_policy
+
+    policy = load_policy(run)
+    with load_checkpoint(run).path.joinpath("config.json").open() as f:
+        assert json.load(f)["tasks"] == ["Stack the three sponge cubes vertically."]
+    assert policy.config.n_action_steps == 8
+
+
+def test_resume_after_kill_equals_straight_run(dataset, tmp_path):
+    straight = train(small_train_config(dataset, tmp_path / "a"), quiet=True)
+    # "Kill" after the step-4 checkpoint: copy the run, drop everything written after step 4.
+    killed = tmp_path / "b"
+    shutil.copytree(tmp_path / "a", killed)
+    shutil.rmtree(killed / "checkpoints" / "step_000008")
+    set_latest(killed, killed / "checkpoints" / "step_000004")
+    resumed = train(small_train_config(dataset, killed, resume=True), quiet=True)
+    assert resumed.steps_done == 8
+    a = load_checkpoint(straight.checkpoint, load_training_state=True)
+    b = load_checkpoint(resumed.checkpoint, load_training_state=True)
+    assert a.state_dict.keys() == b.state_dict.keys()
+    for k in a.state_dict:
+        assert torch.equal(a.state_dict[k], b.state_dict[k]), k
+    assert a.training_state["sampler"] == b.training_state["sampler"]
+    steps_a = [json.loads(x)["step"] for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    steps_b = [json.loads(x)["step"] for x in (killed / "metrics.jsonl").read_text().splitlines()]
+    assert steps_a == steps_b == [2, 4, 6, 8]
+    with pytest.raises(CheckpointMismatch, match="batch_size"):
+        train(small_train_config(dataset, killed, resume=True, batch_size=2), quiet=True)
+
+
+def test_time_budget_stops_with_a_checkpoint_and_refuses_overwrite(dataset, tmp_path):
+    result = train(small_train_config(dataset, tmp_path / "run", steps=50, time_budget_min=1e-5), quiet=True)
+    assert result.stopped_early and result.steps_done == 1
+    assert load_checkpoint(tmp_path / "run", load_training_state=True).training_state["step"] == 1
+    with pytest.raises(CheckpointMismatch, match="--resume"):
+        train(small_train_config(dataset, tmp_path / "run"), quiet=True)
