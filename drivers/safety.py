@@ -38,6 +38,7 @@ class FaultRule(enum.Enum):
     BUS = "bus"
     SIGNAL = "signal"
     POSITION_LIMIT = "position_limit"
+    COMMAND_ERROR = "command_error"
     REQUESTED = "requested"
 
 
@@ -137,6 +138,37 @@ def stale_motors(stamps_s: Mapping[int, float | None], now_s: float, max_age_s: 
         max_age_s: Allowed feedback age (s).
     """
     return sorted(m for m, stamp in stamps_s.items() if stamp is None or now_s - stamp > max_age_s)
+
+
+class StaleFeedbackDetector:
+    """Flags motors whose feedback is too old *and* that missed enough control cycles.
+
+    Age alone would misfire after a pause of the whole driver process (the
+    receive thread has not yet drained the frames that arrived meanwhile);
+    counting the control cycles without a new frame does not, because no
+    cycles run during such a pause.
+
+    Args:
+        max_age_s: Feedback age that counts as stale (s).
+        min_cycles: Consecutive cycles without a new frame that count as stale.
+    """
+
+    def __init__(self, max_age_s: float, min_cycles: int) -> None:
+        if not (max_age_s > 0 and min_cycles >= 1):
+            raise ConfigError(f"stale feedback needs max_age_s > 0 and min_cycles >= 1, got {max_age_s}, {min_cycles}")
+        self.max_age_s = max_age_s
+        self.min_cycles = min_cycles
+        self._last_stamp: dict[int, float | None] = {}
+        self._missed: dict[int, int] = {}
+
+    def update(self, stamps_s: Mapping[int, float | None], now_s: float) -> list[int]:
+        """Add one control cycle; return the stale motors (sorted)."""
+        for motor_id, stamp in stamps_s.items():
+            fresh = stamp is not None and stamp != self._last_stamp.get(motor_id)
+            self._missed[motor_id] = 0 if fresh else self._missed.get(motor_id, 0) + 1
+            self._last_stamp[motor_id] = stamp
+        aged = stale_motors(stamps_s, now_s, self.max_age_s)
+        return [m for m in aged if self._missed[m] >= self.min_cycles]
 
 
 def faulted_motors(error_codes: Mapping[int, MotorError], expect_enabled: bool = True) -> dict[int, MotorError]:
@@ -250,6 +282,7 @@ __all__ = [
     "FaultRule",
     "OverCurrentCounter",
     "SignalStop",
+    "StaleFeedbackDetector",
     "Watchdog",
     "WatchdogStatus",
     "bus_fault",

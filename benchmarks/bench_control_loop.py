@@ -1,0 +1,74 @@
+"""Control-loop timing of the ARX-R5 driver against the virtual arm on python-can's virtual bus.
+
+Runs the driver (500 Hz control thread, gravity feed-forward) and the
+MuJoCo-backed virtual arm in one process for a fixed time while a 50 Hz
+target stream moves the arm, then prints period statistics, compute time per
+cycle, missed feedback and bus rates. Targets from the issue: 500 Hz, p99
+period error <= 0.5 ms, zero missed feedback. Numbers are printed as measured.
+
+Usage: python benchmarks/bench_control_loop.py [--seconds 10] [--hz 500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+import uuid
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from drivers.arm import ArxR5  # noqa: E402
+from drivers.config import ArmConfig, BusConfig  # noqa: E402
+from drivers.virtual_arm import VirtualArm, VirtualArmConfig  # noqa: E402
+from robots.arx_r5 import HOME_QPOS_RAD  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--hz", type=float, default=500.0)
+    parser.add_argument("--task", default=None, help="simulate a task scene (stack|sort) instead of the bare arm")
+    args = parser.parse_args()
+    channel = f"bench-{uuid.uuid4().hex[:8]}"
+    config = ArmConfig(
+        bus=BusConfig(interface="virtual", channel=channel), control_hz=args.hz, gain_ramp_s=0.5, shutdown_damping_s=0.2
+    )
+    with VirtualArm(VirtualArmConfig(channel=channel, task=args.task)) as sim, ArxR5(config) as arm:
+        before = arm.loop_stats()
+        t0 = time.monotonic()
+        errors = []
+        while (t := time.monotonic() - t0) < args.seconds:
+            q_ref = HOME_QPOS_RAD + np.array([0.3, 0.2, -0.2, 0.3, 0.4, 0.5]) * np.sin(2 * np.pi * 0.25 * t)
+            arm.set_target(q_ref, 0.04)
+            errors.append(np.abs(arm.state().q_rad - q_ref))
+            time.sleep(0.02)
+        after = arm.loop_stats()
+        bus = arm.bus.stats()
+        sim_stats = sim.stats()
+        fault = arm.fault
+    n = after.cycles - before.cycles
+    periods = after.periods_s[-(n - 1):]
+    busy = after.busy_s[-(n - 1):]
+    target = 1.0 / args.hz
+    err = np.abs(periods - target)
+    print(f"control loop vs virtual arm, {args.seconds:.1f} s, target {args.hz:.0f} Hz ({target * 1e3:.3f} ms)")
+    print(f"  cycles                    {n}  (expected {int(args.seconds * args.hz)}), achieved {n / args.seconds:.1f} Hz")
+    print(f"  period mean / std         {periods.mean() * 1e3:.3f} / {periods.std() * 1e3:.3f} ms")
+    print(f"  period min / max          {periods.min() * 1e3:.3f} / {periods.max() * 1e3:.3f} ms")
+    print(f"  |period error| p50/p99/max {np.percentile(err, 50) * 1e3:.3f} / {np.percentile(err, 99) * 1e3:.3f} / {err.max() * 1e3:.3f} ms  (target p99 <= 0.5 ms)")
+    print(f"  cycle busy p50 / p99      {np.percentile(busy, 50) * 1e3:.3f} / {np.percentile(busy, 99) * 1e3:.3f} ms")
+    print(f"  overruns (> 1 period late) {after.overruns - before.overruns}")
+    print(f"  missed feedback           {after.missed_feedback_cycles - before.missed_feedback_cycles} cycles, "
+          f"{after.missed_feedback_frames - before.missed_feedback_frames} frames (target 0)")
+    print(f"  bus rx / tx rate          {bus.rx_rate_hz:.0f} / {bus.tx_rate_hz:.0f} frames/s, decode errors {bus.decode_errors}, send errors {bus.send_errors}")
+    print(f"  virtual arm               {sim_stats.physics_steps} physics steps, {sim_stats.catch_up_skips} skipped, {sim_stats.comm_timeouts} comm timeouts")
+    e = np.array(errors)[int(1.0 / 0.02):]  # skip the first second
+    print(f"  tracking |q - q_ref| max / mean over joints: {e.max():.4f} / {e.mean():.4f} rad (50 Hz targets, 0.25 Hz sine)")
+    print(f"  fault                     {fault}")
+
+
+if __name__ == "__main__":
+    main()

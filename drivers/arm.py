@@ -1,0 +1,790 @@
+"""`ArxR5`: the arm driver (start-up, 500 Hz control thread, safety reactions, shutdown).
+
+Layering: `drivers.damiao` encodes frames, `drivers.bus.CanBus` moves them and
+keeps the motors' latest feedback, `drivers.safety` detects faults, and this
+module owns the arm's state machine::
+
+    start():  open bus -> clear errors -> enable -> wait for every motor
+              -> refuse on bad feedback -> DAMPING (command = measured)
+              -> RAMPING (gains 0 -> running, refused if a joint is > 0.2 rad off) -> ACTIVE
+    any fault -> DAMPING, latched until the driver is restarted
+    close():  DAMPING for `shutdown_damping_s` -> disable -> close bus
+
+Each control cycle interpolates from the previous command toward the latest
+target over the measured target interval, limits the step to vmax * dt,
+clamps to the joint limits, adds gravity feed-forward and sends one MIT frame
+per motor. Damping (kp = 0, kd raised, command = measured position) is the
+safe state.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import threading
+import time
+from typing import Callable, Mapping, NamedTuple
+
+import can
+import numpy as np
+
+from drivers.bus import CanBus, TimedFeedback
+from drivers.config import ArmConfig
+from drivers.damiao import (
+    REGISTER_ARBITRATION_ID,
+    MotorError,
+    SpecialCommand,
+    encode_mit,
+    encode_refresh,
+    encode_special,
+    quantum,
+)
+from drivers.errors import BusError, ConfigError, DriverError, NotConnected, SafetyViolation, StartupError, TargetError
+from drivers.motors import MitRanges, ranges_for_motors
+from drivers import safety
+from drivers.safety import Fault, FaultRule, WatchdogStatus
+from robots.arx_r5 import (
+    ARM_JOINTS,
+    GRIPPER_MOTOR_ID,
+    GRIPPER_STROKE_M,
+    GRIPPER_TORQUE_MAX_NM,
+    GRIPPER_VMAX_M_S,
+    JOINT_LOWER_RAD,
+    JOINT_NAMES,
+    JOINT_TORQUE_MAX_NM,
+    JOINT_UPPER_RAD,
+    JOINT_VMAX_RAD_S,
+    NUM_ARM_JOINTS,
+    gripper_motor_rad_to_width,
+    gripper_width_to_motor_rad,
+)
+
+LOG = logging.getLogger(__name__)
+
+GravityModel = Callable[[np.ndarray], np.ndarray]
+"""q (6,) rad -> gravity torques (6,) N m."""
+
+JOINT_MOTOR_IDS: tuple[int, ...] = tuple(spec.motor_id for spec in ARM_JOINTS.values())
+ALL_MOTOR_IDS: tuple[int, ...] = JOINT_MOTOR_IDS + (GRIPPER_MOTOR_ID,)
+MOTOR_NAMES: Mapping[int, str] = {**{s.motor_id: s.name for s in ARM_JOINTS.values()}, GRIPPER_MOTOR_ID: "gripper"}
+
+_GRIPPER_MAX_RAD = gripper_width_to_motor_rad(GRIPPER_STROKE_M)
+_GRIPPER_VMAX_RAD_S = gripper_width_to_motor_rad(GRIPPER_VMAX_M_S)
+_STARTUP_RESEND_S = 0.1
+_MAX_SEGMENT_S = 0.5
+_PERIOD_HISTORY = 60_000
+
+
+class ControlMode(enum.Enum):
+    """State of the control thread."""
+
+    STOPPED = "stopped"
+    MONITOR = "monitor"
+    """Dry run: motors disabled, polled with refresh frames; no torque."""
+    DAMPING = "damping"
+    RAMPING = "ramping"
+    ACTIVE = "active"
+
+
+class ArmState(NamedTuple):
+    """Measured state of the arm (from the motors' latest feedback)."""
+
+    q_rad: np.ndarray
+    """Joint positions (6,) rad."""
+    dq_rad_s: np.ndarray
+    """Joint velocities (6,) rad/s."""
+    torque_nm: np.ndarray
+    """Joint torques (6,) N m."""
+    gripper_width_m: float
+    gripper_torque_nm: float
+    motor_errors: Mapping[int, MotorError]
+    oldest_stamp_s: float
+    """`time.monotonic()` of the oldest motor feedback in this state (s)."""
+    mode: ControlMode
+    fault: Fault | None
+
+
+class LoopStats(NamedTuple):
+    """Control-loop timing and feedback statistics since start."""
+
+    cycles: int
+    overruns: int
+    """Cycles that started more than one period late."""
+    missed_feedback_cycles: int
+    """Cycles in which at least one motor had not answered the previous cycle's frame."""
+    missed_feedback_frames: int
+    periods_s: np.ndarray
+    """Measured periods between consecutive cycle starts, most recent last (s)."""
+    busy_s: np.ndarray
+    """Compute-and-send time of each cycle, aligned with ``periods_s`` (s)."""
+
+
+def load_gravity_model() -> GravityModel:
+    """Gravity torques from `robots.arx_r5.kinematics.ArmKinematics` (Pinocchio RNEA).
+
+    Raises:
+        ConfigError: The kinematics module is not importable.
+    """
+    try:
+        from robots.arx_r5.kinematics import ArmKinematics
+    except ImportError as exc:
+        raise ConfigError(
+            f"gravity feed-forward needs robots.arx_r5.kinematics.ArmKinematics ({exc}); "
+            "set ArmConfig(gravity_ff=False) to run without it"
+        ) from exc
+    return ArmKinematics().gravity_torques
+
+
+class ArxR5:
+    """ARX-R5 arm on a CAN bus, as a context manager.
+
+    Args:
+        config: Driver behaviour and bus settings.
+        gravity_model: Optional q -> gravity torque callable; by default
+            `load_gravity_model()` when ``config.gravity_ff`` is set.
+        bus_factory: Optional factory of an opened python-can bus (tests).
+
+    Example:
+        >>> with ArxR5(ArmConfig()) as arm:          # doctest: +SKIP
+        ...     arm.set_target(HOME_QPOS_RAD, gripper_width_m=0.05)
+    """
+
+    def __init__(
+        self,
+        config: ArmConfig | None = None,
+        gravity_model: GravityModel | None = None,
+        bus_factory: Callable[[], can.BusABC] | None = None,
+    ) -> None:
+        self.config = config or ArmConfig()
+        cfg = self.config
+        self.ranges: Mapping[int, MitRanges] = ranges_for_motors(
+            cfg.motor_models, cfg.model_ranges, cfg.range_overrides_by_id
+        )
+        if cfg.gravity_ff and gravity_model is None:
+            gravity_model = load_gravity_model()
+        self._gravity = gravity_model if cfg.gravity_ff else None
+        self._bus = CanBus(cfg.bus, self.ranges, bus_factory)
+        self._kp = np.array(cfg.kp)
+        self._kd = np.array(cfg.kd)
+        self._kd_damp = np.array(cfg.damping_kd)
+        frame_t_max = np.array([self.ranges[m].t_max_nm for m in JOINT_MOTOR_IDS])
+        self._tau_limit = np.minimum(JOINT_TORQUE_MAX_NM, frame_t_max)
+        self._check_gains_fit_frames()
+        limits = {m: cfg.overcurrent_fraction * t for m, t in zip(JOINT_MOTOR_IDS, self._tau_limit)}
+        limits[GRIPPER_MOTOR_ID] = cfg.overcurrent_fraction * GRIPPER_TORQUE_MAX_NM
+        self._overcurrent = safety.OverCurrentCounter(limits, cfg.overcurrent_cycles)
+        self._watchdog = safety.Watchdog(cfg.watchdog_hold_s, cfg.watchdog_damp_s)
+        self._stale = safety.StaleFeedbackDetector(
+            cfg.feedback_timeout_s, max(1, int(np.ceil(cfg.feedback_timeout_s * cfg.control_hz)))
+        )
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._mode = ControlMode.STOPPED
+        self._fault: Fault | None = None
+        self._faults: list[Fault] = []
+        self._ramp_start_s = 0.0
+        self._send_errors_at_start = 0
+        self._speed_limit_rad_s = float("inf")
+        # Target as given by the caller (guarded by _lock), with a sequence number and arrival times.
+        self._target_q = np.zeros(NUM_ARM_JOINTS)
+        self._target_gripper_rad = 0.0
+        self._target_seq = 0
+        self._target_times_s: list[float] = []
+        self._rejected_targets = 0
+        self._clamped_joints: tuple[int, ...] = ()
+        # Owned by the control thread.
+        self._command_q = np.zeros(NUM_ARM_JOINTS)
+        self._command_gripper_rad = 0.0
+        self._segment = (np.zeros(NUM_ARM_JOINTS), np.zeros(NUM_ARM_JOINTS), 0.0, 1.0)
+        self._seen_seq = 0
+        self._holding = False
+        self._last_send_s: float | None = None
+        self._cycles = self._overruns = self._missed_cycles = self._missed_frames = 0
+        self._periods_s = np.zeros(_PERIOD_HISTORY)
+        self._busy_s = np.zeros(_PERIOD_HISTORY)
+
+    def _check_gains_fit_frames(self) -> None:
+        for i, motor_id in enumerate(JOINT_MOTOR_IDS):
+            r = self.ranges[motor_id]
+            if max(self._kp[i], 0.0) > r.kp_max or max(self._kd[i], self._kd_damp[i]) > r.kd_max:
+                raise ConfigError(
+                    f"{JOINT_NAMES[i]} gains kp {self._kp[i]}, kd {self._kd[i]}, damping kd {self._kd_damp[i]} "
+                    f"exceed the motor's frame ranges kp <= {r.kp_max}, kd <= {r.kd_max}"
+                )
+
+    # -- context manager -------------------------------------------------------------
+    def __enter__(self) -> ArxR5:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    @property
+    def mode(self) -> ControlMode:
+        """Current control mode."""
+        with self._lock:
+            return self._mode
+
+    @property
+    def fault(self) -> Fault | None:
+        """First fault since start, or None."""
+        with self._lock:
+            return self._fault
+
+    @property
+    def faults(self) -> list[Fault]:
+        """Every distinct fault since start (first one first)."""
+        with self._lock:
+            return list(self._faults)
+
+    @property
+    def bus(self) -> CanBus:
+        """The CAN bus (for its counters)."""
+        return self._bus
+
+    # -- start-up --------------------------------------------------------------------
+    def start(self) -> None:
+        """Bring the arm up: handshake, checks, damping, gain ramp.
+
+        Raises:
+            NotConnected: The interface cannot be opened or motors do not answer.
+            StartupError: Feedback is implausible, a motor reports a fault, or
+                a joint drifted more than ``max_start_error_rad`` during the ramp.
+        """
+        if self._thread is not None:
+            return
+        self._bus.open()
+        try:
+            self._send_errors_at_start = self._bus.stats().send_errors
+            feedback = self._handshake()
+            self._check_start_feedback(feedback)
+            q = np.array([feedback[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
+            self._command_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+            self._command_gripper_rad = float(
+                np.clip(feedback[GRIPPER_MOTOR_ID].feedback.position_rad, 0.0, _GRIPPER_MAX_RAD)
+            )
+            with self._lock:
+                self._target_q = self._command_q.copy()
+                self._target_gripper_rad = self._command_gripper_rad
+                self._mode = ControlMode.DAMPING if self.config.send_torque else ControlMode.MONITOR
+            self._segment = (self._command_q.copy(), self._command_q.copy(), time.monotonic(), 1.0)
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="arx-r5-control", daemon=True)
+            self._thread.start()
+            if self.config.send_torque:
+                self._ramp_gains()
+        except DriverError:
+            self._abort_start()
+            raise
+
+    def _handshake(self) -> dict[int, TimedFeedback]:
+        """Clear errors and enable (or, in a dry run, refresh); wait for every motor."""
+        torque = self.config.send_torque
+        if torque:
+            for motor_id in ALL_MOTOR_IDS:
+                self._bus.send(motor_id, encode_special(SpecialCommand.CLEAR_ERROR))
+        sent_s = time.monotonic()
+        deadline_s = sent_s + self.config.startup_timeout_s
+        next_send_s = sent_s
+        while True:
+            now_s = time.monotonic()
+            if now_s >= next_send_s:
+                for motor_id in ALL_MOTOR_IDS:
+                    if torque:
+                        self._bus.send(motor_id, encode_special(SpecialCommand.ENABLE))
+                    else:
+                        self._bus.send(REGISTER_ARBITRATION_ID, encode_refresh(motor_id))
+                next_send_s = now_s + _STARTUP_RESEND_S
+            snap = self._bus.snapshot()
+            fresh = {m: snap[m] for m in ALL_MOTOR_IDS if m in snap and snap[m].stamp_s > sent_s}
+            ready = len(fresh) == len(ALL_MOTOR_IDS) and (
+                not torque or all(f.feedback.error_code is MotorError.ENABLED for f in fresh.values())
+            )
+            if ready:
+                return fresh
+            if now_s >= deadline_s:
+                self._raise_handshake_failure(fresh)
+            time.sleep(0.002)
+
+    def _raise_handshake_failure(self, fresh: Mapping[int, TimedFeedback]) -> None:
+        missing = [m for m in ALL_MOTOR_IDS if m not in fresh]
+        where = f"{self.config.bus.interface}:{self.config.bus.channel}"
+        if missing:
+            names = ", ".join(f"{m} ({MOTOR_NAMES[m]})" for m in missing)
+            raise NotConnected(
+                f"motor ids {names} did not answer within {self.config.startup_timeout_s:.2f} s on {where}; "
+                "check power, wiring, termination and motor ids"
+            )
+        codes = ", ".join(f"{m} ({MOTOR_NAMES[m]}): {fresh[m].feedback.error_code.name}" for m in fresh
+                          if fresh[m].feedback.error_code is not MotorError.ENABLED)
+        raise StartupError(f"motors did not enable within {self.config.startup_timeout_s:.2f} s: {codes}")
+
+    def _check_start_feedback(self, feedback: Mapping[int, TimedFeedback]) -> None:
+        """Refuse implausible start-up feedback (all zeros, fault codes, far outside limits)."""
+        codes = {m: f.feedback.error_code for m, f in feedback.items()}
+        bad = safety.faulted_motors(codes, expect_enabled=self.config.send_torque)
+        if bad:
+            text = ", ".join(f"{m} ({MOTOR_NAMES[m]}): {c.name}" for m, c in bad.items())
+            raise StartupError(f"motors report errors at start-up: {text}")
+        if all(
+            abs(f.feedback.position_rad) <= quantum(-self.ranges[m].p_max_rad, self.ranges[m].p_max_rad, 16)
+            for m, f in feedback.items()
+        ):
+            raise StartupError(
+                "every motor position reads 0: feedback is not plausible (motors not zeroed or not reporting); "
+                "refusing to start"
+            )
+        q = np.array([feedback[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
+        outside = safety.joints_outside_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD, self.config.position_limit_margin_rad)
+        if outside:
+            text = ", ".join(
+                f"{JOINT_NAMES[i]} reads {q[i]:.3f} rad, limits [{JOINT_LOWER_RAD[i]}, {JOINT_UPPER_RAD[i]}]"
+                for i in outside
+            )
+            raise StartupError(f"joints outside their limits at start-up: {text}; check zeroing")
+
+    def _ramp_gains(self) -> None:
+        """Ramp gains from damping to running; refuse while a joint is far from its command."""
+        q = self.state().q_rad
+        far = safety.joints_far_from_command(q, self._command_q, self.config.max_start_error_rad)
+        if far:
+            raise StartupError(self._far_message(q, self._command_q, far))
+        with self._lock:
+            if self._fault is not None:
+                raise StartupError(f"start-up aborted: {self._fault.message}")
+            self._ramp_start_s = time.monotonic()
+            self._mode = ControlMode.RAMPING
+        deadline_s = time.monotonic() + self.config.gain_ramp_s + 1.0
+        while time.monotonic() < deadline_s:
+            with self._lock:
+                if self._fault is not None:
+                    raise StartupError(f"gain ramp aborted, arm left damping: {self._fault.message}")
+                if self._mode is ControlMode.ACTIVE:
+                    LOG.info("arm active on %s:%s", self.config.bus.interface, self.config.bus.channel)
+                    return
+            time.sleep(0.005)
+        raise StartupError(f"gain ramp did not finish within {self.config.gain_ramp_s + 1.0:.1f} s")
+
+    def _far_message(self, q: np.ndarray, command: np.ndarray, far: list[int]) -> str:
+        text = ", ".join(f"{JOINT_NAMES[i]} {q[i]:.3f} rad vs command {command[i]:.3f} rad" for i in far)
+        return f"refusing to raise kp: joints more than {self.config.max_start_error_rad} rad from command: {text}"
+
+    def _abort_start(self) -> None:
+        self._stop_thread()
+        if self.config.send_torque and self._bus.is_open:
+            self._disable_all()
+        self._bus.close()
+        with self._lock:
+            self._mode = ControlMode.STOPPED
+
+    # -- commands from the caller ----------------------------------------------------
+    def set_target(self, q_rad: np.ndarray, gripper_width_m: float | None = None) -> bool:
+        """Stream a new joint target (feeds the watchdog).
+
+        Args:
+            q_rad: Joint position target (6,) rad; clamped to the joint limits.
+            gripper_width_m: Gripper opening target (m), clamped to the stroke;
+                None keeps the previous gripper target.
+
+        Returns:
+            True if accepted; False if rejected as non-finite (the arm holds).
+
+        Raises:
+            TargetError: Wrong shape.
+            NotConnected: The driver is not running.
+            SafetyViolation: The arm is damping after a fault, or this is a dry run.
+        """
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (NUM_ARM_JOINTS,):
+            raise TargetError(f"q_rad must have shape ({NUM_ARM_JOINTS},), got {q.shape}")
+        now_s = time.monotonic()
+        with self._lock:
+            self._check_accepting_targets()
+            gripper = self._target_gripper_rad if gripper_width_m is None else gripper_width_m
+            if not safety.is_finite_target(np.append(q, gripper)):
+                self._rejected_targets += 1
+                self._target_q = self._command_q.copy()
+                self._target_seq += 1
+                LOG.warning("rejected non-finite target %s (gripper %s); holding position", q, gripper_width_m)
+                return False
+            self._target_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+            self._log_clamping(q, self._target_q)
+            if gripper_width_m is not None:
+                width = float(np.clip(gripper_width_m, 0.0, GRIPPER_STROKE_M))
+                self._target_gripper_rad = gripper_width_to_motor_rad(width)
+            self._target_seq += 1
+            self._target_times_s = (self._target_times_s + [now_s])[-2:]
+            self._watchdog.feed(now_s)
+        return True
+
+    def _log_clamping(self, requested: np.ndarray, clamped: np.ndarray) -> None:
+        """Warn when the set of joints whose target is clamped to a limit changes."""
+        hit = tuple(int(i) for i in np.flatnonzero(requested != clamped))
+        if hit and hit != self._clamped_joints:
+            text = ", ".join(f"{JOINT_NAMES[i]} {requested[i]:.3f} -> {clamped[i]:.3f} rad" for i in hit)
+            LOG.warning("target clamped to joint limits: %s", text)
+        self._clamped_joints = hit
+
+    def _check_accepting_targets(self) -> None:
+        if self._mode is ControlMode.STOPPED:
+            raise NotConnected("arm driver is not running; use it as a context manager or call start()")
+        if self._mode is ControlMode.MONITOR:
+            raise SafetyViolation("dry run: targets are not accepted (motors stay disabled)")
+        if self._fault is not None:
+            raise SafetyViolation(f"arm is damping after a fault and accepts no targets: {self._fault.message}")
+
+    def request_damping(self, reason: str, rule: FaultRule = FaultRule.REQUESTED) -> None:
+        """Latch the safe state (damping) now, e.g. from a signal handler."""
+        self._latch(Fault(rule, reason, (), time.monotonic()))
+
+    def set_speed_limit(self, speed_rad_s: float | None) -> None:
+        """Cap every joint's command speed below its vmax (rad/s); None removes the cap."""
+        if speed_rad_s is not None and not speed_rad_s > 0:
+            raise ConfigError(f"speed limit must be > 0 rad/s or None, got {speed_rad_s}")
+        with self._lock:
+            self._speed_limit_rad_s = float("inf") if speed_rad_s is None else float(speed_rad_s)
+
+    def move_to(
+        self,
+        q_goal_rad: np.ndarray,
+        gripper_width_m: float | None = None,
+        speed_rad_s: float = 0.3,
+        tolerance_rad: float = 0.02,
+        timeout_s: float = 30.0,
+    ) -> float:
+        """Move slowly to a joint goal and block until reached.
+
+        Args:
+            q_goal_rad: Joint goal (6,) rad.
+            gripper_width_m: Gripper goal (m), or None to keep it.
+            speed_rad_s: Joint speed cap during the move (rad/s).
+            tolerance_rad: Largest remaining joint error counted as reached (rad).
+            timeout_s: Longest wait (s).
+
+        Returns:
+            Largest remaining joint error (rad).
+
+        Raises:
+            SafetyViolation: The goal was not reached in time, or a fault occurred.
+        """
+        goal = safety.clamp_to_limits(np.asarray(q_goal_rad, dtype=float), JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        self.set_speed_limit(speed_rad_s)
+        deadline_s = time.monotonic() + timeout_s
+        try:
+            while True:
+                self.set_target(goal, gripper_width_m)
+                error = float(np.max(np.abs(self.state().q_rad - goal)))
+                if error <= tolerance_rad:
+                    return error
+                if time.monotonic() > deadline_s:
+                    raise SafetyViolation(f"move_to: goal not reached within {timeout_s} s (error {error:.3f} rad)")
+                time.sleep(0.02)
+        finally:
+            self.set_speed_limit(None)
+
+    # -- measured state --------------------------------------------------------------
+    def state(self) -> ArmState:
+        """Latest measured arm state.
+
+        Raises:
+            NotConnected: Some motor never answered.
+        """
+        snap = self._bus.snapshot()
+        missing = [m for m in ALL_MOTOR_IDS if m not in snap]
+        if missing:
+            raise NotConnected(f"no feedback yet from motor ids {missing}")
+        fb = [snap[m].feedback for m in JOINT_MOTOR_IDS]
+        gripper = snap[GRIPPER_MOTOR_ID].feedback
+        with self._lock:
+            mode, fault = self._mode, self._fault
+        return ArmState(
+            q_rad=np.array([f.position_rad for f in fb]),
+            dq_rad_s=np.array([f.velocity_rad_s for f in fb]),
+            torque_nm=np.array([f.torque_nm for f in fb]),
+            gripper_width_m=gripper_motor_rad_to_width(gripper.position_rad),
+            gripper_torque_nm=gripper.torque_nm,
+            motor_errors={m: snap[m].feedback.error_code for m in ALL_MOTOR_IDS},
+            oldest_stamp_s=min(snap[m].stamp_s for m in ALL_MOTOR_IDS),
+            mode=mode,
+            fault=fault,
+        )
+
+    def agent_pos(self) -> np.ndarray:
+        """Observation vector float32[7]: six joint positions (rad) + gripper width (m)."""
+        s = self.state()
+        return np.append(s.q_rad, s.gripper_width_m).astype(np.float32)
+
+    def loop_stats(self) -> LoopStats:
+        """Timing statistics of the control loop since start."""
+        with self._lock:
+            n = min(self._cycles - 1, _PERIOD_HISTORY) if self._cycles > 1 else 0
+            end = (self._cycles - 1) % _PERIOD_HISTORY
+            periods = np.roll(self._periods_s, -end)[-n:] if n else np.zeros(0)
+            busy = np.roll(self._busy_s, -end)[-n:] if n else np.zeros(0)
+            return LoopStats(self._cycles, self._overruns, self._missed_cycles, self._missed_frames, periods, busy)
+
+    @property
+    def rejected_targets(self) -> int:
+        """Number of non-finite targets rejected since start."""
+        with self._lock:
+            return self._rejected_targets
+
+    # -- faults ----------------------------------------------------------------------
+    def _latch(self, fault: Fault) -> None:
+        with self._lock:
+            if self._mode in (ControlMode.STOPPED, ControlMode.MONITOR):
+                return
+            if any(f.rule is fault.rule for f in self._faults):
+                return
+            self._faults.append(fault)
+            first = self._fault is None
+            if first:
+                self._fault = fault
+                self._mode = ControlMode.DAMPING
+        if first:
+            LOG.error("arm -> damping (%s): %s", fault.rule.value, fault.message)
+        else:
+            LOG.error("further fault while damping (%s): %s", fault.rule.value, fault.message)
+
+    # -- control thread --------------------------------------------------------------
+    def _run(self) -> None:
+        period_s = self.config.period_s
+        next_s = time.monotonic()
+        previous_s: float | None = None
+        try:
+            while not self._stop.is_set():
+                now_s = time.monotonic()
+                with self._lock:
+                    if previous_s is not None:
+                        self._periods_s[(self._cycles - 1) % _PERIOD_HISTORY] = now_s - previous_s
+                    self._cycles += 1
+                previous_s = now_s
+                self._cycle(now_s)
+                with self._lock:
+                    self._busy_s[(self._cycles - 1) % _PERIOD_HISTORY] = time.monotonic() - now_s
+                next_s += period_s
+                late_s = time.monotonic() - next_s
+                if late_s > period_s:
+                    with self._lock:
+                        self._overruns += 1
+                    next_s = time.monotonic()
+                _sleep_until(next_s)
+        finally:
+            if not self._stop.is_set():
+                LOG.critical("control thread stopped unexpectedly; motors fall back to their own timeout")
+
+    def _cycle(self, now_s: float) -> None:
+        snap = self._bus.snapshot()
+        self._count_missed_feedback(snap)
+        with self._lock:
+            mode = self._mode
+        if mode is ControlMode.MONITOR:
+            frames = [(REGISTER_ARBITRATION_ID, encode_refresh(m)) for m in ALL_MOTOR_IDS]
+        else:
+            fault = self._evaluate_rules(now_s, snap)
+            if fault is not None:
+                self._latch(fault)
+            frames = self._command_frames(now_s, snap)
+        self._send(frames, now_s)
+
+    def _count_missed_feedback(self, snap: Mapping[int, TimedFeedback]) -> None:
+        if self._last_send_s is None:
+            return
+        missed = sum(1 for m in ALL_MOTOR_IDS if m not in snap or snap[m].stamp_s <= self._last_send_s)
+        if missed:
+            with self._lock:
+                self._missed_cycles += 1
+                self._missed_frames += missed
+
+    def _evaluate_rules(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
+        """Run every detection rule once; return the first fault found."""
+        reason = safety.bus_fault(self._bus.stats(), self._send_errors_at_start)
+        if reason is not None:
+            return Fault(FaultRule.BUS, reason, (), now_s)
+        stamps = {m: (snap[m].stamp_s if m in snap else None) for m in ALL_MOTOR_IDS}
+        stale = self._stale.update(stamps, now_s)
+        if stale:
+            ages = ", ".join(
+                f"{m} ({MOTOR_NAMES[m]}): {'never' if stamps[m] is None else f'{(now_s - stamps[m]) * 1e3:.0f} ms'}"
+                for m in stale
+            )
+            return Fault(FaultRule.STALE_FEEDBACK, f"stale feedback (limit {self.config.feedback_timeout_s * 1e3:.0f} ms): {ages}", tuple(stale), now_s)
+        bad = safety.faulted_motors({m: snap[m].feedback.error_code for m in ALL_MOTOR_IDS})
+        if bad:
+            text = ", ".join(f"{m} ({MOTOR_NAMES[m]}): {code.name}" for m, code in bad.items())
+            return Fault(FaultRule.MOTOR_ERROR, f"motor error: {text}", tuple(bad), now_s)
+        q = np.array([snap[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
+        outside = safety.joints_outside_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD, self.config.position_limit_margin_rad)
+        if outside:
+            text = ", ".join(f"{JOINT_NAMES[i]} at {q[i]:.3f} rad" for i in outside)
+            return Fault(FaultRule.POSITION_LIMIT, f"reading far outside joint limits: {text}", tuple(JOINT_MOTOR_IDS[i] for i in outside), now_s)
+        tripped = self._overcurrent.update({m: snap[m].feedback.torque_nm for m in ALL_MOTOR_IDS})
+        if tripped:
+            text = ", ".join(
+                f"{m} ({MOTOR_NAMES[m]}): {snap[m].feedback.torque_nm:.2f} N m > {self._overcurrent.limits_nm[m]:.2f}"
+                for m in tripped
+            )
+            return Fault(FaultRule.OVER_CURRENT, f"over-current for {self.config.overcurrent_cycles} cycles: {text}", tuple(tripped), now_s)
+        return None
+
+    def _command_frames(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> list[tuple[int, bytes]]:
+        q = np.array([snap[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
+        gripper_tau = snap[GRIPPER_MOTOR_ID].feedback.torque_nm
+        with self._lock:
+            mode = self._mode
+            watchdog = self._watchdog.status(now_s)
+            if mode in (ControlMode.RAMPING, ControlMode.ACTIVE) and watchdog is WatchdogStatus.DAMP:
+                age = self._watchdog.age_s(now_s) or 0.0
+                mode = ControlMode.DAMPING
+                damp_fault = Fault(FaultRule.WATCHDOG, f"no new target for {age:.2f} s (limit {self.config.watchdog_damp_s} s)", (), now_s)
+            else:
+                damp_fault = None
+        if damp_fault is not None:
+            self._latch(damp_fault)
+        ff = self._gravity_ff(q)
+        if mode is ControlMode.DAMPING:
+            return self._damping_frames(q, ff)
+        if mode is ControlMode.RAMPING:
+            far = safety.joints_far_from_command(q, self._command_q, self.config.max_start_error_rad)
+            if far:
+                self._latch(Fault(FaultRule.COMMAND_ERROR, self._far_message(q, self._command_q, far), tuple(JOINT_MOTOR_IDS[i] for i in far), now_s))
+                return self._damping_frames(q, ff)
+        return self._tracking_frames(now_s, mode, watchdog, ff, gripper_tau)
+
+    def _gravity_ff(self, q: np.ndarray) -> np.ndarray:
+        if self._gravity is None:
+            return np.zeros(NUM_ARM_JOINTS)
+        return np.clip(np.asarray(self._gravity(q), dtype=float)[:NUM_ARM_JOINTS], -self._tau_limit, self._tau_limit)
+
+    def _damping_frames(self, q: np.ndarray, ff: np.ndarray) -> list[tuple[int, bytes]]:
+        """Safe state: kp 0, raised kd, command = measured (clamped), velocity 0, gravity ff."""
+        self._command_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        with self._lock:
+            self._target_q = self._command_q.copy()
+        self._segment = (self._command_q.copy(), self._command_q.copy(), time.monotonic(), 1.0)
+        frames = [
+            (m, encode_mit(self._command_q[i], 0.0, 0.0, self._kd_damp[i], ff[i], self.ranges[m]))
+            for i, m in enumerate(JOINT_MOTOR_IDS)
+        ]
+        gripper_p = float(np.clip(self._command_gripper_rad, 0.0, _GRIPPER_MAX_RAD))
+        frames.append(
+            (GRIPPER_MOTOR_ID, encode_mit(gripper_p, 0.0, 0.0, self.config.gripper_damping_kd, 0.0, self.ranges[GRIPPER_MOTOR_ID]))
+        )
+        return frames
+
+    def _tracking_frames(
+        self, now_s: float, mode: ControlMode, watchdog: WatchdogStatus, ff: np.ndarray, gripper_tau: float
+    ) -> list[tuple[int, bytes]]:
+        dt = self.config.period_s
+        desired, velocity = self._interpolate(now_s, watchdog)
+        with self._lock:
+            speed = np.minimum(JOINT_VMAX_RAD_S, self._speed_limit_rad_s)
+            gripper_goal = self._target_gripper_rad if watchdog is not WatchdogStatus.HOLD else self._command_gripper_rad
+            if mode is ControlMode.RAMPING:
+                scale = min(1.0, (now_s - self._ramp_start_s) / self.config.gain_ramp_s)
+                if scale >= 1.0:
+                    self._mode = ControlMode.ACTIVE
+            else:
+                scale = 1.0
+        previous = self._command_q
+        self._command_q = safety.clamp_to_limits(
+            safety.limit_step(previous, desired, speed * dt), JOINT_LOWER_RAD, JOINT_UPPER_RAD
+        )
+        velocity = np.clip(velocity, -speed, speed)
+        kp = scale * self._kp
+        kd = self._kd_damp + scale * (self._kd - self._kd_damp)
+        frames = [
+            (m, encode_mit(self._command_q[i], velocity[i], kp[i], kd[i], ff[i], self.ranges[m]))
+            for i, m in enumerate(JOINT_MOTOR_IDS)
+        ]
+        frames.append((GRIPPER_MOTOR_ID, self._gripper_frame(gripper_goal, gripper_tau, scale)))
+        return frames
+
+    def _interpolate(self, now_s: float, watchdog: WatchdogStatus) -> tuple[np.ndarray, np.ndarray]:
+        """Desired joint position and velocity: linear from the last command to the newest target.
+
+        The segment lasts the measured interval between the last two targets,
+        so a 10 Hz policy yields smooth motion instead of 10 Hz steps.
+        """
+        with self._lock:
+            seq, target = self._target_seq, self._target_q.copy()
+            times = list(self._target_times_s)
+        if watchdog is WatchdogStatus.HOLD:
+            if not self._holding:
+                LOG.warning("no new target for %.2f s: holding position", self.config.watchdog_hold_s)
+                self._holding = True
+            self._segment = (self._command_q.copy(), self._command_q.copy(), now_s, 1.0)
+            return self._command_q.copy(), np.zeros(NUM_ARM_JOINTS)
+        self._holding = False
+        if seq != self._seen_seq:
+            self._seen_seq = seq
+            interval = times[-1] - times[-2] if len(times) == 2 else self.config.period_s
+            duration = float(np.clip(interval, self.config.period_s, _MAX_SEGMENT_S))
+            self._segment = (self._command_q.copy(), target, now_s, duration)
+        start, goal, t0, duration = self._segment
+        alpha = min(1.0, (now_s - t0) / duration)
+        velocity = (goal - start) / duration if alpha < 1.0 else np.zeros(NUM_ARM_JOINTS)
+        return start + alpha * (goal - start), velocity
+
+    def _gripper_frame(self, goal_rad: float, measured_tau_nm: float, scale: float) -> bytes:
+        """Gripper command; frozen while squeezing an object (|torque| > half max) and closing further."""
+        holding_object = abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM and goal_rad < self._command_gripper_rad
+        if not holding_object:
+            step = _GRIPPER_VMAX_RAD_S * self.config.period_s
+            self._command_gripper_rad = float(
+                np.clip(np.clip(goal_rad, self._command_gripper_rad - step, self._command_gripper_rad + step), 0.0, _GRIPPER_MAX_RAD)
+            )
+        kd = self.config.gripper_damping_kd + scale * (self.config.gripper_kd - self.config.gripper_damping_kd)
+        return encode_mit(self._command_gripper_rad, 0.0, scale * self.config.gripper_kp, kd, 0.0, self.ranges[GRIPPER_MOTOR_ID])
+
+    def _send(self, frames: list[tuple[int, bytes]], now_s: float) -> None:
+        error: BusError | None = None
+        for arbitration_id, data in frames:
+            try:
+                self._bus.send(arbitration_id, data)
+            except BusError as exc:
+                error = error or exc
+        self._last_send_s = now_s
+        if error is not None:
+            self._latch(Fault(FaultRule.BUS, f"CAN send failed: {error}", (), now_s))
+
+    # -- shutdown --------------------------------------------------------------------
+    def close(self) -> None:
+        """Damping for ``shutdown_damping_s``, then disable every motor and close the bus (idempotent)."""
+        running = self._thread is not None and self._thread.is_alive()
+        if running and self.config.send_torque:
+            with self._lock:
+                self._mode = ControlMode.DAMPING
+            LOG.info("shutdown: damping for %.1f s, then disable", self.config.shutdown_damping_s)
+            time.sleep(self.config.shutdown_damping_s)
+        self._stop_thread()
+        if self.config.send_torque and self._bus.is_open:
+            self._disable_all()
+        self._bus.close()
+        with self._lock:
+            self._mode = ControlMode.STOPPED
+
+    def _stop_thread(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            self._thread = None
+
+    def _disable_all(self) -> None:
+        for motor_id in ALL_MOTOR_IDS:
+            try:
+                self._bus.send(motor_id, encode_special(SpecialCommand.DISABLE))
+            except (BusError, NotConnected) as exc:
+                LOG.error("could not disable motor %d (%s): %s", motor_id, MOTOR_NAMES[motor_id], exc)
+
+
+def _sleep_until(deadline_s: float) -> None:
+    """Sleep until a monotonic deadline (s)."""
+    remaining_s = deadline_s - time.monotonic()
+    if remaining_s > 0:
+        time.sleep(remaining_s)
+
+
+__all__ = ["ALL_MOTOR_IDS", "ArmState", "ArxR5", "ControlMode", "JOINT_MOTOR_IDS", "LoopStats", "load_gravity_model"]

@@ -1,0 +1,700 @@
+"""Virtual ARX-R5: MuJoCo physics behind seven emulated Damiao motors on a python-can bus.
+
+The virtual arm is the driver's test bench. It joins a python-can bus (the
+``virtual`` interface by default) as the seven motors (six joints + gripper)
+and behaves as they do:
+
+- answers clear-error / enable / disable / set-zero and refresh requests with
+  a feedback frame, and every MIT command frame with a feedback frame in the
+  real encoding (`drivers.damiao`), sampled from the physics state;
+- applies each motor's MIT law ``tau = kp (p - q) + kd (v - dq) + t_ff``
+  (torque-limited) at every physics step from the latest command. The law is
+  realised with the model's own actuators (gain 1, affine bias ``-kp q - kd dq``),
+  so MuJoCo's implicit integrator treats the damping implicitly and stiff
+  gains stay stable;
+- enforces the motors' communication timeout (an enabled motor that hears no
+  command for ``comm_timeout_s`` reports LOST_COMMUNICATION and goes limp);
+- runs the env's task scene (`meco_envs.scene.build_task_model`) with real
+  gravity (the scene's gravity compensation is switched off: the driver's
+  feed-forward must hold the arm), or the bare arm when no task is given;
+- renders the env's cameras, so a policy can see through `run_arm --can sim`;
+- lets tests inject faults: dropped or delayed feedback, dropped commands,
+  motor error codes, torque readings, bus-off error frames and garbage frames.
+
+Gripper transmission: motor angle = width / stroke * 5.03 (`robots.arx_r5`),
+so a motor torque ``tau`` pushes the width tendon with ``tau * dtheta/dwidth``
+newtons; the tendon force keeps the MJCF gripper actuator's force range (the
+mechanism's grip-force limit), and the reported torque is that force mapped back.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import logging  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from collections import deque  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from typing import Iterable, Mapping, NamedTuple  # noqa: E402
+
+import can  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from drivers.bus import CAN_ERR_BUSOFF  # noqa: E402
+from drivers.damiao import (  # noqa: E402
+    REGISTER_ARBITRATION_ID,
+    MitCommand,
+    MotorError,
+    MotorFeedback,
+    RegisterOp,
+    SpecialCommand,
+    decode_mit,
+    decode_register_request,
+    encode_feedback,
+    special_command_of,
+)
+from drivers.errors import CodecError, ConfigError, NotConnected  # noqa: E402
+from drivers.motors import DAMIAO_FACTORY_RANGES, MitRanges, ranges_for_motors  # noqa: E402
+from robots.arx_r5 import (  # noqa: E402
+    ARM_JOINTS,
+    GRIPPER_JOINT_NAMES,
+    GRIPPER_MOTOR_ID,
+    GRIPPER_MOTOR_MODEL,
+    GRIPPER_MOTOR_RAD_AT_FULL_STROKE,
+    GRIPPER_STROKE_M,
+    HOME_QPOS_RAD,
+    JOINT_NAMES,
+    MASTER_ID_OFFSET,
+    MJCF_PATH,
+    NUM_ARM_JOINTS,
+)
+
+LOG = logging.getLogger(__name__)
+
+GRIPPER_RAD_PER_M: float = GRIPPER_MOTOR_RAD_AT_FULL_STROKE / GRIPPER_STROKE_M
+"""d(motor angle)/d(width) of the gripper transmission (rad/m)."""
+ARM_ACTUATORS = tuple(f"act_{name}" for name in JOINT_NAMES)
+GRIPPER_ACTUATOR = "act_gripper"
+GRIPPER_TENDON = "gripper_width"
+_ZERO_COMMAND = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
+_MAX_CATCH_UP_STEPS = 20
+_HISTORY = 5000
+_MAX_DRAIN_S = 0.005
+"""Longest a due physics step waits while queued frames are still being answered (s)."""
+
+
+def _default_motor_models() -> Mapping[int, str]:
+    models = {spec.motor_id: spec.motor_model for spec in ARM_JOINTS.values()}
+    models[GRIPPER_MOTOR_ID] = GRIPPER_MOTOR_MODEL
+    return models
+
+
+@dataclass(frozen=True)
+class VirtualArmConfig:
+    """Virtual arm settings.
+
+    Attributes:
+        interface: python-can interface to join ("virtual" for tests and ``--can sim``).
+        channel: Bus channel; must match the driver's.
+        task: Task scene to simulate ("stack", "sort"), or None for the bare arm.
+        randomized: Build the randomized task scene.
+        seed: Seed of the cube start poses and scene randomization.
+        physics_dt_s: Physics step (s); None keeps the scene's own.
+        comm_timeout_s: Motor communication timeout (s); 0 disables it.
+        initial_qpos_rad: Joint start pose (6,) rad; None = home.
+        initial_gripper_width_m: Gripper start opening (m).
+        temp_mos_c: Reported MOS temperature (deg C).
+        temp_rotor_c: Reported rotor temperature (deg C).
+        motor_models: Motor id -> model; its ranges encode the frames.
+        model_ranges: Model -> MIT ranges (must match the driver's).
+        range_overrides_by_id: Motor id -> ranges replacing the model's.
+    """
+
+    interface: str = "virtual"
+    channel: str = "meco-sim"
+    task: str | None = None
+    randomized: bool = False
+    seed: int = 0
+    physics_dt_s: float | None = None
+    comm_timeout_s: float = 0.2
+    initial_qpos_rad: tuple[float, ...] | None = None
+    initial_gripper_width_m: float = GRIPPER_STROKE_M
+    temp_mos_c: int = 35
+    temp_rotor_c: int = 30
+    motor_models: Mapping[int, str] = field(default_factory=_default_motor_models)
+    model_ranges: Mapping[str, MitRanges] = field(default_factory=lambda: DAMIAO_FACTORY_RANGES)
+    range_overrides_by_id: Mapping[int, MitRanges] | None = None
+
+    def __post_init__(self) -> None:
+        if self.physics_dt_s is not None and not 0 < self.physics_dt_s <= 0.01:
+            raise ConfigError(f"physics_dt_s must be in (0, 0.01] s, got {self.physics_dt_s}")
+        if self.comm_timeout_s < 0:
+            raise ConfigError(f"comm_timeout_s must be >= 0 s, got {self.comm_timeout_s}")
+        if self.initial_qpos_rad is not None and len(self.initial_qpos_rad) != NUM_ARM_JOINTS:
+            raise ConfigError(f"initial_qpos_rad needs {NUM_ARM_JOINTS} values, got {len(self.initial_qpos_rad)}")
+
+
+class VirtualArmStats(NamedTuple):
+    """Counters of the virtual arm."""
+
+    frames_rx: int
+    frames_tx: int
+    mit_frames: int
+    undecodable_frames: int
+    physics_steps: int
+    catch_up_skips: int
+    """Physics steps dropped because the thread fell too far behind wall-clock time."""
+    comm_timeouts: int
+
+
+@dataclass
+class _Motor:
+    """Emulated state of one Damiao motor."""
+
+    motor_id: int
+    ranges: MitRanges
+    actuator: int
+    enabled: bool = False
+    error: MotorError = MotorError.DISABLED
+    persistent_error: bool = False
+    command: MitCommand = _ZERO_COMMAND
+    last_command_s: float = 0.0
+    zero_offset_rad: float = 0.0
+    torque_override_nm: float | None = None
+    feedback_drop_p: float = 0.0
+    command_drop_p: float = 0.0
+    history: deque = field(default_factory=lambda: deque(maxlen=_HISTORY))
+
+    @property
+    def outputs_torque(self) -> bool:
+        return self.enabled and not self.error.is_fault
+
+
+class SendFailingBus(can.BusABC):
+    """A python-can virtual bus whose sends can be made to fail (driver-side bus faults).
+
+    Args:
+        channel: Virtual channel name.
+    """
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(channel=channel)
+        self._inner = can.Bus(interface="virtual", channel=channel)
+        self.fail_sends = threading.Event()
+        self.channel_info = f"send-failing virtual bus {channel}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.fail_sends.is_set():
+            raise can.CanOperationError("injected send failure: transmit buffer full (ENOBUFS)")
+        self._inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self._inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        self._inner.shutdown()
+        super().shutdown()
+
+
+class VirtualArm:
+    """The emulated arm; run it in a background thread with ``with VirtualArm(cfg) as sim:``.
+
+    Args:
+        config: Settings (bus channel, scene, timeouts, start pose).
+    """
+
+    def __init__(self, config: VirtualArmConfig | None = None) -> None:
+        self.config = config or VirtualArmConfig()
+        self.model, self._probe = self._build_model()
+        self.data = mujoco.MjData(self.model)
+        self._render_data = mujoco.MjData(self.model)
+        self._renderers = None
+        self._joint_qpos, self._joint_dof, self._finger_qpos, self._tendon = self._resolve_indices()
+        ranges = ranges_for_motors(self.config.motor_models, self.config.model_ranges, self.config.range_overrides_by_id)
+        actuators = self._setup_motor_actuators(ranges)
+        self._motors = {m: _Motor(m, ranges[m], actuators[m]) for m in ranges}
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._bus: can.BusABC | None = None
+        self._rng = np.random.default_rng(self.config.seed)
+        self._delay_s = 0.0
+        self._pending: list[tuple[float, int, bytes]] = []
+        self._counts = dict(frames_rx=0, frames_tx=0, mit=0, undecodable=0, steps=0, skips=0, timeouts=0)
+        self._tracker = None
+        self._place_start_state()
+
+    # -- model set-up ----------------------------------------------------------------
+    def _build_model(self) -> tuple[mujoco.MjModel, object]:
+        cfg = self.config
+        probe = None
+        if cfg.task is not None:
+            from meco_envs.probe import SceneProbe
+            from meco_envs.scene import build_task_model
+
+            model = build_task_model(cfg.task, cfg.randomized, np.random.default_rng(cfg.seed))
+            probe = SceneProbe(model, cfg.task)
+        else:
+            model = _bare_arm_model()
+        if cfg.physics_dt_s is not None:
+            model.opt.timestep = cfg.physics_dt_s
+        # Real gravity: the driver's feed-forward, not the simulator, must hold the arm.
+        model.body_gravcomp[:] = 0.0
+        return model, probe
+
+    def _resolve_indices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        def jid(name: str) -> int:
+            return _require(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+
+        joints = [jid(n) for n in JOINT_NAMES]
+        fingers = [jid(n) for n in GRIPPER_JOINT_NAMES]
+        return (
+            np.array([self.model.jnt_qposadr[j] for j in joints]),
+            np.array([self.model.jnt_dofadr[j] for j in joints]),
+            np.array([self.model.jnt_qposadr[j] for j in fingers]),
+            _require(self.model, mujoco.mjtObj.mjOBJ_TENDON, GRIPPER_TENDON),
+        )
+
+    def _setup_motor_actuators(self, ranges: Mapping[int, MitRanges]) -> dict[int, int]:
+        """Turn the MJCF position actuators into MIT-law motors (force = ctrl - kp q - kd dq)."""
+        m = self.model
+        actuators = {}
+        names = {spec.motor_id: f"act_{spec.name}" for spec in ARM_JOINTS.values()}
+        names[GRIPPER_MOTOR_ID] = GRIPPER_ACTUATOR
+        for motor_id, name in names.items():
+            a = _require(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+            m.actuator_gaintype[a] = mujoco.mjtGain.mjGAIN_FIXED
+            m.actuator_gainprm[a, :] = 0.0
+            m.actuator_gainprm[a, 0] = 1.0
+            m.actuator_biastype[a] = mujoco.mjtBias.mjBIAS_AFFINE
+            m.actuator_biasprm[a, :] = 0.0
+            m.actuator_ctrllimited[a] = 0
+            if motor_id != GRIPPER_MOTOR_ID:
+                limit = ranges[motor_id].t_max_nm
+                if m.actuator_forcelimited[a]:
+                    limit = min(limit, float(m.actuator_forcerange[a, 1]))
+                m.actuator_forcelimited[a] = 1
+                m.actuator_forcerange[a] = (-limit, limit)
+            actuators[motor_id] = a
+        return actuators
+
+    def _place_start_state(self) -> None:
+        cfg = self.config
+        mujoco.mj_resetData(self.model, self.data)
+        q0 = HOME_QPOS_RAD if cfg.initial_qpos_rad is None else np.asarray(cfg.initial_qpos_rad, dtype=float)
+        self.data.qpos[self._joint_qpos] = q0
+        self.data.qpos[self._finger_qpos] = 0.5 * float(np.clip(cfg.initial_gripper_width_m, 0, GRIPPER_STROKE_M))
+        if self._probe is not None:
+            from meco_envs.tasks import TaskTracker, sample_start_poses
+
+            positions, yaws = sample_start_poses(cfg.task, self._rng)
+            for adr, pos, yaw in zip(self._probe.handles.cube_qpos, positions, yaws):
+                self.data.qpos[adr : adr + 3] = pos
+                self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+            self._tracker = TaskTracker(cfg.task)
+        mujoco.mj_forward(self.model, self.data)
+
+    # -- life cycle ------------------------------------------------------------------
+    def start(self) -> None:
+        """Join the bus and start the motor/physics thread.
+
+        Raises:
+            NotConnected: python-can cannot open the interface.
+        """
+        if self._thread is not None:
+            return
+        try:
+            self._bus = can.Bus(interface=self.config.interface, channel=self.config.channel)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise NotConnected(f"virtual arm cannot join {self.config.interface}:{self.config.channel}: {exc}") from exc
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="virtual-arm", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and leave the bus (idempotent)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+        if self._renderers is not None:
+            self._renderers.close()
+            self._renderers = None
+
+    def __enter__(self) -> VirtualArm:
+        self.start()
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.stop()
+
+    # -- main loop -------------------------------------------------------------------
+    def _run(self) -> None:
+        dt = self.model.opt.timestep
+        t0 = time.monotonic()
+        steps_done = 0
+        while not self._stop.is_set():
+            due_s = t0 + (steps_done + 1) * dt
+            self._serve_until(due_s)
+            behind = int((time.monotonic() - t0) / dt) - steps_done
+            if behind > _MAX_CATCH_UP_STEPS:
+                # Fell far behind (GIL, rendering): skip ahead rather than run a burst of steps.
+                with self._lock:
+                    self._counts["skips"] += behind - 1
+                steps_done += behind - 1
+            with self._lock:
+                self._physics_step()
+            steps_done += 1
+
+    def _serve_until(self, due_s: float) -> None:
+        """Answer frames and release delayed replies until ``due_s`` (monotonic)."""
+        bus = self._bus
+        while bus is not None and not self._stop.is_set():
+            now_s = time.monotonic()
+            self._release_pending(now_s)
+            wake_s = min([due_s] + [p[0] for p in self._pending])
+            timeout_s = max(wake_s - now_s, 0.0)
+            try:
+                # After the step is due, still drain what already arrived (timeout 0) so a pause of
+                # this thread does not make the motors time out on commands that are sitting queued.
+                message = bus.recv(timeout=timeout_s)
+            except can.CanError as exc:
+                LOG.error("virtual arm lost its bus: %s", exc)
+                self._stop.set()
+                return
+            if message is None:
+                if time.monotonic() >= due_s:
+                    return
+                continue
+            with self._lock:
+                self._handle(message, time.monotonic())
+            if time.monotonic() >= due_s + _MAX_DRAIN_S:
+                return
+
+    def _physics_step(self) -> None:
+        now_s = time.monotonic()
+        for motor in self._motors.values():
+            if motor.enabled and self.config.comm_timeout_s > 0 and now_s - motor.last_command_s > self.config.comm_timeout_s:
+                motor.enabled = False
+                motor.error = MotorError.LOST_COMMUNICATION
+                self._counts["timeouts"] += 1
+                LOG.warning("virtual motor %d: communication timeout, output off", motor.motor_id)
+            self._apply_motor_law(motor)
+        mujoco.mj_step(self.model, self.data)
+        self._counts["steps"] += 1
+        if self._tracker is not None and self._counts["steps"] % max(1, round(0.1 / self.model.opt.timestep)) == 0:
+            self._tracker.update(self._probe.cube_state(self.data), float(self.data.time))
+
+    def _apply_motor_law(self, motor: _Motor) -> None:
+        """Write actuator bias/ctrl so the actuator force is the motor's MIT law (zero when limp)."""
+        a = motor.actuator
+        bias = self.model.actuator_biasprm[a]
+        if not motor.outputs_torque:
+            bias[:3] = 0.0
+            self.data.ctrl[a] = 0.0
+            return
+        c = motor.command
+        if motor.motor_id == GRIPPER_MOTOR_ID:
+            k = GRIPPER_RAD_PER_M
+            bias[:3] = (0.0, -k * k * c.kp, -k * k * c.kd)
+            self.data.ctrl[a] = k * (c.kp * (c.position_rad + motor.zero_offset_rad) + c.kd * c.velocity_rad_s + c.torque_nm)
+        else:
+            bias[:3] = (0.0, -c.kp, -c.kd)
+            self.data.ctrl[a] = c.kp * (c.position_rad + motor.zero_offset_rad) + c.kd * c.velocity_rad_s + c.torque_nm
+
+    # -- frame handling --------------------------------------------------------------
+    def _handle(self, message: can.Message, now_s: float) -> None:
+        self._counts["frames_rx"] += 1
+        if message.is_error_frame or message.is_remote_frame or message.is_extended_id:
+            return
+        data = bytes(message.data)
+        if message.arbitration_id == REGISTER_ARBITRATION_ID:
+            self._handle_register(data)
+            return
+        motor = self._motors.get(message.arbitration_id)
+        if motor is None:
+            return
+        if motor.command_drop_p and self._rng.random() < motor.command_drop_p:
+            return
+        special = special_command_of(data)
+        if special is not None:
+            self._apply_special(motor, special, now_s)
+        else:
+            try:
+                command = decode_mit(data, motor.ranges)
+            except CodecError:
+                self._counts["undecodable"] += 1
+                return
+            self._counts["mit"] += 1
+            if motor.enabled:
+                motor.command = command
+                motor.last_command_s = now_s
+                motor.history.append((now_s, command))
+        self._reply(motor)
+
+    def _handle_register(self, data: bytes) -> None:
+        try:
+            request = decode_register_request(data)
+        except CodecError:
+            self._counts["undecodable"] += 1
+            return
+        motor = self._motors.get(request.motor_id)
+        if motor is not None and request.op is RegisterOp.REFRESH:
+            self._reply(motor)
+
+    def _apply_special(self, motor: _Motor, special: SpecialCommand, now_s: float) -> None:
+        if special is SpecialCommand.ENABLE and not motor.error.is_fault:
+            motor.enabled, motor.error = True, MotorError.ENABLED
+            motor.command, motor.last_command_s = _ZERO_COMMAND, now_s
+        elif special is SpecialCommand.DISABLE:
+            motor.enabled = False
+            if not motor.error.is_fault:
+                motor.error = MotorError.DISABLED
+        elif special is SpecialCommand.CLEAR_ERROR and not motor.persistent_error:
+            motor.error = MotorError.ENABLED if motor.enabled else MotorError.DISABLED
+        elif special is SpecialCommand.SET_ZERO:
+            motor.zero_offset_rad = self._motor_angle(motor.motor_id)
+
+    def _motor_angle(self, motor_id: int) -> float:
+        if motor_id == GRIPPER_MOTOR_ID:
+            return GRIPPER_RAD_PER_M * float(self.data.ten_length[self._tendon])
+        return float(self.data.qpos[self._joint_qpos[_joint_index(motor_id)]])
+
+    def _motor_feedback(self, motor: _Motor) -> MotorFeedback:
+        if motor.motor_id == GRIPPER_MOTOR_ID:
+            velocity = GRIPPER_RAD_PER_M * float(self.data.ten_velocity[self._tendon])
+            torque = float(self.data.actuator_force[motor.actuator]) / GRIPPER_RAD_PER_M
+        else:
+            velocity = float(self.data.qvel[self._joint_dof[_joint_index(motor.motor_id)]])
+            torque = float(self.data.actuator_force[motor.actuator])
+        if motor.torque_override_nm is not None:
+            torque = motor.torque_override_nm
+        r = motor.ranges
+        return MotorFeedback(
+            motor_id=motor.motor_id,
+            error_code=motor.error,
+            position_rad=float(np.clip(self._motor_angle(motor.motor_id) - motor.zero_offset_rad, -r.p_max_rad, r.p_max_rad)),
+            velocity_rad_s=float(np.clip(velocity, -r.v_max_rad_s, r.v_max_rad_s)),
+            torque_nm=float(np.clip(torque, -r.t_max_nm, r.t_max_nm)),
+            temp_mos_c=self.config.temp_mos_c,
+            temp_rotor_c=self.config.temp_rotor_c,
+        )
+
+    def _reply(self, motor: _Motor) -> None:
+        if motor.feedback_drop_p and self._rng.random() < motor.feedback_drop_p:
+            return
+        arbitration_id, data = encode_feedback(self._motor_feedback(motor), motor.ranges, MASTER_ID_OFFSET)
+        if self._delay_s > 0:
+            self._pending.append((time.monotonic() + self._delay_s, arbitration_id, data))
+        else:
+            self._send(arbitration_id, data)
+
+    def _release_pending(self, now_s: float) -> None:
+        with self._lock:
+            due = [p for p in self._pending if p[0] <= now_s]
+            if not due:
+                return
+            self._pending = [p for p in self._pending if p[0] > now_s]
+            for _, arbitration_id, data in due:
+                self._send(arbitration_id, data)
+
+    def _send(self, arbitration_id: int, data: bytes, is_error_frame: bool = False) -> None:
+        bus = self._bus
+        if bus is None:
+            return
+        message = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_error_frame=is_error_frame)
+        try:
+            bus.send(message)
+        except can.CanError as exc:
+            LOG.warning("virtual arm could not send a frame: %s", exc)
+            return
+        self._counts["frames_tx"] += 1
+
+    # -- state access ----------------------------------------------------------------
+    def joint_positions(self) -> np.ndarray:
+        """True joint positions (6,) rad from the physics."""
+        with self._lock:
+            return self.data.qpos[self._joint_qpos].copy()
+
+    def gripper_width(self) -> float:
+        """True gripper opening (m) from the physics."""
+        with self._lock:
+            return float(self.data.ten_length[self._tendon])
+
+    def motor_errors(self) -> dict[int, MotorError]:
+        """Error code each emulated motor reports."""
+        with self._lock:
+            return {m: motor.error for m, motor in self._motors.items()}
+
+    def motor_enabled(self) -> dict[int, bool]:
+        """Whether each emulated motor is enabled."""
+        with self._lock:
+            return {m: motor.enabled for m, motor in self._motors.items()}
+
+    def last_commands(self) -> dict[int, MitCommand]:
+        """Latest MIT command each motor accepted."""
+        with self._lock:
+            return {m: motor.command for m, motor in self._motors.items()}
+
+    def command_history(self, motor_id: int) -> list[tuple[float, MitCommand]]:
+        """Last accepted MIT commands of a motor with their monotonic arrival times (oldest first)."""
+        with self._lock:
+            return list(self._select([motor_id])[0].history)
+
+    def stats(self) -> VirtualArmStats:
+        """Counters since construction."""
+        with self._lock:
+            c = self._counts
+            return VirtualArmStats(c["frames_rx"], c["frames_tx"], c["mit"], c["undecodable"], c["steps"], c["skips"], c["timeouts"])
+
+    def task_metrics(self):
+        """`meco_envs.tasks.TaskMetrics` of the task scene so far (None for the bare arm)."""
+        with self._lock:
+            return None if self._tracker is None else self._tracker.metrics()
+
+    def set_joint_positions(self, q_rad: Iterable[float], gripper_width_m: float | None = None) -> None:
+        """Teleport the arm (tests), zeroing its velocity."""
+        with self._lock:
+            self.data.qpos[self._joint_qpos] = np.asarray(list(q_rad), dtype=float)
+            if gripper_width_m is not None:
+                self.data.qpos[self._finger_qpos] = 0.5 * gripper_width_m
+            self.data.qvel[:] = 0.0
+            mujoco.mj_forward(self.model, self.data)
+
+    # -- cameras ---------------------------------------------------------------------
+    def camera_names(self) -> list[str]:
+        """Cameras of the scene."""
+        return [self.model.camera(i).name for i in range(self.model.ncam)]
+
+    def _snapshot_for_render(self) -> mujoco.MjData:
+        with self._lock:
+            self._render_data.qpos[:] = self.data.qpos
+            self._render_data.qvel[:] = 0.0
+            self._render_data.time = self.data.time
+        mujoco.mj_forward(self.model, self._render_data)
+        return self._render_data
+
+    def _camera(self, name: str) -> int:
+        from meco_envs.cameras import RendererPool, camera_id
+
+        if self._renderers is None:
+            self._renderers = RendererPool(self.model)
+        return camera_id(self.model, name)
+
+    def render(self, camera: str, height: int, width: int) -> np.ndarray:
+        """RGB image uint8 (H, W, 3) from a scene camera (call from one thread only)."""
+        cam = self._camera(camera)
+        return self._renderers.rgb(self._snapshot_for_render(), cam, height, width)
+
+    def render_depth(self, camera: str, height: int, width: int) -> np.ndarray:
+        """Depth float32 (H, W) in metres from a scene camera."""
+        cam = self._camera(camera)
+        return self._renderers.depth(self._snapshot_for_render(), cam, height, width)
+
+    def camera_params(self, camera: str, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """Intrinsics (3, 3) and camera-to-world extrinsics (4, 4), OpenCV axes."""
+        from meco_envs.cameras import extrinsics, intrinsics
+
+        cam = self._camera(camera)
+        return intrinsics(self.model, cam, height, width), extrinsics(self._snapshot_for_render(), cam)
+
+    def environment_state(self) -> np.ndarray:
+        """Privileged cube poses float32 (21,) as the env reports them (task scenes only)."""
+        if self._probe is None:
+            raise ConfigError("environment_state needs a task scene (VirtualArmConfig.task)")
+        with self._lock:
+            return self._probe.cube_poses(self.data).astype(np.float32).ravel()
+
+    # -- fault injection -------------------------------------------------------------
+    def _select(self, motor_ids: Iterable[int] | None) -> list[_Motor]:
+        ids = list(self._motors) if motor_ids is None else list(motor_ids)
+        unknown = [m for m in ids if m not in self._motors]
+        if unknown:
+            raise ConfigError(f"unknown motor ids {unknown}; motors are {sorted(self._motors)}")
+        return [self._motors[m] for m in ids]
+
+    def drop_feedback(self, motor_ids: Iterable[int] | None = None, probability: float = 1.0) -> None:
+        """Drop each feedback reply of the given motors (all if None) with ``probability``."""
+        with self._lock:
+            for motor in self._select(motor_ids):
+                motor.feedback_drop_p = float(probability)
+
+    def drop_commands(self, motor_ids: Iterable[int] | None = None, probability: float = 1.0) -> None:
+        """Lose each incoming frame to the given motors with ``probability`` (they do not see it)."""
+        with self._lock:
+            for motor in self._select(motor_ids):
+                motor.command_drop_p = float(probability)
+
+    def delay_feedback(self, delay_s: float) -> None:
+        """Hold every feedback reply back by ``delay_s`` seconds (0 restores)."""
+        with self._lock:
+            self._delay_s = float(delay_s)
+
+    def inject_error(self, motor_id: int, code: MotorError, persistent: bool = True) -> None:
+        """Make a motor report ``code``; a fault code also switches its output off."""
+        with self._lock:
+            motor = self._select([motor_id])[0]
+            motor.error = code
+            motor.persistent_error = persistent and code.is_fault
+            if code.is_fault:
+                motor.enabled = False
+
+    def override_torque_reading(self, motor_id: int, torque_nm: float | None) -> None:
+        """Report ``torque_nm`` instead of the physics torque (None restores)."""
+        with self._lock:
+            self._select([motor_id])[0].torque_override_nm = torque_nm
+
+    def inject_bus_off(self) -> None:
+        """Put a bus-off error frame (SocketCAN error class) on the bus."""
+        with self._lock:
+            self._send(CAN_ERR_BUSOFF, bytes(8), is_error_frame=True)
+
+    def send_garbage(self, n_frames: int, seed: int = 0) -> None:
+        """Put ``n_frames`` random frames on the bus, mostly on the feedback ids."""
+        rng = np.random.default_rng(seed)
+        feedback_ids = [m + MASTER_ID_OFFSET for m in self._motors]
+        with self._lock:
+            for _ in range(n_frames):
+                arbitration_id = int(rng.choice(feedback_ids)) if rng.random() < 0.8 else int(rng.integers(0, 0x7FF))
+                length = 8 if rng.random() < 0.7 else int(rng.integers(0, 9))
+                self._send(arbitration_id, rng.integers(0, 256, size=length, dtype=np.uint8).tobytes())
+
+
+def _joint_index(motor_id: int) -> int:
+    for i, spec in enumerate(ARM_JOINTS.values()):
+        if spec.motor_id == motor_id:
+            return i
+    raise ConfigError(f"motor id {motor_id} drives no arm joint")
+
+
+def _require(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise ConfigError(f"virtual arm model has no {kind.name} named {name!r}")
+    return i
+
+
+def _bare_arm_model() -> mujoco.MjModel:
+    """The arm MJCF on a floor with a light and a ``front`` camera (no task objects)."""
+    spec = mujoco.MjSpec.from_file(str(MJCF_PATH))
+    spec.visual.quality.shadowsize = 0
+    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.1], pos=[0, 0, -0.001])
+    spec.worldbody.add_light(name="light", pos=[0.3, -0.3, 1.5], dir=[0.0, 0.2, -1.0], castshadow=False)
+    spec.worldbody.add_camera(name="front", pos=[0.9, 0.0, 0.5], xyaxes=[0, 1, 0, -0.5, 0, 0.9], fovy=45.0)
+    return spec.compile()
+
+
+__all__ = [
+    "GRIPPER_RAD_PER_M",
+    "SendFailingBus",
+    "VirtualArm",
+    "VirtualArmConfig",
+    "VirtualArmStats",
+]
