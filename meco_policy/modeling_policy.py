@@ -97,8 +97,18 @@ class MecoPolicy:
         return raw if inputs.batched else raw[0]
 
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
-        """Next action to execute: float32 (7,), or (B, 7) for batched observations."""
-        if not self._queue:
+        """Next action to execute: float32 (7,), or (B, 7) for batched observations.
+
+        Raises:
+            ShapeError: the observation's batching differs from the queued chunk's (call `reset()`
+                when switching between single and vector envs).
+        """
+        if self._queue:
+            batch = np.shape(obs["agent_pos"])[:-1]
+            if batch != self._queue[0].shape[:-1]:
+                raise ShapeError(f"obs: batch shape {batch} differs from the queued actions' "
+                                 f"{self._queue[0].shape[:-1]}; call reset() first")
+        else:
             chunk = self.predict_action_chunk(obs)  # (H, 7) or (B, H, 7)
             steps = chunk if chunk.ndim == 2 else np.swapaxes(chunk, 0, 1)  # (H, ...) time first
             for action in steps[: self.config.n_action_steps]:

@@ -1,0 +1,97 @@
+"""The deployable policy: load_policy, chunk prediction, the action queue, a gymnasium rollout."""
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import meco_envs  # noqa: F401  (registers the env ids)
+from _policy_fixtures import small_train_config, write_synthetic_dataset
+from meco_policy import load_policy
+from meco_policy.checkpoint import CheckpointCorrupt, CheckpointNotFound, resolve_checkpoint
+from meco_policy.errors import ShapeError
+from meco_policy.train import train
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("policy")
+    dataset = write_synthetic_dataset(tmp / "ds", episodes=3, length=40)
+    return train(small_train_config(dataset, tmp / "run", steps=6), quiet=True).run_dir
+
+
+def _obs(seed=0, batch=None):
+    rng = np.random.default_rng(seed)
+    shape = () if batch is None else (batch,)
+    return {"agent_pos": rng.uniform(-0.3, 0.3, size=shape + (7,)).astype(np.float32),
+            "pixels": {"front": rng.integers(0, 255, size=shape + (96, 96, 3), dtype=np.uint8)}}
+
+
+def test_chunk_is_unnormalised_model_output(run_dir):
+    policy = load_policy(run_dir)
+    obs = _obs()
+    torch.manual_seed(3)
+    chunk = policy.predict_action_chunk(obs)
+    assert chunk.shape == (32, 7) and chunk.dtype == np.float32 and np.all(np.isfinite(chunk))
+    torch.manual_seed(3)
+    inputs = policy.prepare_inputs(obs)
+    raw = policy.deployed.predict_actions(inputs.frame_tokens, inputs.state, inputs.instruction_ids, num_steps=10)
+    expected = raw[0].numpy() * policy.normalizer.action.std + policy.normalizer.action.mean
+    assert np.allclose(chunk, expected, atol=1e-5)
+
+
+def test_select_action_replans_every_n_action_steps(run_dir):
+    policy = load_policy(run_dir, n_action_steps=4)
+    calls = []
+    original = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda obs: calls.append(1) or original(obs)
+    torch.manual_seed(0)
+    first = [policy.select_action(_obs()) for _ in range(4)]
+    assert len(calls) == 1
+    policy.select_action(_obs())
+    assert len(calls) == 2
+    policy.reset()
+    torch.manual_seed(0)
+    again = [policy.select_action(_obs()) for _ in range(4)]
+    assert all(np.array_equal(a, b) for a, b in zip(first, again))  # reset empties the queue
+    policy.select_action(_obs())
+    with pytest.raises(ShapeError, match="reset"):
+        policy.select_action(_obs(batch=3))  # queued single-env actions must not leak into a vector env
+    policy.reset()
+    assert policy.select_action(_obs(batch=3)).shape == (3, 7)
+
+
+def test_bad_observations_and_paths_raise_typed_errors(run_dir, tmp_path):
+    policy = load_policy(run_dir)
+    with pytest.raises(ShapeError, match="agent_pos"):
+        policy.predict_action_chunk({"agent_pos": np.zeros(6, np.float32), "pixels": _obs()["pixels"]})
+    with pytest.raises(ShapeError, match="camera 'front'"):
+        policy.predict_action_chunk({"agent_pos": np.zeros(7, np.float32), "pixels": {}})
+    with pytest.raises(ShapeError, match="uint8"):
+        policy.predict_action_chunk({"agent_pos": np.zeros(7, np.float32),
+                                     "pixels": {"front": np.zeros((96, 96, 3), np.float32)}})
+    with pytest.raises(CheckpointNotFound):
+        load_policy(tmp_path / "missing")
+    broken = tmp_path / "broken"
+    import shutil
+
+    shutil.copytree(run_dir / "checkpoints", broken / "checkpoints")
+    ck = resolve_checkpoint(broken)
+    (ck / "tokenizer.safetensors").write_bytes(b"garbage")
+    with pytest.raises(CheckpointCorrupt):
+        load_policy(broken)
+
+
+def test_policy_drives_a_gymnasium_rollout(run_dir):
+    policy = load_policy(run_dir)
+    env = gym.make("MecoStackCubes-v0")
+    obs, info = env.reset(seed=0)
+    policy.reset()
+    low, high = env.action_space.low, env.action_space.high
+    for _ in range(12):
+        action = policy.select_action(obs)
+        assert action.shape == (7,) and action.dtype == np.float32 and np.all(np.isfinite(action))
+        obs, reward, terminated, truncated, info = env.step(np.clip(action, low, high))
+        assert {"is_success", "progress", "corrections"} <= set(info)
+        if terminated or truncated:
+            break
+    env.close()
