@@ -165,6 +165,7 @@ class _Motor:
     last_command_s: float = 0.0
     zero_offset_rad: float = 0.0
     torque_override_nm: float | None = None
+    position_override_rad: float | None = None
     feedback_drop_p: float = 0.0
     command_drop_p: float = 0.0
     history: deque = field(default_factory=lambda: deque(maxlen=_HISTORY))
@@ -476,11 +477,14 @@ class VirtualArm:
             torque = float(self.data.actuator_force[motor.actuator])
         if motor.torque_override_nm is not None:
             torque = motor.torque_override_nm
+        position = self._motor_angle(motor.motor_id) - motor.zero_offset_rad
+        if motor.position_override_rad is not None:
+            position = motor.position_override_rad
         r = motor.ranges
         return MotorFeedback(
             motor_id=motor.motor_id,
             error_code=motor.error,
-            position_rad=float(np.clip(self._motor_angle(motor.motor_id) - motor.zero_offset_rad, -r.p_max_rad, r.p_max_rad)),
+            position_rad=float(np.clip(position, -r.p_max_rad, r.p_max_rad)),
             velocity_rad_s=float(np.clip(velocity, -r.v_max_rad_s, r.v_max_rad_s)),
             torque_nm=float(np.clip(torque, -r.t_max_nm, r.t_max_nm)),
             temp_mos_c=self.config.temp_mos_c,
@@ -650,6 +654,12 @@ class VirtualArm:
         """Report ``torque_nm`` instead of the physics torque (None restores)."""
         with self._lock:
             self._select([motor_id])[0].torque_override_nm = torque_nm
+
+    def override_position_reading(self, motor_ids: Iterable[int] | None, position_rad: float | None) -> None:
+        """Report ``position_rad`` for the given motors (all if None) instead of the physics (None restores)."""
+        with self._lock:
+            for motor in self._select(motor_ids):
+                motor.position_override_rad = position_rad
 
     def inject_bus_off(self) -> None:
         """Put a bus-off error frame (SocketCAN error class) on the bus."""

@@ -1,0 +1,434 @@
+"""Run a policy on the ARX-R5 over CAN: ``python -m drivers.run_arm``.
+
+The loop is the env's loop with hardware behind it: read the camera and the
+arm state, build the same observation dict as `meco_envs` (one formatter,
+`meco_envs.observations.format_observation`), ask the policy for an action
+(six joint targets in rad + gripper width in m) and stream it to the driver.
+
+    python -m drivers.run_arm --can can0 --policy runs/stack --camera 0 --task stack --home
+    python -m drivers.run_arm --can sim --policy scripted:home-wave --task stack
+    python -m drivers.run_arm --can can0 --dry-run          # read and print state, no torque
+
+``--can sim`` runs a virtual arm (MuJoCo physics behind emulated motors on
+python-can's virtual bus; the task scene when ``--task`` is given) in the same
+process and renders its camera. Policy sources: a run folder for
+`meco_policy.load_policy`, ``scripted:home-wave``, or ``--trajectory file.npy``
+(T, 7). Every expected failure (no CAN interface, no camera, no checkpoint, a
+safety stop) ends with one line on stderr and a non-zero exit code.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # one clear error line instead of V4L2 warnings
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import uuid  # noqa: E402
+from dataclasses import dataclass, replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, Protocol  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from drivers.arm import ArxR5  # noqa: E402
+from drivers.config import ArmConfig, BusConfig  # noqa: E402
+from drivers.errors import ConfigError, DriverError, SafetyViolation, SourceError  # noqa: E402
+from drivers.safety import FaultRule, SignalStop  # noqa: E402
+from robots.arx_r5 import GRIPPER_STROKE_M, HOME_QPOS_RAD, JOINT_NAMES  # noqa: E402
+
+LOG = logging.getLogger("drivers.run_arm")
+
+EXIT_OK = 0
+EXIT_ERROR = 2
+EXIT_SAFETY_STOP = 3
+SCRIPTED_PREFIX = "scripted:"
+HOME_SPEED_RAD_S = 0.3
+MAX_START_DISTANCE_FROM_HOME_RAD = 0.3
+
+
+# -- policy sources ------------------------------------------------------------------
+class ActionSource(Protocol):
+    """What the loop needs from a policy."""
+
+    def reset(self) -> None: ...
+    def select_action(self, obs: dict[str, Any]) -> np.ndarray: ...
+
+
+class EndOfTrajectory(Exception):
+    """A scripted source has no more actions (the episode is complete)."""
+
+
+class TrajectorySource:
+    """Replays a fixed (T, 7) action array, one row per control step.
+
+    Args:
+        actions: float (T, 7): six joint targets (rad) + gripper width (m).
+    """
+
+    def __init__(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions, dtype=np.float32)
+        if actions.ndim != 2 or actions.shape[1] != 7 or actions.shape[0] == 0:
+            raise SourceError(f"trajectory must have shape (T, 7) with T >= 1, got {actions.shape}")
+        if not np.all(np.isfinite(actions)):
+            raise SourceError("trajectory contains non-finite values")
+        self.actions = actions
+        self._step = 0
+
+    def reset(self) -> None:
+        self._step = 0
+
+    def select_action(self, obs: dict[str, Any]) -> np.ndarray:
+        if self._step >= len(self.actions):
+            raise EndOfTrajectory
+        action = self.actions[self._step]
+        self._step += 1
+        return action
+
+
+def home_wave(hz: float, duration_s: float = 6.0) -> np.ndarray:
+    """Scripted trajectory from home: waves joint1 and the wrist, opens and closes the gripper.
+
+    Returns:
+        float32 (T, 7) actions at ``hz``.
+    """
+    t = np.arange(int(round(duration_s * hz))) / hz
+    ramp = np.minimum(1.0, t / 1.0)[:, None]  # ease in from the home pose over 1 s
+    wave = np.sin(2 * np.pi * t / 3.0)[:, None]
+    amplitude = np.array([0.4, 0.15, -0.15, 0.3, 0.4, 0.5])
+    q = HOME_QPOS_RAD + ramp * wave * amplitude
+    width = 0.5 * GRIPPER_STROKE_M * (1.0 + 0.6 * np.cos(2 * np.pi * t / 3.0))
+    return np.column_stack([q, width]).astype(np.float32)
+
+
+SCRIPTS = {"home-wave": home_wave}
+
+
+def load_source(policy: str | None, trajectory: Path | None, hz: float) -> ActionSource:
+    """Build the action source named on the command line.
+
+    Raises:
+        SourceError: Unknown script, unreadable trajectory, missing or broken checkpoint.
+    """
+    if trajectory is not None:
+        if not trajectory.is_file():
+            raise SourceError(f"trajectory file {trajectory} does not exist")
+        try:
+            return TrajectorySource(np.load(trajectory))
+        except (OSError, ValueError) as exc:
+            raise SourceError(f"cannot read trajectory {trajectory}: {exc}") from exc
+    if policy is None:
+        raise SourceError("give --policy RUN_DIR, --policy scripted:NAME or --trajectory FILE.npy")
+    if policy.startswith(SCRIPTED_PREFIX):
+        name = policy[len(SCRIPTED_PREFIX):]
+        if name not in SCRIPTS:
+            raise SourceError(f"unknown scripted policy {name!r}; known: {sorted(SCRIPTS)}")
+        return TrajectorySource(SCRIPTS[name](hz))
+    return _load_trained_policy(Path(policy))
+
+
+def _load_trained_policy(run_dir: Path) -> ActionSource:
+    if not run_dir.exists():
+        raise SourceError(f"policy checkpoint {run_dir} does not exist")
+    try:
+        from meco_policy import load_policy
+        from meco_policy.errors import MecoPolicyError
+    except ImportError as exc:
+        raise SourceError(f"meco_policy.load_policy is not available: {exc}") from exc
+    try:
+        return load_policy(run_dir)
+    except MecoPolicyError as exc:
+        raise SourceError(f"cannot load policy from {run_dir}: {exc}") from exc
+
+
+# -- cameras and the observation source ------------------------------------------------
+class OpenCvCamera:
+    """An OpenCV capture device delivering RGB frames.
+
+    Args:
+        index: Camera index (``/dev/videoN``).
+    """
+
+    def __init__(self, index: int) -> None:
+        import cv2
+
+        self._cv2 = cv2
+        self._capture = cv2.VideoCapture(index)
+        if not self._capture.isOpened():
+            self._capture.release()
+            raise SourceError(f"cannot open camera {index} (no /dev/video{index} or it is busy)")
+        self.index = index
+
+    def read(self, height: int, width: int) -> np.ndarray:
+        """One RGB frame uint8 (H, W, 3).
+
+        Raises:
+            SourceError: The camera delivered no frame.
+        """
+        ok, frame_bgr = self._capture.read()
+        if not ok or frame_bgr is None:
+            raise SourceError(f"camera {self.index} delivered no frame")
+        frame = self._cv2.cvtColor(frame_bgr, self._cv2.COLOR_BGR2RGB)
+        return self._cv2.resize(frame, (width, height), interpolation=self._cv2.INTER_AREA)
+
+    def close(self) -> None:
+        self._capture.release()
+
+
+class ArmObservationSource:
+    """The `meco_envs.observations.ObsSource` of a driven arm: state from CAN, images from a camera.
+
+    Args:
+        arm: The running driver (``agent_pos`` comes from its motor feedback).
+        sim: The virtual arm under ``--can sim`` (renders, camera parameters, cube state), or None.
+        camera: An OpenCV camera, or None to render ``sim``'s cameras.
+    """
+
+    def __init__(self, arm: ArxR5, sim: Any | None, camera: OpenCvCamera | None) -> None:
+        if sim is None and camera is None:
+            raise ConfigError("an observation source needs a camera or a virtual arm")
+        self._arm, self._sim, self._camera = arm, sim, camera
+
+    def render_camera(self, name: str, height: int | None = None, width: int | None = None) -> np.ndarray:
+        if self._camera is not None:
+            return self._camera.read(height, width)
+        return self._sim.render(name, height, width)
+
+    def render_depth(self, name: str, height: int | None = None, width: int | None = None) -> np.ndarray:
+        if self._camera is not None:
+            raise SourceError("depth observations need a depth camera; OpenCV cameras give colour only")
+        return self._sim.render_depth(name, height, width)
+
+    def camera_params(self, name: str, height: int | None = None, width: int | None = None):
+        if self._camera is not None:
+            raise SourceError("camera parameters need a calibration; not available for OpenCV cameras")
+        return self._sim.camera_params(name, height, width)
+
+    def agent_pos(self) -> np.ndarray:
+        return self._arm.agent_pos()
+
+    def environment_state(self) -> np.ndarray:
+        if self._sim is None:
+            raise SourceError("environment_state is privileged simulator state; not available on hardware")
+        return self._sim.environment_state()
+
+
+# -- the run -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunConfig:
+    """Parsed command line (defaults live in `build_parser`)."""
+
+    can: str
+    interface: str
+    bitrate: int
+    policy: str | None
+    trajectory: Path | None
+    camera: int | None
+    task: str | None
+    randomized: bool
+    seed: int
+    hz: float
+    max_seconds: float
+    dry_run: bool
+    home: bool
+    obs_type: str
+    cameras: tuple[str, ...]
+    image_size: int
+    shutdown_damping_s: float | None
+
+
+class EpisodeResult(dict):
+    """Summary of one episode (printed as ``key: value`` lines)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m drivers.run_arm", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--can", default="can0", help="CAN channel (e.g. can0), or 'sim' for the virtual arm")
+    parser.add_argument("--interface", default="socketcan", help="python-can interface for a real bus")
+    parser.add_argument("--bitrate", type=int, default=1_000_000)
+    parser.add_argument("--policy", default=None, help="run folder, or scripted:home-wave")
+    parser.add_argument("--trajectory", type=Path, default=None, help="(T, 7) .npy of actions to replay")
+    parser.add_argument("--camera", type=int, default=None, help="OpenCV camera index (default 0; sim renders)")
+    parser.add_argument("--task", choices=("stack", "sort"), default=None)
+    parser.add_argument("--randomized", action="store_true", help="sim: randomized task scene")
+    parser.add_argument("--seed", type=int, default=0, help="sim: cube start poses / randomization")
+    parser.add_argument("--hz", type=float, default=10.0, help="policy rate (Hz); the envs run at 10 Hz")
+    parser.add_argument("--max-seconds", type=float, default=30.0)
+    parser.add_argument("--dry-run", action="store_true", help="read and print state; motors stay disabled")
+    parser.add_argument("--home", action="store_true", help="move slowly to the home pose first")
+    parser.add_argument("--obs-type", default="pixels_agent_pos")
+    parser.add_argument("--cameras", default="front", help="comma-separated camera names of the observation")
+    parser.add_argument("--image-size", type=int, default=96)
+    parser.add_argument("--shutdown-damping-s", type=float, default=None, help="override the 2 s shutdown damping")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    return parser
+
+
+def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
+    ns = build_parser().parse_args(argv)
+    if not ns.hz > 0 or not ns.max_seconds > 0:
+        raise ConfigError(f"--hz and --max-seconds must be > 0, got {ns.hz} and {ns.max_seconds}")
+    cfg = RunConfig(
+        can=ns.can, interface=ns.interface, bitrate=ns.bitrate, policy=ns.policy, trajectory=ns.trajectory,
+        camera=ns.camera, task=ns.task, randomized=ns.randomized, seed=ns.seed, hz=ns.hz,
+        max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
+        cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
+        shutdown_damping_s=ns.shutdown_damping_s,
+    )
+    return cfg, ns.verbose
+
+
+def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
+    """Driver configuration of a run (only what the command line changes)."""
+    interface = "virtual" if run.can == "sim" else run.interface
+    cfg = ArmConfig(bus=BusConfig(interface=interface, channel=channel, bitrate=run.bitrate), send_torque=not run.dry_run)
+    if run.shutdown_damping_s is not None:
+        cfg = replace(cfg, shutdown_damping_s=run.shutdown_damping_s)
+    return cfg
+
+
+def dry_run(arm: ArxR5, seconds: float, out=sys.stdout) -> EpisodeResult:
+    """Print the measured state at 2 Hz without sending torque."""
+    end_s = time.monotonic() + seconds
+    while time.monotonic() < end_s:
+        s = arm.state()
+        joints = " ".join(f"{n}={q:+.3f}" for n, q in zip(JOINT_NAMES, s.q_rad))
+        errors = ",".join(sorted({c.name for c in s.motor_errors.values()}))
+        print(f"{joints} gripper={s.gripper_width_m:.4f}m motors={errors}", file=out, flush=True)
+        time.sleep(0.5)
+    return EpisodeResult(mode="dry-run", bus=arm.bus.stats())
+
+
+def run_episode(run: RunConfig, arm: ArxR5, source: ActionSource, obs_source: ArmObservationSource, sim: Any | None) -> EpisodeResult:
+    """Stream the policy's actions at ``run.hz`` until the source ends, success, time-out or a stop."""
+    from meco_envs.observations import ObsConfig, format_observation
+    from meco_envs.tasks import INSTRUCTIONS
+
+    obs_config = ObsConfig(run.obs_type, run.cameras, run.image_size, run.image_size)
+    period_s = 1.0 / run.hz
+    source.reset()
+    steps, reason = 0, "max-seconds"
+    t0 = time.monotonic()
+    next_s = t0
+    while time.monotonic() - t0 < run.max_seconds:
+        if arm.fault is not None:
+            reason = f"safety stop: {arm.fault.message}"
+            break
+        obs = format_observation(obs_source, obs_config)
+        if run.task is not None:
+            obs["task"] = INSTRUCTIONS[run.task]
+        try:
+            action = np.asarray(source.select_action(obs), dtype=float).reshape(-1)
+        except EndOfTrajectory:
+            reason = "trajectory complete"
+            break
+        if action.shape != (7,):
+            raise SourceError(f"policy action must have shape (7,), got {action.shape}")
+        arm.set_target(action[:6], float(action[6]))
+        steps += 1
+        metrics = sim.task_metrics() if sim is not None else None
+        if metrics is not None and metrics.is_success:
+            reason = "task success"
+            break
+        next_s += period_s
+        time.sleep(max(0.0, next_s - time.monotonic()))
+    metrics = sim.task_metrics() if sim is not None else None
+    return EpisodeResult(
+        mode="policy", steps=steps, seconds=round(time.monotonic() - t0, 2), end=reason,
+        success=None if metrics is None else metrics.is_success,
+        progress=None if metrics is None else metrics.progress,
+    )
+
+
+def check_start_pose(arm: ArxR5, home_first: bool) -> None:
+    """Policies start from home: move there slowly, or refuse when far from it."""
+    if home_first:
+        arm.move_to(HOME_QPOS_RAD, speed_rad_s=HOME_SPEED_RAD_S, timeout_s=30.0)
+        return
+    distance = float(np.max(np.abs(arm.state().q_rad - HOME_QPOS_RAD)))
+    if distance > MAX_START_DISTANCE_FROM_HOME_RAD:
+        raise SafetyViolation(
+            f"arm is {distance:.2f} rad from the home pose the policy starts from; pass --home to move there slowly"
+        )
+
+
+def execute(run: RunConfig, out=sys.stdout) -> EpisodeResult:
+    """Set everything up, run, and tear down in the safe order (damping, disable, close)."""
+    wants_policy = run.policy is not None or run.trajectory is not None
+    source = load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
+    sim = None
+    camera = None
+    channel = run.can
+    try:
+        if run.can == "sim":
+            from drivers.virtual_arm import VirtualArm, VirtualArmConfig
+
+            channel = f"sim-{uuid.uuid4().hex[:8]}"
+            sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized, seed=run.seed))
+            sim.start()
+        needs_camera = source is not None and "pixels" in run.obs_type
+        if needs_camera and (run.camera is not None or sim is None):
+            camera = OpenCvCamera(0 if run.camera is None else run.camera)
+        return _drive(run, arm_config_for(run, channel), source, sim, camera, out)
+    finally:
+        if camera is not None:
+            camera.close()
+        if sim is not None:
+            sim.stop()
+
+
+def _drive(run: RunConfig, config: ArmConfig, source: ActionSource | None, sim: Any, camera: Any, out) -> EpisodeResult:
+    with ArxR5(config) as arm:
+        with SignalStop(lambda name: arm.request_damping(f"{name} received", FaultRule.SIGNAL)):
+            if run.dry_run:
+                return dry_run(arm, run.max_seconds, out)
+            check_start_pose(arm, run.home)
+            if source is None:
+                return EpisodeResult(mode="home", q_rad=np.round(arm.state().q_rad, 3).tolist())
+            result = run_episode(run, arm, source, ArmObservationSource(arm, sim, camera), sim)
+            stats = arm.loop_stats()
+            periods = stats.periods_s
+            result.update(
+                loop_hz=round(1.0 / periods.mean(), 1) if periods.size else None,
+                loop_p99_period_error_ms=round(float(np.percentile(np.abs(periods - config.period_s), 99)) * 1e3, 3) if periods.size else None,
+                missed_feedback_cycles=stats.missed_feedback_cycles,
+                fault=None if arm.fault is None else f"{arm.fault.rule.value}: {arm.fault.message}",
+                final_mode=arm.mode.value,
+            )
+            return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    try:
+        run, verbose = parse_args(argv)
+    except ConfigError as exc:
+        print(f"run_arm: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from meco_envs.errors import MecoEnvError
+
+    try:
+        result = execute(run)
+    except MecoEnvError as exc:
+        print(f"run_arm: error: simulated scene: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except SafetyViolation as exc:
+        print(f"run_arm: safety stop: {exc}", file=sys.stderr)
+        return EXIT_SAFETY_STOP
+    except DriverError as exc:
+        print(f"run_arm: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    for key, value in result.items():
+        print(f"{key}: {value}")
+    if str(result.get("end", "")).startswith("safety stop") or result.get("fault"):
+        return EXIT_SAFETY_STOP
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""ArxR5 driver on the virtual arm: start-up handshake and refusals, closed-loop tracking, gripper, dry run, shutdown."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import pytest
+
+from drivers.arm import ALL_MOTOR_IDS, ArxR5, ControlMode
+from drivers.damiao import MotorError
+from drivers.errors import NotConnected, SafetyViolation, StartupError, TargetError
+from drivers.virtual_arm import VirtualArm, VirtualArmConfig
+from robots.arx_r5 import GRIPPER_STROKE_M, HOME_QPOS_RAD
+
+from _driver_helpers import SIM_COMM_TIMEOUT_S, arm_config, wait_for
+
+
+def test_start_enables_every_motor_and_reads_state(arm, sim):
+    assert arm.mode is ControlMode.ACTIVE and arm.fault is None
+    assert all(sim.motor_enabled().values())
+    state = arm.state()
+    np.testing.assert_allclose(state.q_rad, sim.joint_positions(), atol=2e-3)
+    assert state.gripper_width_m == pytest.approx(sim.gripper_width(), abs=1e-3)
+    assert set(state.motor_errors.values()) == {MotorError.ENABLED}
+    obs = arm.agent_pos()
+    assert obs.dtype == np.float32 and obs.shape == (7,)
+
+
+def test_start_refuses_when_every_position_reads_zero(channel, gravity_model):
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
+        sim.override_position_reading(None, 0.0)  # encoders report nothing but zeros
+        arm = ArxR5(arm_config(channel), gravity_model=gravity_model)
+        with pytest.raises(StartupError, match="every motor position reads 0"):
+            arm.start()
+        assert wait_for(lambda: not any(sim.motor_enabled().values()))  # left disabled
+        assert sim.stats().mit_frames == 0  # never commanded torque
+
+
+def test_start_refuses_a_motor_in_fault(channel, gravity_model):
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
+        sim.inject_error(4, MotorError.ROTOR_OVER_TEMPERATURE)  # persists through clear-error
+        arm = ArxR5(arm_config(channel, startup_timeout_s=0.3), gravity_model=gravity_model)
+        with pytest.raises(StartupError, match=r"4 \(joint3\): ROTOR_OVER_TEMPERATURE"):
+            arm.start()
+        assert wait_for(lambda: not any(sim.motor_enabled().values()))
+
+
+def test_start_clears_a_stale_lost_communication_error(channel, gravity_model):
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
+        sim.inject_error(2, MotorError.LOST_COMMUNICATION, persistent=False)  # left over from a previous run
+        with ArxR5(arm_config(channel), gravity_model=gravity_model) as arm:
+            assert arm.mode is ControlMode.ACTIVE
+
+
+def test_start_names_the_motors_that_do_not_answer(channel, gravity_model):
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
+        sim.drop_feedback([7, 8])
+        arm = ArxR5(arm_config(channel, startup_timeout_s=0.3), gravity_model=gravity_model)
+        with pytest.raises(NotConnected, match=r"7 \(joint6\), 8 \(gripper\) did not answer"):
+            arm.start()
+
+
+def test_missing_interface_is_a_clear_not_connected_error(gravity_model):
+    arm = ArxR5(arm_config("x").__class__(bus=arm_config("x").bus.__class__(interface="no_such_interface")),
+                gravity_model=gravity_model)
+    with pytest.raises(NotConnected, match="cannot open CAN interface 'no_such_interface'"):
+        arm.start()
+
+
+def test_closed_loop_tracking_on_the_virtual_arm(arm, sim):
+    """Track a 0.25 Hz sine on all six joints (peak 0.47 rad/s) streamed at 50 Hz.
+
+    Stated tolerance, measured on the true physics state after 0.5 s:
+    joints 1-3 within 0.06 rad, wrist joints 4-6 within 0.12 rad (their MJCF
+    viscous damping of 5 N m s/rad against kp 30/20 costs ~0.08 rad of lag at this
+    speed), RMS over all joints within 0.06 rad; and at rest, 0.6 s after the
+    last target, within 0.005 rad (gravity feed-forward leaves no sag).
+    """
+    amplitude = np.array([0.3, 0.25, 0.25, 0.3, 0.3, 0.3])
+    t0 = time.monotonic()
+    errors = []
+    while (t := time.monotonic() - t0) < 2.5:
+        q_ref = HOME_QPOS_RAD + amplitude * np.sin(2 * np.pi * 0.25 * t)
+        arm.set_target(q_ref, gripper_width_m=0.04)
+        if t > 0.5:
+            errors.append(sim.joint_positions() - q_ref)
+        time.sleep(0.02)
+    errors = np.abs(np.array(errors))
+    assert len(errors) > 50
+    assert errors[:, :3].max() <= 0.06, errors.max(axis=0)
+    assert errors[:, 3:].max() <= 0.12, errors.max(axis=0)
+    assert np.sqrt(np.mean(errors**2)) <= 0.06
+    arm.set_target(q_ref, gripper_width_m=0.04)
+    time.sleep(0.6)  # the watchdog holds the last target (hold stage; damping comes later)
+    np.testing.assert_allclose(sim.joint_positions(), q_ref, atol=0.005)
+    assert arm.fault is None
+
+
+def test_gravity_feed_forward_removes_the_sag(channel, gravity_model):
+    sag = {}
+    for ff in (True, False):
+        with VirtualArm(VirtualArmConfig(channel=f"{channel}-{ff}", comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
+            config = arm_config(f"{channel}-{ff}", gravity_ff=ff, gain_ramp_s=0.3)
+            with ArxR5(config, gravity_model=gravity_model if ff else None) as arm:
+                for _ in range(25):
+                    arm.set_target(HOME_QPOS_RAD)
+                    time.sleep(0.02)
+                sag[ff] = np.abs(sim.joint_positions() - HOME_QPOS_RAD).max()
+    assert sag[True] < 0.003
+    # Without it, joint3 (5.4 N m of gravity at home against kp 70) sags by about 5.4 / 70 = 0.08 rad.
+    assert sag[False] > 0.05
+
+
+def test_gripper_width_maps_to_the_motor_and_back(arm, sim):
+    for width in (0.02, 0.07):
+        for _ in range(40):
+            arm.set_target(HOME_QPOS_RAD, gripper_width_m=width)
+            time.sleep(0.02)
+        assert sim.gripper_width() == pytest.approx(width, abs=2e-3)
+        assert arm.state().gripper_width_m == pytest.approx(width, abs=2e-3)
+    # Width 0.07 m is 0.07 / 0.088 * 5.03 = 4.001 rad at the motor.
+    assert sim.last_commands()[8].position_rad == pytest.approx(0.07 / GRIPPER_STROKE_M * 5.03, abs=1e-3)
+
+
+def test_gripper_target_is_clamped_to_the_stroke(arm, sim):
+    for _ in range(30):
+        arm.set_target(HOME_QPOS_RAD, gripper_width_m=0.5)
+        time.sleep(0.02)
+    assert max(c.position_rad for _, c in sim.command_history(8)) <= 5.03 + 1e-3
+
+
+def test_target_shape_is_checked(arm):
+    with pytest.raises(TargetError, match=r"shape \(6,\)"):
+        arm.set_target(np.zeros(7))
+
+
+def test_move_to_reaches_the_goal_slowly(arm, sim):
+    goal = HOME_QPOS_RAD + np.array([0.3, 0.0, 0.1, 0.0, -0.2, 0.0])
+    t0 = time.monotonic()
+    error = arm.move_to(goal, speed_rad_s=1.0, tolerance_rad=0.02, timeout_s=5.0)
+    assert error <= 0.02 and time.monotonic() - t0 >= 0.3 / 1.0
+    velocities = np.diff([c.position_rad for _, c in sim.command_history(1)])
+    assert np.abs(velocities).max() <= 1.0 * arm.config.period_s + 1e-3
+
+
+def test_dry_run_never_enables_or_commands(channel, sim, gravity_model):
+    with ArxR5(arm_config(channel, send_torque=False), gravity_model=gravity_model) as arm:
+        assert arm.mode is ControlMode.MONITOR
+        time.sleep(0.1)
+        np.testing.assert_allclose(arm.state().q_rad, sim.joint_positions(), atol=0.01)
+        with pytest.raises(SafetyViolation, match="dry run"):
+            arm.set_target(HOME_QPOS_RAD)
+    assert not any(sim.motor_enabled().values())
+    assert sim.stats().mit_frames == 0
+
+
+def test_shutdown_damps_for_the_configured_time_then_disables(channel, sim, gravity_model, caplog):
+    caplog.set_level(logging.INFO, logger="drivers.arm")
+    arm = ArxR5(arm_config(channel, shutdown_damping_s=0.3), gravity_model=gravity_model)
+    arm.start()
+    for _ in range(10):
+        arm.set_target(HOME_QPOS_RAD)
+        time.sleep(0.02)
+    t_close = time.monotonic()
+    arm.close()
+    assert time.monotonic() - t_close >= 0.3
+    assert not any(sim.motor_enabled().values())
+    history = sim.command_history(2)
+    during = [c for t, c in history if t > t_close + 0.05]
+    assert during and all(c.kp == 0.0 for c in during)  # damping throughout the shutdown
+    assert "shutdown: damping for 0.3 s, then disable" in caplog.text
+    arm.close()  # idempotent
+    with pytest.raises(NotConnected):
+        arm.set_target(HOME_QPOS_RAD)
+
+
+def test_every_motor_answers_every_cycle(arm):
+    time.sleep(0.5)
+    stats = arm.loop_stats()
+    assert stats.cycles > 100
+    # On a shared 2-core machine some cycles see a late reply; most must not.
+    assert stats.missed_feedback_cycles <= 0.1 * stats.cycles
+    assert arm.bus.stats().decode_errors == 0
+    assert set(arm.bus.snapshot()) == set(ALL_MOTOR_IDS)
