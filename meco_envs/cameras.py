@@ -21,6 +21,11 @@ from meco_envs.errors import SceneError  # noqa: E402
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 
+# Process that created the first GL context. A forked child cannot use the
+# parent's EGL / Mesa state (its render threads do not survive the fork) and
+# would hang on its first render, so it gets a clear error instead.
+_GL_OWNER_PID: int | None = None
+
 
 def camera_id(model: mujoco.MjModel, name: str) -> int:
     """Id of camera `name`, or `SceneError` listing the cameras."""
@@ -66,8 +71,16 @@ class RendererPool:
         self._options.sitegroup[:] = 0
 
     def _get(self, height: int, width: int) -> mujoco.Renderer:
+        global _GL_OWNER_PID
         key = (int(height), int(width))
         if key not in self._renderers:
+            if _GL_OWNER_PID is not None and _GL_OWNER_PID != os.getpid():
+                raise SceneError(
+                    "this process was forked after its parent had rendered (GL state cannot "
+                    "cross a fork); create vector envs before rendering in the parent, or use "
+                    "gymnasium.make_vec(..., vector_kwargs={'context': 'spawn'})"
+                )
+            _GL_OWNER_PID = os.getpid()
             self._renderers[key] = mujoco.Renderer(self._model, height=key[0], width=key[1])
         return self._renderers[key]
 

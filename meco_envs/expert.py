@@ -58,6 +58,8 @@ SORT_GAP_M = 0.02
 POS_TOL_M = 0.01
 ROT_TOL_RAD = 0.1
 PHASE_TIMEOUT_STEPS = 25
+REPLAN_AFTER_STEPS = 10
+"""Control steps to wait after the last move for success before planning again."""
 
 
 def topdown_pose(pos_m: np.ndarray, finger_yaw_rad: float) -> np.ndarray:
@@ -205,6 +207,12 @@ class ScriptedExpert:
         self._last_width = None
         self._new_offsets()
         self._moves = self.plan()
+        self._idle_steps = 0
+
+    def _replan(self) -> None:
+        """Plan again from the current state (the goal was not reached after the plan ran out)."""
+        self._moves = self.plan()
+        self._move_i, self._phase_i, self._phase_steps, self._idle_steps = 0, 0, 0, 0
 
     def _new_offsets(self) -> None:
         self._grasp_jitter = self._rng.normal(0.0, OFFSET_NOISE_M * self.noise, 2) if self.noise else np.zeros(2)
@@ -223,6 +231,10 @@ class ScriptedExpert:
         """
         if self._moves is None:
             self._start()
+        elif self.done:
+            self._idle_steps += 1
+            if self._idle_steps > REPLAN_AFTER_STEPS and not self.env.evaluate_state().is_success:
+                self._replan()
         goal, speed = self._phase_goal()
         self._pose_cmd = step_pose(self._pose_cmd, goal, speed * self.dt, ANGULAR_SPEED_RAD_S * self.dt)
         result = self.ik.solve(self._pose_cmd, self._q_cmd, max_iters=40, restarts=0)
@@ -366,7 +378,7 @@ class StackExpert(ScriptedExpert):
                 target_xy=lambda u=base: self._pos(u)[:2],
                 support_z=lambda u=under: float(self._pos(u)[2] + self._half(u)),
                 place_yaw=lambda u=base: nearest_face_yaw(
-                    cube_yaw(self._poses()[u, 3:]), self._yaw_of(self._pose_cmd)),
+                    cube_yaw(self._poses()[u, 3:]), neutral_finger_yaw(self._pos(u)[:2])),
                 placed=lambda c=cube, u=under: resting_on(c, u, self.env.probe.cube_state(self.env.data)),
             ))
         return moves
@@ -425,11 +437,16 @@ class SortExpert(ScriptedExpert):
                 cube=k,
                 target_xy=lambda k=k: self._pos(anchor)[:2] + np.array([0.0, offsets[k]]),
                 support_z=lambda: 0.0,
-                place_yaw=lambda k=k: nearest_face_yaw(0.0, self._yaw_of(self._pose_cmd)),
+                # Fingers along world x, so they never reach between neighbours of the line.
+                place_yaw=lambda k=k: self._line_place_yaw(k, anchor, offsets),
                 placed=lambda k=k: self._sorted_with_anchor(k, anchor, sizes),
             )
             for k in order
         ]
+
+    def _line_place_yaw(self, k: int, anchor: int, offsets: dict[int, float]) -> float:
+        target = self._pos(anchor)[:2] + np.array([0.0, offsets[k]])
+        return float(np.pi * np.round(neutral_finger_yaw(target) / np.pi))
 
     def _sorted_with_anchor(self, k: int, anchor: int, sizes: np.ndarray) -> bool:
         """Whether cube k sits in line with the anchor (x within tolerance, right side, on table)."""
