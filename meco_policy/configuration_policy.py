@@ -67,7 +67,9 @@ class TrainConfig:
         ckpt_every: steps between checkpoints (one is always written at the end).
         keep_checkpoints: how many step checkpoints to keep on disk.
         holdout_episodes: fraction of episodes held out for validation (action MSE, video PSNR).
-        tokenizer_steps: tokenizer training steps when the tokenizer is missing.
+        tokenizer_steps: tokenizer training steps when the tokenizer is missing (about 0.2 s each at
+            batch 16 on 2 cores for the tiny tokenizer, so the default costs ~4 min once per dataset).
+        tokenizer_batch_size: frames per tokenizer step.
         device: "auto" (CUDA if available), "cpu" or "cuda".
         num_threads: torch CPU threads per process; 0 means cores / processes.
     """
@@ -92,7 +94,8 @@ class TrainConfig:
     ckpt_every: int = 500
     keep_checkpoints: int = 2
     holdout_episodes: float = 0.1
-    tokenizer_steps: int = 1500
+    tokenizer_steps: int = 1000
+    tokenizer_batch_size: int = 16
     device: str = "auto"
     num_threads: int = 0
 

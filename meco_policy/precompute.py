@@ -292,7 +292,8 @@ def _sample_frames(dataset_dir: Path, camera: str, max_frames: int, seed: int) -
     return np.concatenate(frames)
 
 
-def ensure_tokenizer(dataset_dir: Path, model_cfg, camera: str, steps: int, seed: int, quiet: bool = False) -> Path:
+def ensure_tokenizer(dataset_dir: Path, model_cfg, camera: str, steps: int, seed: int, batch_size: int = 16,
+                     quiet: bool = False) -> Path:
     """Train and save the dataset's video tokenizer unless it exists; returns its folder."""
     from meco_policy.tokenizer import train_tokenizer
 
@@ -304,7 +305,7 @@ def ensure_tokenizer(dataset_dir: Path, model_cfg, camera: str, steps: int, seed
         raise CacheError(f"dataset frames are {frames.shape[1:3]}, the tokenizer expects "
                          f"{tuple(model_cfg.tokenizer.image_hw)} (set tokenizer.image_hw or re-collect)")
     log = None if quiet else (lambda s, loss: print(f"tokenizer step {s}: mse {loss:.4f}"))
-    tok = train_tokenizer(frames, model_cfg.tokenizer, steps=steps, seed=seed, log=log)
+    tok = train_tokenizer(frames, model_cfg.tokenizer, steps=steps, batch_size=batch_size, seed=seed, log=log)
     tmp = folder.with_name(folder.name + ".tmp")
     tok.save(tmp)
     tmp.replace(folder)

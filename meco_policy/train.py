@@ -375,7 +375,8 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     camera = PolicyConfig().camera
     if info.is_main:
         precompute.ensure_dataset(dataset, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
-        precompute.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed, quiet=quiet)
+        precompute.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
+                                    cfg.tokenizer_batch_size, quiet=quiet)
         precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
     _barrier(info)
     tok_dir = precompute.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)

@@ -73,3 +73,20 @@ def test_write_video_rejects_empty(tmp_path):
         write_video(tmp_path / "x.mp4", [])
     write_video(tmp_path / "x.mp4", [np.zeros((8, 8, 3), np.uint8)] * 3)
     assert (tmp_path / "x.mp4").stat().st_size > 0
+
+
+def test_evaluate_cli_on_a_trained_checkpoint_writes_the_four_metrics(tmp_path):
+    from _policy_fixtures import small_train_config, write_synthetic_dataset
+
+    from meco_policy.evaluate import main
+    from meco_policy.train import train
+
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=40)
+    run = train(small_train_config(dataset, tmp_path / "run", steps=4), quiet=True).run_dir
+    main(["--ckpt", str(run), "--env", "MecoStackCubes-v0", "--episodes", "2", "--max-steps", "10",
+          "--videos", "1", "--seed", "7"])
+    saved = json.loads((run / "eval" / "MecoStackCubes-v0" / "results.json").read_text())
+    assert {"success_rate", "progress_rate", "corrections", "completion_time"} <= set(saved)
+    assert [e["seed"] for e in saved["episodes"]] == [7, 8]
+    assert all(0.0 <= p <= 100.0 for p in saved["progress_rate"]["per_episode"])
+    assert len(list((run / "eval" / "MecoStackCubes-v0").glob("*.mp4"))) == 1

@@ -1,0 +1,52 @@
+"""Ablation sweep (smoke budget), its metrics and CI table; the depth probe; the README report."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from _policy_fixtures import SMALL_MODEL, write_synthetic_dataset
+from meco_policy.ablate import AblateConfig, ablate, mean_ci95, psnr, ssim
+
+
+def test_psnr_ssim_and_ci_against_hand_values():
+    a = torch.zeros(1, 3, 16, 16)
+    b = torch.full((1, 3, 16, 16), 0.1)
+    assert float(psnr(a, b)) == pytest.approx(20.0, abs=1e-4)  # mse 0.01 -> 20 dB
+    img = torch.rand(2, 3, 24, 24, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(ssim(img, img), torch.ones(2), atol=1e-5)
+    noisy = (img + 0.2 * torch.randn(img.shape, generator=torch.Generator().manual_seed(1))).clamp(0, 1)
+    assert float(ssim(img, noisy).max()) < 0.9
+    m, h = mean_ci95([1.0, 2.0, 3.0])
+    assert m == pytest.approx(2.0) and h == pytest.approx(4.303 * 1.0 / np.sqrt(3), rel=1e-4)
+    assert mean_ci95([5.0]) == (5.0, 0.0)
+
+
+@pytest.mark.timeout(240)
+def test_smoke_sweep_and_depth_probe_and_report(tmp_path):
+    from meco_policy.depth_probe import main as probe_main
+    from meco_policy.report import main as report_main
+
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=4, length=40)
+    cfg = AblateConfig(variants="fastwam,meco", seeds="0", dataset=str(dataset), steps=3, batch_size=4,
+                       model_overrides=json.dumps(SMALL_MODEL), tokenizer_steps=4, eval_episodes=1,
+                       eval_workers=1, eval_max_steps=4, windows=6, out=str(tmp_path / "abl"))
+    out = ablate(cfg)
+    assert [r["variant"] for r in out["runs"]] == ["fastwam", "meco"]
+    for r in out["runs"]:
+        assert np.isfinite(r["video_psnr"]) and 0 < r["video_psnr"] < 60 and -1 <= r["video_ssim"] <= 1
+        assert r["action_mse_x10"] > 0 and r["windows"] == 6 and r["sr_clean"] == 0.0
+    assert "| fastwam | 1 |" in out["table_markdown"] and (tmp_path / "abl" / "ablation.md").is_file()
+
+    runs = [str(tmp_path / "abl" / "fastwam" / "s0"), str(tmp_path / "abl" / "meco" / "s0")]
+    probe = probe_main(["--runs", *runs, "--steps", "20", "--every", "8", "--out", str(tmp_path / "probe.json")])
+    assert [r["variant"] for r in probe["runs"]] == ["fastwam", "meco"]
+    assert all(r["rmse_m"] > 0 and r["test_frames"] > 0 for r in probe["runs"])
+
+    readme = tmp_path / "README.md"
+    readme.write_text("# Title\n\n<!-- meco-results:start -->\nold\n<!-- meco-results:end -->\n\nTail\n")
+    report_main(["--runs", *runs, "--readme", str(readme), "--ablation", str(tmp_path / "abl" / "ablation.json"),
+                 "--depth-probe", str(tmp_path / "probe.json")])
+    text = readme.read_text()
+    assert "old" not in text and text.endswith("Tail\n") and "| MecoStackCubes-v0 | meco" in text
+    assert "Depth probe" in text and "### Ablation" in text
