@@ -76,7 +76,7 @@ def slot_mask(layout: SlotLayout, read_edge: bool, future_geo_reads_video_action
         bool tensor (S, S), True = may attend.
     """
     n = len(layout.slots)
-    mask = torch.zeros(n, n, dtype=torch.bool)
+    mask = torch.zeros(n, n, dtype=torch.bool, device="cpu")  # explicit: also under a meta-device context
     for i, q in enumerate(layout.slots):
         for j, k in enumerate(layout.slots):
             mask[i, j] = (
@@ -95,7 +95,7 @@ def token_mask(layout: SlotLayout, read_edge: bool, future_geo_reads_video_actio
     Returns:
         bool tensor (T, T), True = may attend.
     """
-    sizes = torch.tensor([s.num_tokens for s in layout.slots])
+    sizes = torch.tensor([s.num_tokens for s in layout.slots], device="cpu")
     per_slot = slot_mask(layout, read_edge, future_geo_reads_video_action)
     return per_slot.repeat_interleave(sizes, dim=0).repeat_interleave(sizes, dim=1)
 

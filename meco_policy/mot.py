@@ -73,7 +73,7 @@ class ExpertBlock(nn.Module):
         self.out = nn.Linear(attn_dim, width)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=config.norm_eps)
         hidden = int(round(width * config.ffn_ratio))
-        self.ffn = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
+        self.ffn = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
 
     def project_qkv(self, x: torch.Tensor, mod: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Queries, keys and values of this expert's tokens.

@@ -1,0 +1,269 @@
+"""MECo-WAM by behaviour: the mask proven by perturbation, deploy-graph equality, parameter counts, overfitting."""
+
+import time
+
+import pytest
+import torch
+
+from meco_policy.configuration_meco import MecoConfig
+from meco_policy.errors import ShapeError
+from meco_policy.modeling_meco import MecoWAM, NetworkInputs, TrainBatch, build_model
+
+B = 2
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # These models are tiny: one thread avoids OpenMP overhead and contention with other jobs on 2 cores.
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _inputs(model: MecoWAM, seed: int = 0) -> NetworkInputs:
+    g = torch.Generator().manual_seed(seed)
+    c = model.config
+    f, n = 1 + len(c.slots.keyframes), c.tokens_per_frame
+    geo = torch.randn(B, f, n, c.teacher.geometry_dim, generator=g) if model.network.include_geo else None
+    return NetworkInputs(video=torch.randn(B, f, n, c.latent_token_dim, generator=g),
+                         state=torch.randn(B, c.slots.state_dim, generator=g),
+                         actions=torch.randn(B, c.slots.horizon, c.slots.action_dim, generator=g),
+                         instruction_ids=torch.randint(2, 100, (B, 8), generator=g),
+                         r=torch.tensor([0.3, 0.8]), geometry=geo)
+
+
+def _batch(config: MecoConfig, batch: int = B, seed: int = 0) -> TrainBatch:
+    g = torch.Generator().manual_seed(seed)
+    f, n = 1 + len(config.slots.keyframes), config.tokens_per_frame
+    return TrainBatch(video_latents=torch.randn(batch, f, n, config.latent_token_dim, generator=g),
+                      geometry_tokens=torch.randn(batch, f, n, config.teacher.geometry_dim, generator=g),
+                      geometry_valid=torch.rand(batch, f, n, generator=g) > 0.1,
+                      state=torch.randn(batch, 7, generator=g), actions=torch.randn(batch, 32, 7, generator=g),
+                      instruction_ids=torch.randint(2, 100, (batch, 8), generator=g))
+
+
+@pytest.fixture(scope="module")
+def meco():
+    torch.manual_seed(0)
+    return build_model("tiny", "meco").eval()
+
+
+def _run(model, inputs, read_edge):
+    with torch.no_grad():
+        return model.network.denoise(inputs, read_edge)
+
+
+def _same(a, b):
+    torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+
+
+def _differs(a, b):
+    assert (a - b).abs().max() > 1e-4
+
+
+def _perturb_video_slots(inputs, first, last):
+    video = inputs.video.clone()
+    video[:, first:last + 1] += 2.0 * torch.randn_like(video[:, first:last + 1])
+    return NetworkInputs(**{**inputs.__dict__, "video": video})
+
+
+def _perturb_geo_slots(inputs, first, last):
+    geo = inputs.geometry.clone()
+    geo[:, first:last + 1] += 2.0 * torch.randn_like(geo[:, first:last + 1])
+    return NetworkInputs(**{**inputs.__dict__, "geometry": geo})
+
+
+@pytest.mark.parametrize("read_edge", [False, True])
+def test_noisy_future_video_never_reaches_actions(meco, read_edge):
+    x = _inputs(meco)
+    base, moved = _run(meco, x, read_edge), _run(meco, _perturb_video_slots(x, 1, 3), read_edge)
+    _same(moved.action_velocity, base.action_velocity)
+    _differs(moved.video_velocity, base.video_velocity)  # the perturbation is real
+    _differs(moved.geo_velocity, base.geo_velocity)  # future 4D reads video (config default)
+
+
+@pytest.mark.parametrize("read_edge", [False, True])
+def test_future_4d_slots_never_reach_video_or_actions(meco, read_edge):
+    x = _inputs(meco)
+    base, moved = _run(meco, x, read_edge), _run(meco, _perturb_geo_slots(x, 1, 3), read_edge)
+    _same(moved.action_velocity, base.action_velocity)
+    _same(moved.video_velocity, base.video_velocity)
+    _differs(moved.geo_velocity, base.geo_velocity)
+
+
+def test_g0_reaches_video_and_actions_only_through_the_read_edge(meco):
+    x = _inputs(meco)
+    moved_x = _perturb_geo_slots(x, 0, 0)
+    off, off_moved = _run(meco, x, False), _run(meco, moved_x, False)
+    _same(off_moved.action_velocity, off.action_velocity)
+    _same(off_moved.video_velocity, off.video_velocity)
+    on, on_moved = _run(meco, x, True), _run(meco, moved_x, True)
+    _differs(on_moved.action_velocity, on.action_velocity)
+    _differs(on_moved.video_velocity, on.video_velocity)
+
+
+def _anchor_outputs(out, n_patch):
+    return {"f0": out.tokens["video"][:, :n_patch], "a0": out.tokens["action"][:, :1],
+            "g0": out.tokens["geo"][:, :n_patch]}
+
+
+@pytest.mark.parametrize("read_edge", [False, True])
+def test_each_anchor_depends_only_on_itself(meco, read_edge):
+    n = meco.config.tokens_per_frame
+    x = _inputs(meco)
+    base = _anchor_outputs(_run(meco, x, read_edge), n)
+    g = torch.Generator().manual_seed(5)
+    noise = lambda t: t + torch.randn(t.shape, generator=g)  # noqa: E731
+    everything_else = NetworkInputs(
+        video=torch.cat([x.video[:, :1], noise(x.video[:, 1:])], 1), state=x.state,
+        actions=noise(x.actions), instruction_ids=x.instruction_ids, r=x.r.flip(0),
+        geometry=torch.cat([x.geometry[:, :1], noise(x.geometry[:, 1:])], 1))
+    moved = _anchor_outputs(_run(meco, everything_else, read_edge), n)
+    for name in base:
+        _same(moved[name], base[name])
+    # ...and each anchor does respond to its own input, but not to the other anchors.
+    own = {"f0": _perturb_video_slots(x, 0, 0), "g0": _perturb_geo_slots(x, 0, 0),
+           "a0": NetworkInputs(**{**x.__dict__, "state": noise(x.state)})}
+    for name, perturbed in own.items():
+        out = _anchor_outputs(_run(meco, perturbed, read_edge), n)
+        for other in base:
+            (_differs if other == name else _same)(out[other], base[other])
+
+
+def test_actions_do_read_f0_and_the_state_anchor(meco):
+    x = _inputs(meco)
+    base = _run(meco, x, False)
+    _differs(_run(meco, _perturb_video_slots(x, 0, 0), False).action_velocity, base.action_velocity)
+    _differs(_run(meco, NetworkInputs(**{**x.__dict__, "state": x.state + 1}), False).action_velocity,
+             base.action_velocity)
+
+
+def test_deployed_velocity_equals_training_velocity_with_read_edge_off(meco):
+    x = _inputs(meco)
+    train = _run(meco, x, False)
+    deployed = meco.deploy()
+    with torch.no_grad():
+        cache = deployed.prefill(x.video[:, 0], x.state, x.instruction_ids)
+        cached = deployed.action_velocity(cache, x.actions, x.r)
+        uncached = deployed.action_velocity_uncached(x.video[:, 0], x.state, x.instruction_ids, x.actions, x.r)
+        video = deployed.video_velocity(cache, x.video[:, 1:], x.r)
+    torch.testing.assert_close(cached, train.action_velocity, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(uncached, train.action_velocity, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(video, train.video_velocity, rtol=1e-5, atol=1e-5)
+
+
+def test_cached_and_uncached_chunks_agree_and_accept_latent_maps(meco):
+    deployed = meco.deploy()
+    x = _inputs(meco)
+    frame = x.video[:, 0]
+    cached = deployed.predict_actions(frame, x.state, x.instruction_ids, generator=torch.Generator().manual_seed(1))
+    uncached = deployed.predict_actions(frame, x.state, x.instruction_ids, use_cache=False,
+                                        generator=torch.Generator().manual_seed(1))
+    assert cached.shape == (B, 32, 7)
+    torch.testing.assert_close(cached, uncached, rtol=1e-4, atol=1e-4)
+    from meco_policy.tokenizer import unpatchify
+
+    latent_map = unpatchify(frame, meco.config.slots.patch_size, meco.config.latent_shape)
+    again = deployed.predict_actions(latent_map, x.state, x.instruction_ids, num_steps=10,
+                                     generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(again, cached)
+
+
+def test_predict_video_and_hidden_states(meco):
+    deployed = meco.deploy()
+    x = _inputs(meco)
+    video = deployed.predict_video(x.video[:, 0], x.instruction_ids, num_steps=3)
+    assert video.shape == (B, 3, 16, 72) and torch.isfinite(video).all()
+    hidden = deployed.video_hidden_states(x.video[:, 0], x.instruction_ids)
+    with torch.no_grad():
+        train_hidden = meco.network.denoise(x, False, return_hidden=True).hidden
+    assert len(hidden) == meco.config.transformer.num_layers
+    for layer, ref in zip(hidden, train_hidden):
+        torch.testing.assert_close(layer, ref["video"][:, :16], rtol=1e-5, atol=1e-5)
+
+
+def _count(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_deployed_parameter_count_equals_fastwam():
+    torch.manual_seed(0)
+    meco, fastwam = build_model("tiny", "meco"), build_model("tiny", "fastwam")
+    deployed = meco.deploy()
+    assert _count(deployed) == _count(fastwam) == _count(fastwam.deploy())
+    assert _count(meco) > _count(fastwam)
+    names = [n for n, _ in deployed.named_parameters()]
+    assert not any(".geo" in n or n.startswith("network.geo") for n in names)
+    assert not any("distill" in n for n in names)
+
+
+def test_deploy_is_a_copy(meco):
+    deployed = meco.deploy()
+    before = deployed.network.action_in.weight.clone()
+    with torch.no_grad():
+        meco.network.action_in.weight.add_(1.0)
+    try:
+        torch.testing.assert_close(deployed.network.action_in.weight, before)
+    finally:
+        with torch.no_grad():
+            meco.network.action_in.weight.sub_(1.0)
+
+
+def test_paper_preset_constructs_on_meta_device():
+    config = MecoConfig.create("paper", "meco")
+    with torch.device("meta"):
+        model = MecoWAM(config)
+    geo = sum(p.numel() for n, p in model.named_parameters() if ".geo." in n or "network.geo" in n)
+    action = sum(p.numel() for n, p in model.named_parameters() if ".action." in n)
+    assert config.transformer.num_layers == len(model.network.mot.layers) == 30
+    assert 0.2e9 < geo < 0.6e9 and 0.5e9 < action < 1.2e9
+
+
+def test_training_forward_reports_all_components_and_respects_variants():
+    for variant, expect_geo in [("fastwam", False), ("+4d", False), ("meco", True), ("full-uniform", True)]:
+        torch.manual_seed(0)
+        model = build_model("tiny", variant)
+        out = model(_batch(model.config), step=0, generator=torch.Generator().manual_seed(0))
+        c = out.components
+        assert torch.isfinite(out.loss) and out.loss.requires_grad
+        assert bool(c["loss_geo"] > 0) is expect_geo and bool(c["loss_tem"] > 0) is expect_geo
+        assert bool(c["loss_geo_denoise"] > 0) is (variant != "fastwam")
+        assert c["read_edge"] == float(variant in ("meco", "full-uniform"))  # p(0) = 1 for read variants
+
+
+def test_fastwam_accepts_batches_without_geometry_and_meco_rejects_them():
+    batch = _batch(MecoConfig.create("tiny", "fastwam"))
+    batch.geometry_tokens = batch.geometry_valid = None
+    build_model("tiny", "fastwam")(batch)
+    with pytest.raises(ShapeError, match="geometry_tokens/geometry_valid"):
+        build_model("tiny", "meco")(batch)
+
+
+def test_batch_shape_errors_name_the_argument():
+    model = build_model("tiny", "meco")
+    batch = _batch(model.config)
+    batch.actions = batch.actions[:, :16]
+    with pytest.raises(ShapeError, match=r"actions: expected shape \(2, 32, 7\), got \(2, 16, 7\)"):
+        model(batch)
+
+
+def test_overfits_one_batch():
+    torch.manual_seed(0)
+    model = build_model("tiny", "meco", transformer={"num_layers": 2, "video_width": 64, "action_width": 64,
+                                                     "geo_width": 32, "cond_dim": 64, "time_freq_dim": 64},
+                        read={"decay_steps": 10**6})  # p(s) ~ 1: the read edge stays on, one fixed graph
+    batch = _batch(model.config, batch=4)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, foreach=True)
+    losses, start = [], time.perf_counter()
+    for step in range(300):
+        # The same generator seed every step: one fixed batch including its noise and flow times.
+        out = model(batch, step=step, generator=torch.Generator().manual_seed(0))
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        opt.step()
+        losses.append(float(out.loss.detach()))
+        if losses[-1] < losses[0] / 10 and step > 20:
+            break
+    assert losses[-1] < losses[0] / 10, f"loss {losses[0]:.3f} -> {losses[-1]:.3f} after {step + 1} steps"
+    assert time.perf_counter() - start < 30.0
