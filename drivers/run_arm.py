@@ -49,6 +49,7 @@ EXIT_SAFETY_STOP = 3
 SCRIPTED_PREFIX = "scripted:"
 HOME_SPEED_RAD_S = 0.3
 MAX_START_DISTANCE_FROM_HOME_RAD = 0.3
+SIM_MOTOR_TIMEOUT_S = 1.0
 
 
 # -- policy sources ------------------------------------------------------------------
@@ -239,6 +240,7 @@ class RunConfig:
     cameras: tuple[str, ...]
     image_size: int
     shutdown_damping_s: float | None
+    watchdog_damp_s: float | None
 
 
 class EpisodeResult(dict):
@@ -264,6 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cameras", default="front", help="comma-separated camera names of the observation")
     parser.add_argument("--image-size", type=int, default=96)
     parser.add_argument("--shutdown-damping-s", type=float, default=None, help="override the 2 s shutdown damping")
+    parser.add_argument("--watchdog-damp-s", type=float, default=None,
+                        help="override the target age (s) after which the arm goes to damping (slow policies)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -277,7 +281,7 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
         camera=ns.camera, task=ns.task, randomized=ns.randomized, seed=ns.seed, hz=ns.hz,
         max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
         cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
-        shutdown_damping_s=ns.shutdown_damping_s,
+        shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s,
     )
     return cfg, ns.verbose
 
@@ -288,11 +292,14 @@ def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
     cfg = ArmConfig(bus=BusConfig(interface=interface, channel=channel, bitrate=run.bitrate), send_torque=not run.dry_run)
     if run.shutdown_damping_s is not None:
         cfg = replace(cfg, shutdown_damping_s=run.shutdown_damping_s)
+    if run.watchdog_damp_s is not None:
+        cfg = replace(cfg, watchdog_damp_s=run.watchdog_damp_s)
     return cfg
 
 
-def dry_run(arm: ArxR5, seconds: float, out=sys.stdout) -> EpisodeResult:
-    """Print the measured state at 2 Hz without sending torque."""
+def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeResult:
+    """Print the measured state at 2 Hz without sending torque (to ``out``, default stdout)."""
+    out = sys.stdout if out is None else out
     end_s = time.monotonic() + seconds
     while time.monotonic() < end_s:
         s = arm.state()
@@ -356,9 +363,11 @@ def check_start_pose(arm: ArxR5, home_first: bool) -> None:
         )
 
 
-def execute(run: RunConfig, out=sys.stdout) -> EpisodeResult:
+def execute(run: RunConfig, out=None) -> EpisodeResult:
     """Set everything up, run, and tear down in the safe order (damping, disable, close)."""
     wants_policy = run.policy is not None or run.trajectory is not None
+    if not (wants_policy or run.home or run.dry_run):
+        raise SourceError("nothing to do: give --policy RUN_DIR|scripted:NAME, --trajectory FILE.npy, --home or --dry-run")
     source = load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
     sim = None
     camera = None
@@ -368,7 +377,10 @@ def execute(run: RunConfig, out=sys.stdout) -> EpisodeResult:
             from drivers.virtual_arm import VirtualArm, VirtualArmConfig
 
             channel = f"sim-{uuid.uuid4().hex[:8]}"
-            sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized, seed=run.seed))
+            # The virtual motors share this process (and its CPU) with the driver, the renderer and the
+            # policy; a generous motor timeout keeps a descheduled process from looking like a dead bus.
+            sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized,
+                                              seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S))
             sim.start()
         needs_camera = source is not None and "pixels" in run.obs_type
         if needs_camera and (run.camera is not None or sim is None):
