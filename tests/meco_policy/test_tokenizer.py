@@ -1,0 +1,74 @@
+"""Video tokenizer: patch round trip, encode/decode shapes, training reduces reconstruction error, save/load."""
+
+import numpy as np
+import pytest
+import torch
+
+from meco_policy.configuration_meco import TokenizerConfig
+from meco_policy.errors import CheckpointError, ShapeError
+from meco_policy.tokenizer import ConvAutoencoderTokenizer, patchify, train_tokenizer, unpatchify
+
+SMALL = TokenizerConfig(image_hw=(32, 32), latent_channels=4, hidden_channels=(8, 16))
+
+
+def _frames(n=24, seed=0):
+    rng = np.random.default_rng(seed)
+    frames = np.zeros((n, 32, 32, 3), dtype=np.uint8)
+    for i in range(n):  # coloured squares on a grey background
+        frames[i] = 90
+        y, x = rng.integers(0, 20, 2)
+        frames[i, y:y + 12, x:x + 12] = rng.integers(0, 255, 3)
+    return frames
+
+
+def test_patchify_is_row_major_and_inverts():
+    latents = torch.arange(2 * 3 * 4 * 6, dtype=torch.float32).view(2, 3, 4, 6)
+    tokens = patchify(latents, 2)
+    assert tokens.shape == (2, 6, 12)
+    # token 1 is grid row 0, column 1: latent columns 2..3 of rows 0..1, channel-major
+    torch.testing.assert_close(tokens[0, 1, :4], latents[0, 0, 0:2, 2:4].reshape(-1))
+    torch.testing.assert_close(unpatchify(tokens, 2, (3, 4, 6)), latents)
+    with pytest.raises(ShapeError, match="not divisible"):
+        patchify(latents, 4)
+
+
+def test_encode_decode_shapes_and_input_checks():
+    tok = ConvAutoencoderTokenizer(SMALL).freeze()
+    frames = _frames(3)
+    z = tok.encode(frames)
+    assert z.shape == (3, 4, 8, 8) and tok.latent_shape == (4, 8, 8)
+    out = tok.decode(z)
+    assert out.shape == (3, 32, 32, 3) and float(out.min()) >= 0 and float(out.max()) <= 1
+    torch.testing.assert_close(tok.encode(torch.from_numpy(frames).float() / 255.0), z)
+    assert tok.encode_tokens(frames, 2).shape == (3, 16, 16)
+    with pytest.raises(ShapeError, match=r"frames: expected \(B, 32, 32, 3\)"):
+        tok.encode(np.zeros((1, 16, 32, 3), np.uint8))
+
+
+@pytest.fixture
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def test_training_lowers_error_standardises_latents_and_freezes(tmp_path, one_thread):
+    frames = _frames()
+    untrained = ConvAutoencoderTokenizer(SMALL).eval()
+    target = torch.from_numpy(frames).float() / 255.0
+    with torch.no_grad():
+        before = float(((untrained.decode(untrained.encode(frames)) - target) ** 2).mean())
+    tok = train_tokenizer(frames, SMALL, steps=150, batch_size=8, lr=3e-3, seed=0)
+    with torch.no_grad():
+        z = tok.encode(frames)
+        after = float(((tok.decode(z) - target) ** 2).mean())
+    assert after < before / 3, (before, after)
+    torch.testing.assert_close(z.mean((0, 2, 3)), torch.zeros(4), atol=1e-4, rtol=0)
+    torch.testing.assert_close(z.std((0, 2, 3), unbiased=False), torch.ones(4), atol=1e-3, rtol=0)
+    assert not any(p.requires_grad for p in tok.parameters()) and not tok.training
+    tok.save(tmp_path)
+    loaded = ConvAutoencoderTokenizer.load(tmp_path)
+    torch.testing.assert_close(loaded.encode(frames), z)
+    with pytest.raises(CheckpointError, match="expected tokenizer.safetensors"):
+        ConvAutoencoderTokenizer.load(tmp_path / "missing")
