@@ -46,7 +46,7 @@ from robots.arx_r5 import (  # noqa: E402
 
 # Physics warnings after which the state cannot be trusted (MuJoCo resets the
 # data itself on bad qpos / qvel / qacc).
-_INSTABILITY_WARNINGS = (
+_INSTABILITY_WARNINGS: tuple[mujoco.mjtWarning, ...] = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
     mujoco.mjtWarning.mjWARN_BADQVEL,
     mujoco.mjtWarning.mjWARN_BADQACC,
@@ -54,7 +54,8 @@ _INSTABILITY_WARNINGS = (
     mujoco.mjtWarning.mjWARN_CONTACTFULL,
     mujoco.mjtWarning.mjWARN_CNSTRFULL,
 )
-SETTLE_STEPS = 20
+_INSTABILITY_IDX = np.array([int(w) for w in _INSTABILITY_WARNINGS])
+SETTLE_STEPS = 10
 """Physics steps run after placing the cubes, so soft contacts reach equilibrium."""
 
 
@@ -79,10 +80,11 @@ def validate_action(action: Any, space: spaces.Box) -> np.ndarray:
     arr = np.asarray(action, dtype=np.float64)
     if arr.shape != space.shape:
         raise ValueError(f"action must have shape {space.shape}, got {arr.shape}")
-    bad = np.flatnonzero(~np.isfinite(arr))
-    if bad.size:
-        raise ValueError(f"action[{int(bad[0])}] is not finite: {arr[bad[0]]}")
-    return np.clip(arr, space.low, space.high)
+    finite = np.isfinite(arr)
+    if not finite.all():
+        bad = int(np.argmin(finite))
+        raise ValueError(f"action[{bad}] is not finite: {arr[bad]}")
+    return np.minimum(np.maximum(arr, space.low), space.high)
 
 
 class MecoCubeEnv(gym.Env):
@@ -181,8 +183,8 @@ class MecoCubeEnv(gym.Env):
         return float(self.data.time - self._t0)
 
     # --- gymnasium API ---------------------------------------------------------------
-    def _info(self) -> dict[str, Any]:
-        m = self._tracker.metrics()
+    def _info(self, m: TaskMetrics | None = None) -> dict[str, Any]:
+        m = self._tracker.metrics() if m is None else m
         return {
             "is_success": m.is_success, "progress": m.progress, "corrections": m.corrections,
             "completion_time": m.completion_time, "grasps": m.grasps, "task": self.instruction,
@@ -198,8 +200,7 @@ class MecoCubeEnv(gym.Env):
         self.data.qpos[self.probe.finger_qpos] = FINGER_TRAVEL_M
         self._apply_ctrl(home_action())
         mujoco.mj_forward(self.model, self.data)
-        for _ in range(SETTLE_STEPS):
-            mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, nstep=SETTLE_STEPS)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset to a freshly sampled start state; returns (obs, info)."""
@@ -219,11 +220,11 @@ class MecoCubeEnv(gym.Env):
         self.data.ctrl[self.probe.gripper_actuator] = action[6]
 
     def _check_stability(self, warnings_before: np.ndarray) -> str | None:
-        counts = np.array([self.data.warning[w].number for w in _INSTABILITY_WARNINGS])
-        fired = np.flatnonzero(counts > warnings_before)
-        if fired.size:
-            return f"MuJoCo warning {_INSTABILITY_WARNINGS[fired[0]].name} at t={self.data.time:.3f}s"
-        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
+        fired = self.data.warning.number[_INSTABILITY_IDX] > warnings_before
+        if fired.any():
+            name = _INSTABILITY_WARNINGS[int(np.argmax(fired))].name
+            return f"MuJoCo warning {name} at t={self.data.time:.3f}s"
+        if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
             return f"non-finite physics state at t={self.data.time:.3f}s"
         return None
 
@@ -231,19 +232,18 @@ class MecoCubeEnv(gym.Env):
         """Hold `action` for one control step; returns (obs, reward, terminated, truncated, info)."""
         act = validate_action(action, self.action_space)
         self._apply_ctrl(act)
-        before = np.array([self.data.warning[w].number for w in _INSTABILITY_WARNINGS])
-        for _ in range(N_SUBSTEPS):
-            mujoco.mj_step(self.model, self.data)
+        before = self.data.warning.number[_INSTABILITY_IDX].copy()
+        mujoco.mj_step(self.model, self.data, nstep=N_SUBSTEPS)
         self._unstable_reason = self._check_stability(before)
         if self._unstable_reason is not None:
             # The state is garbage: report the last metrics and stop the episode.
             obs = self._safe_observation()
             return obs, 0.0, False, True, self._info()
-        was_success = self._tracker.metrics().is_success
+        was_success = self._tracker.is_success
         metrics = self._tracker.update(self.probe.cube_state(self.data), self.sim_time_s)
         reward = 1.0 if metrics.is_success and not was_success else 0.0
         obs = format_observation(self, self.obs_config)
-        return obs, reward, metrics.is_success, False, self._info()
+        return obs, reward, metrics.is_success, False, self._info(metrics)
 
     def _safe_observation(self) -> dict[str, Any]:
         """An observation after instability: the home state, so it stays inside the space."""

@@ -54,6 +54,9 @@ class SceneProbe:
         self.finger_geoms = [
             np.flatnonzero(model.geom_bodyid == model.jnt_bodyid[j]) for j in fingers
         ]
+        self._cube_pose_idx = np.array([np.arange(a, a + 7) for a in self.handles.cube_qpos])
+        self._cube_pos_idx = np.array([[a, a + 1, a + 2] for a in self.handles.cube_qpos])
+        self._cube_vel_idx = np.array([[a, a + 1, a + 2] for a in self.handles.cube_qvel])
         self._geom_to_cube = np.full(model.ngeom, -1, dtype=int)
         for k, g in enumerate(self.handles.cube_geoms):
             self._geom_to_cube[g] = k
@@ -77,29 +80,28 @@ class SceneProbe:
 
     def cube_poses(self, data: mujoco.MjData) -> np.ndarray:
         """Cube centres and orientations, (3, 7): x, y, z (m), qw, qx, qy, qz."""
-        return np.stack([data.qpos[a : a + 7] for a in self.handles.cube_qpos])
+        return data.qpos[self._cube_pose_idx]
 
     def finger_contacts(self, data: mujoco.MjData) -> np.ndarray:
         """Which finger touches which cube: bool (3 cubes, 2 fingers)."""
         touch = np.zeros((3, 2), dtype=bool)
         if data.ncon == 0:
             return touch
-        pairs = data.contact.geom[: data.ncon]
+        pairs = data.contact.geom
+        cube, finger = self._geom_to_cube[pairs], self._geom_to_finger[pairs]
+        # A contact counts when one side is a cube and the other a finger.
         for a, b in ((0, 1), (1, 0)):
-            cube = self._geom_to_cube[pairs[:, a]]
-            finger = self._geom_to_finger[pairs[:, b]]
-            hit = (cube >= 0) & (finger >= 0)
-            touch[cube[hit], finger[hit]] = True
+            hit = (cube[:, a] >= 0) & (finger[:, b] >= 0)
+            if hit.any():
+                touch[cube[hit, a], finger[hit, b]] = True
         return touch
 
     def cube_state(self, data: mujoco.MjData) -> CubeState:
         """The `CubeState` the task rules evaluate."""
         touch = self.finger_contacts(data)
-        speeds = np.array(
-            [np.linalg.norm(data.qvel[a : a + 3]) for a in self.handles.cube_qvel]
-        )
+        speeds = np.sqrt(np.sum(data.qvel[self._cube_vel_idx] ** 2, axis=1))
         return CubeState(
-            positions_m=np.stack([data.qpos[a : a + 3] for a in self.handles.cube_qpos]),
+            positions_m=data.qpos[self._cube_pos_idx],
             half_sizes_m=self.half_sizes_m,
             touched=touch.any(axis=1),
             held=touch.all(axis=1),

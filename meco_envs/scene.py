@@ -32,7 +32,7 @@ from meco_envs.errors import SceneError  # noqa: E402
 from meco_envs.tasks import CUBE_SETS, require_task  # noqa: E402
 from robots.arx_r5 import MJCF_PATH  # noqa: E402
 
-PHYSICS_DT_S = 0.005
+PHYSICS_DT_S = 0.01
 """Physics time step (s); see README for the speed / grasp-stability trade-off."""
 CONTROL_HZ = 10.0
 """Control (action) rate (Hz)."""
@@ -172,8 +172,14 @@ def build_scene_spec(task: str, randomized: bool = False) -> mujoco.MjSpec:
     _add_assets(spec, randomized)
 
     world = spec.worldbody
-    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF_SIZE_M),
-                   pos=[*TABLE_CENTER_XY_M, -TABLE_HALF_SIZE_M[2]], rgba=CLEAN_TABLE_RGBA)
+    # The table top is a plane (box-plane contacts cost half of box-box ones);
+    # a visual-only slab below it gives the table its thickness in images.
+    world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE,
+                   size=[TABLE_HALF_SIZE_M[0], TABLE_HALF_SIZE_M[1], 0.05],
+                   pos=[*TABLE_CENTER_XY_M, 0.0], rgba=CLEAN_TABLE_RGBA)
+    world.add_geom(name="table_slab", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF_SIZE_M),
+                   pos=[*TABLE_CENTER_XY_M, -TABLE_HALF_SIZE_M[2] - 1e-4], rgba=CLEAN_TABLE_RGBA,
+                   contype=0, conaffinity=0)
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.1],
                    pos=[0.0, 0.0, -0.75], material="floor_mat", contype=0, conaffinity=0)
     world.add_light(name="key_light", pos=[0.3, -0.3, 1.5], dir=[0.0, 0.2, -1.0],
@@ -194,7 +200,8 @@ class SceneHandles:
         cube_geoms: Geom ids of the three cubes.
         cube_qpos: First qpos address (7 per cube: xyz + quat) of each cube.
         cube_qvel: First qvel address (6 per cube) of each cube.
-        table_geom: Geom id of the table.
+        table_geom: Geom id of the table top (a plane at z = 0).
+        table_slab_geom: Geom id of the table's visual-only slab.
         distractor_geoms: Geom ids of the distractors (empty when clean).
         texture_materials: Material ids of the randomization texture pool.
         light: Id of the key light.
@@ -206,6 +213,7 @@ class SceneHandles:
     cube_qpos: tuple[int, ...]
     cube_qvel: tuple[int, ...]
     table_geom: int
+    table_slab_geom: int
     distractor_geoms: tuple[int, ...]
     texture_materials: tuple[int, ...]
     light: int
@@ -232,6 +240,7 @@ class SceneHandles:
             cube_qpos=tuple(int(model.jnt_qposadr[j]) for j in joints),
             cube_qvel=tuple(int(model.jnt_dofadr[j]) for j in joints),
             table_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table"),
+            table_slab_geom=oid(mujoco.mjtObj.mjOBJ_GEOM, "table_slab"),
             distractor_geoms=tuple(i for i in distractors if i >= 0),
             texture_materials=tuple(i for i in mats if i >= 0),
             light=oid(mujoco.mjtObj.mjOBJ_LIGHT, "key_light"),
@@ -282,6 +291,8 @@ def randomize_scene(
     for g in (*handles.cube_geoms, handles.table_geom):
         model.geom_matid[g] = mats[rng.integers(len(mats))] if rng.uniform() < 0.7 else -1
         model.geom_rgba[g] = _random_rgba(rng)
+    model.geom_matid[handles.table_slab_geom] = model.geom_matid[handles.table_geom]
+    model.geom_rgba[handles.table_slab_geom] = model.geom_rgba[handles.table_geom]
     for g in handles.distractor_geoms:
         xy = _sample_distractor_xy(rng)
         model.geom_pos[g] = [xy[0], xy[1], nominal.distractor_z[g]]

@@ -26,6 +26,7 @@ Sub-goal 0.5: one of the two neighbour pairs lined up.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import permutations
 from typing import NamedTuple
@@ -140,34 +141,46 @@ class TaskMetrics(NamedTuple):
     grasps: int
 
 
+def resting_matrix(state: CubeState) -> list[list[bool]]:
+    """Nested lists (3 x 3): entry [i][j] tells whether cube i rests on cube j (geometry only).
+
+    Plain Python on purpose: for three cubes it is several times faster than
+    numpy broadcasting, and it runs on every env step.
+    """
+    p, h = state.positions_m.tolist(), state.half_sizes_m.tolist()
+    n = len(h)
+    rest = [[False] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            dz = p[i][2] - p[j][2]
+            dxy = math.hypot(p[i][0] - p[j][0], p[i][1] - p[j][1])
+            rest[i][j] = abs(dz - (h[i] + h[j])) <= Z_TOL_M and dxy <= STACK_XY_TOL_FRAC * h[j]
+    return rest
+
+
 def resting_on(upper: int, lower: int, state: CubeState) -> bool:
     """Whether cube `upper` rests on cube `lower` (geometry only)."""
-    p_up, p_lo = state.positions_m[upper], state.positions_m[lower]
-    h_up, h_lo = state.half_sizes_m[upper], state.half_sizes_m[lower]
-    dz = p_up[2] - p_lo[2]
-    dxy = float(np.linalg.norm(p_up[:2] - p_lo[:2]))
-    return abs(dz - (h_up + h_lo)) <= Z_TOL_M and dxy <= STACK_XY_TOL_FRAC * h_lo
+    return resting_matrix(state)[upper][lower]
 
 
 def on_table(i: int, state: CubeState) -> bool:
     """Whether cube `i` rests on the table top (z = 0)."""
-    return abs(state.positions_m[i, 2] - state.half_sizes_m[i]) <= Z_TOL_M
+    return abs(float(state.positions_m[i, 2]) - float(state.half_sizes_m[i])) <= Z_TOL_M
 
 
 def _released_and_still(state: CubeState) -> bool:
-    return not bool(np.any(state.touched)) and bool(np.all(state.speeds_m_s <= STILL_SPEED_M_S))
+    return not state.touched.any() and bool((state.speeds_m_s <= STILL_SPEED_M_S).all())
 
 
 def check_stack(state: CubeState) -> GoalCheck:
     """Evaluate the stack goal: sub-goal = a released cube resting on another."""
-    tower = any(
-        on_table(a, state) and resting_on(b, a, state) and resting_on(c, b, state)
-        for a, b, c in permutations(range(3))
-    )
-    pair = any(
-        resting_on(i, j, state) and not state.touched[i]
-        for i, j in permutations(range(3), 2)
-    )
+    rest = resting_matrix(state)
+    table = [on_table(i, state) for i in range(3)]
+    tower = any(table[a] and rest[b][a] and rest[c][b] for a, b, c in permutations(range(3)))
+    touched = state.touched.tolist()
+    pair = any(rest[i][j] and not touched[i] for i, j in permutations(range(3), 2))
     released = _released_and_still(state)
     subgoals = 2 if (tower and released) else int(pair)
     return GoalCheck(subgoals=subgoals, goal=tower and released)
@@ -232,11 +245,11 @@ class TaskTracker:
         self._grasps = 0
         self._goal_since_s: float | None = None
         self._completion_s: float | None = None
-        self._free_steps = np.full(3, REGRASP_GAP_STEPS, dtype=int)
+        self._free_steps = [REGRASP_GAP_STEPS] * 3
 
-    def _count_grasps(self, held: np.ndarray) -> None:
-        for i in range(3):
-            if held[i]:
+    def _count_grasps(self, held: list[bool]) -> None:
+        for i, is_held in enumerate(held):
+            if is_held:
                 if self._free_steps[i] >= REGRASP_GAP_STEPS:
                     self._grasps += 1
                 self._free_steps[i] = 0
@@ -245,7 +258,7 @@ class TaskTracker:
 
     def update(self, state: CubeState, time_s: float) -> TaskMetrics:
         """Advance with the cube state at sim time `time_s` (s since reset)."""
-        self._count_grasps(np.asarray(state.held, dtype=bool))
+        self._count_grasps(np.asarray(state.held, dtype=bool).tolist())
         check = self._check(state)
         if self._completion_s is None:
             if check.goal:
@@ -259,13 +272,18 @@ class TaskTracker:
         self._progress = max(self._progress, reached)
         return self.metrics()
 
+    @property
+    def is_success(self) -> bool:
+        """Whether success has been reached this episode."""
+        return self._completion_s is not None
+
     def metrics(self) -> TaskMetrics:
         """The metrics after the latest update."""
         return TaskMetrics(
             is_success=self._completion_s is not None,
             progress=self._progress,
             corrections=max(0, self._grasps - MIN_GRASPS),
-            completion_time=self._completion_s,
+            completion_time=None if self._completion_s is None else round(self._completion_s, 6),
             grasps=self._grasps,
         )
 

@@ -186,4 +186,7 @@ def test_build_task_model_matches_env_scene() -> None:
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     table = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "table")
-    assert data.geom_xpos[table][2] + model.geom_size[table][2] == pytest.approx(0.0)
+    assert model.geom_type[table] == mujoco.mjtGeom.mjGEOM_PLANE
+    assert data.geom_xpos[table][2] == pytest.approx(0.0)
+    base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base_link")
+    np.testing.assert_allclose(data.xpos[base], 0.0)
