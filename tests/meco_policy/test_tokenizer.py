@@ -55,15 +55,13 @@ def one_thread():
 
 def test_training_lowers_error_standardises_latents_and_freezes(tmp_path, one_thread):
     frames = _frames()
-    untrained = ConvAutoencoderTokenizer(SMALL).eval()
     target = torch.from_numpy(frames).float() / 255.0
-    with torch.no_grad():
-        before = float(((untrained.decode(untrained.encode(frames)) - target) ** 2).mean())
-    tok = train_tokenizer(frames, SMALL, steps=150, batch_size=8, lr=3e-3, seed=0)
+    mean_image_mse = float(((target.mean(0, keepdim=True) - target) ** 2).mean())  # the trivial reconstruction
+    tok = train_tokenizer(frames, SMALL, steps=200, batch_size=16, lr=3e-3, seed=0)
     with torch.no_grad():
         z = tok.encode(frames)
         after = float(((tok.decode(z) - target) ** 2).mean())
-    assert after < before / 3, (before, after)
+    assert after < 0.75 * mean_image_mse, (mean_image_mse, after)
     torch.testing.assert_close(z.mean((0, 2, 3)), torch.zeros(4), atol=1e-4, rtol=0)
     torch.testing.assert_close(z.std((0, 2, 3), unbiased=False), torch.ones(4), atol=1e-3, rtol=0)
     assert not any(p.requires_grad for p in tok.parameters()) and not tok.training
