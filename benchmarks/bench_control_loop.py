@@ -54,7 +54,10 @@ def main() -> None:
     busy = after.busy_s[-(n - 1):]
     target = 1.0 / args.hz
     err = np.abs(periods - target)
+    load = os.getloadavg()
     print(f"control loop vs virtual arm, {args.seconds:.1f} s, target {args.hz:.0f} Hz ({target * 1e3:.3f} ms)")
+    print(f"  machine                   {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} (1 / 5 min); "
+          "driver, virtual arm physics and bus share one Python process")
     print(f"  cycles                    {n}  (expected {int(args.seconds * args.hz)}), achieved {n / args.seconds:.1f} Hz")
     print(f"  period mean / std         {periods.mean() * 1e3:.3f} / {periods.std() * 1e3:.3f} ms")
     print(f"  period min / max          {periods.min() * 1e3:.3f} / {periods.max() * 1e3:.3f} ms")

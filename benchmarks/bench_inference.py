@@ -1,0 +1,107 @@
+"""Chunk-inference latency of the deployed MECo-WAM against Fast-WAM, with and without the f0/a0 K/V cache.
+
+    .venv/bin/python benchmarks/bench_inference.py [--preset tiny] [--threads 2] [--repeats 40] [--train-step]
+
+One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 action tokens, batch 1. The four
+configurations are timed interleaved (round-robin), so background load hits them alike; the script prints the
+median and the minimum per configuration and the ratios measured in this run. ``--train-step`` also times one
+optimisation step (forward, backward, AdamW) at batch 32 for both variants.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from meco_policy.configuration_meco import MecoConfig
+from meco_policy.modeling_meco import MecoWAM, TrainBatch
+
+
+def _deployed(preset: str, variant: str, seed: int):
+    torch.manual_seed(seed)
+    return MecoWAM(MecoConfig.create(preset, variant)).deploy().eval()
+
+
+def _chunk_inputs(config: MecoConfig, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    frame = torch.randn(1, config.tokens_per_frame, config.latent_token_dim, generator=g)
+    state = torch.randn(1, config.slots.state_dim, generator=g)
+    ids = torch.randint(2, config.language.vocab_size, (1, config.language.max_tokens), generator=g)
+    return frame, state, ids
+
+
+def time_inference(preset: str, repeats: int, num_steps: int) -> dict[tuple[str, bool], list[float]]:
+    """Round-robin timings (ms) of predict_actions for {meco, fastwam} x {cached, uncached}."""
+    models = {v: _deployed(preset, v, seed=0) for v in ("meco", "fastwam")}
+    inputs = _chunk_inputs(models["meco"].config, seed=1)
+    runs = [(v, c) for v in models for c in (True, False)]
+    times: dict[tuple[str, bool], list[float]] = {r: [] for r in runs}
+    with torch.inference_mode():
+        for _ in range(3):  # warm-up
+            for v, c in runs:
+                models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=c)
+        for _ in range(repeats):
+            for v, c in runs:
+                start = time.perf_counter()
+                models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=c)
+                times[(v, c)].append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def time_train_step(preset: str, variant: str, batch_size: int, repeats: int) -> float:
+    """Median seconds of one forward + backward + AdamW step."""
+    torch.manual_seed(0)
+    config = MecoConfig.create(preset, variant)
+    model = MecoWAM(config)
+    f, n = 1 + len(config.slots.keyframes), config.tokens_per_frame
+    batch = TrainBatch(torch.randn(batch_size, f, n, config.latent_token_dim),
+                       torch.randn(batch_size, f, n, config.teacher.geometry_dim),
+                       torch.ones(batch_size, f, n, dtype=torch.bool), torch.randn(batch_size, 7),
+                       torch.randn(batch_size, config.slots.horizon, 7),
+                       torch.randint(2, 100, (batch_size, config.language.max_tokens)))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=True)
+    samples = []
+    for step in range(repeats + 2):
+        start = time.perf_counter()
+        out = model(batch, step=step)
+        opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        opt.step()
+        if step >= 2:
+            samples.append(time.perf_counter() - start)
+    return statistics.median(samples)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=40)
+    parser.add_argument("--steps", type=int, default=None, help="Euler steps (default: config, 10)")
+    parser.add_argument("--train-step", action="store_true", help="also time a training step at batch 32")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    steps = args.steps or MecoConfig.create(args.preset, "meco").flow.num_inference_steps
+    print(f"preset={args.preset} threads={args.threads} H=32 euler_steps={steps} batch=1 repeats={args.repeats}")
+    times = time_inference(args.preset, args.repeats, steps)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for (variant, cached), values in times.items():
+        label = f"{variant:8s} {'cached' if cached else 'uncached':8s}"
+        print(f"{label} median {med[(variant, cached)]:7.2f} ms   min {min(values):7.2f} ms")
+    print(f"ratio meco/fastwam (cached)        {med[('meco', True)] / med[('fastwam', True)]:.3f}")
+    print(f"ratio meco/fastwam (uncached)      {med[('meco', False)] / med[('fastwam', False)]:.3f}")
+    print(f"speed-up from K/V cache (meco)     {med[('meco', False)] / med[('meco', True)]:.2f}x")
+    print(f"speed-up from K/V cache (fastwam)  {med[('fastwam', False)] / med[('fastwam', True)]:.2f}x")
+    counts = {v: sum(p.numel() for p in _deployed(args.preset, v, 0).parameters()) for v in ("meco", "fastwam")}
+    print(f"deployed parameters: meco {counts['meco']:,}  fastwam {counts['fastwam']:,}")
+    if args.train_step:
+        for variant in ("fastwam", "meco"):
+            seconds = time_train_step(args.preset, variant, batch_size=32, repeats=5)
+            print(f"train step {variant:8s} batch 32: {seconds:.3f} s")
+
+
+if __name__ == "__main__":
+    main()
