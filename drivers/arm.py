@@ -337,7 +337,8 @@ class ArxR5:
                 "refusing to start"
             )
         q = np.array([feedback[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
-        outside = safety.joints_outside_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD, self.config.position_limit_margin_rad)
+        margin = self.config.position_limit_margin_rad
+        outside = safety.joints_outside_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD, margin)
         if outside:
             text = ", ".join(
                 f"{JOINT_NAMES[i]} reads {q[i]:.3f} rad, limits [{JOINT_LOWER_RAD[i]}, {JOINT_UPPER_RAD[i]}]"
@@ -599,35 +600,56 @@ class ArxR5:
                 self._missed_frames += missed
 
     def _evaluate_rules(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
-        """Run every detection rule once; return the first fault found."""
+        """Run every detection rule once; return the first fault found (bus, stale, code, limits, current)."""
         reason = safety.bus_fault(self._bus.stats(), self._send_errors_at_start)
         if reason is not None:
             return Fault(FaultRule.BUS, reason, (), now_s)
+        return (
+            self._check_stale(now_s, snap)
+            or self._check_motor_codes(now_s, snap)
+            or self._check_position_readings(now_s, snap)
+            or self._check_over_current(now_s, snap)
+        )
+
+    def _check_stale(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         stamps = {m: (snap[m].stamp_s if m in snap else None) for m in ALL_MOTOR_IDS}
         stale = self._stale.update(stamps, now_s)
-        if stale:
-            ages = ", ".join(
-                f"{m} ({MOTOR_NAMES[m]}): {'never' if stamps[m] is None else f'{(now_s - stamps[m]) * 1e3:.0f} ms'}"
-                for m in stale
-            )
-            return Fault(FaultRule.STALE_FEEDBACK, f"stale feedback (limit {self.config.feedback_timeout_s * 1e3:.0f} ms): {ages}", tuple(stale), now_s)
+        if not stale:
+            return None
+        ages = ", ".join(
+            f"{m} ({MOTOR_NAMES[m]}): " + ("never" if stamps[m] is None else f"{(now_s - stamps[m]) * 1e3:.0f} ms")
+            for m in stale
+        )
+        limit_ms = self.config.feedback_timeout_s * 1e3
+        return Fault(FaultRule.STALE_FEEDBACK, f"stale feedback (limit {limit_ms:.0f} ms): {ages}", tuple(stale), now_s)
+
+    def _check_motor_codes(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         bad = safety.faulted_motors({m: snap[m].feedback.error_code for m in ALL_MOTOR_IDS})
-        if bad:
-            text = ", ".join(f"{m} ({MOTOR_NAMES[m]}): {code.name}" for m, code in bad.items())
-            return Fault(FaultRule.MOTOR_ERROR, f"motor error: {text}", tuple(bad), now_s)
+        if not bad:
+            return None
+        text = ", ".join(f"{m} ({MOTOR_NAMES[m]}): {code.name}" for m, code in bad.items())
+        return Fault(FaultRule.MOTOR_ERROR, f"motor error: {text}", tuple(bad), now_s)
+
+    def _check_position_readings(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         q = np.array([snap[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
-        outside = safety.joints_outside_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD, self.config.position_limit_margin_rad)
-        if outside:
-            text = ", ".join(f"{JOINT_NAMES[i]} at {q[i]:.3f} rad" for i in outside)
-            return Fault(FaultRule.POSITION_LIMIT, f"reading far outside joint limits: {text}", tuple(JOINT_MOTOR_IDS[i] for i in outside), now_s)
+        margin = self.config.position_limit_margin_rad
+        outside = safety.joints_outside_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD, margin)
+        if not outside:
+            return None
+        text = ", ".join(f"{JOINT_NAMES[i]} at {q[i]:.3f} rad" for i in outside)
+        motors = tuple(JOINT_MOTOR_IDS[i] for i in outside)
+        return Fault(FaultRule.POSITION_LIMIT, f"reading far outside joint limits: {text}", motors, now_s)
+
+    def _check_over_current(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         tripped = self._overcurrent.update({m: snap[m].feedback.torque_nm for m in ALL_MOTOR_IDS})
-        if tripped:
-            text = ", ".join(
-                f"{m} ({MOTOR_NAMES[m]}): {snap[m].feedback.torque_nm:.2f} N m > {self._overcurrent.limits_nm[m]:.2f}"
-                for m in tripped
-            )
-            return Fault(FaultRule.OVER_CURRENT, f"over-current for {self.config.overcurrent_cycles} cycles: {text}", tuple(tripped), now_s)
-        return None
+        if not tripped:
+            return None
+        text = ", ".join(
+            f"{m} ({MOTOR_NAMES[m]}): {snap[m].feedback.torque_nm:.2f} N m > {self._overcurrent.limits_nm[m]:.2f}"
+            for m in tripped
+        )
+        message = f"over-current for {self.config.overcurrent_cycles} cycles: {text}"
+        return Fault(FaultRule.OVER_CURRENT, message, tuple(tripped), now_s)
 
     def _command_frames(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> list[tuple[int, bytes]]:
         q = np.array([snap[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
@@ -638,7 +660,8 @@ class ArxR5:
             if mode in (ControlMode.RAMPING, ControlMode.ACTIVE) and watchdog is WatchdogStatus.DAMP:
                 age = self._watchdog.age_s(now_s) or 0.0
                 mode = ControlMode.DAMPING
-                damp_fault = Fault(FaultRule.WATCHDOG, f"no new target for {age:.2f} s (limit {self.config.watchdog_damp_s} s)", (), now_s)
+                message = f"no new target for {age:.2f} s (limit {self.config.watchdog_damp_s} s)"
+                damp_fault = Fault(FaultRule.WATCHDOG, message, (), now_s)
             else:
                 damp_fault = None
         if damp_fault is not None:
@@ -649,7 +672,8 @@ class ArxR5:
         if mode is ControlMode.RAMPING:
             far = safety.joints_far_from_command(q, self._command_q, self.config.max_start_error_rad)
             if far:
-                self._latch(Fault(FaultRule.COMMAND_ERROR, self._far_message(q, self._command_q, far), tuple(JOINT_MOTOR_IDS[i] for i in far), now_s))
+                motors = tuple(JOINT_MOTOR_IDS[i] for i in far)
+                self._latch(Fault(FaultRule.COMMAND_ERROR, self._far_message(q, self._command_q, far), motors, now_s))
                 return self._damping_frames(q, ff)
         return self._tracking_frames(now_s, mode, watchdog, ff, gripper_tau)
 
@@ -670,7 +694,10 @@ class ArxR5:
         ]
         gripper_p = float(np.clip(self._command_gripper_rad, 0.0, _GRIPPER_MAX_RAD))
         frames.append(
-            (GRIPPER_MOTOR_ID, encode_mit(gripper_p, 0.0, 0.0, self.config.gripper_damping_kd, 0.0, self.ranges[GRIPPER_MOTOR_ID]))
+            (
+                GRIPPER_MOTOR_ID,
+                encode_mit(gripper_p, 0.0, 0.0, self.config.gripper_damping_kd, 0.0, self.ranges[GRIPPER_MOTOR_ID]),
+            )
         )
         return frames
 
@@ -681,7 +708,8 @@ class ArxR5:
         desired, velocity = self._interpolate(now_s, watchdog)
         with self._lock:
             speed = np.minimum(JOINT_VMAX_RAD_S, self._speed_limit_rad_s)
-            gripper_goal = self._target_gripper_rad if watchdog is not WatchdogStatus.HOLD else self._command_gripper_rad
+            holding = watchdog is WatchdogStatus.HOLD
+            gripper_goal = self._command_gripper_rad if holding else self._target_gripper_rad
             if mode is ControlMode.RAMPING:
                 scale = min(1.0, (now_s - self._ramp_start_s) / self.config.gain_ramp_s)
                 if scale >= 1.0:
@@ -733,11 +761,11 @@ class ArxR5:
         holding_object = abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM and goal_rad < self._command_gripper_rad
         if not holding_object:
             step = _GRIPPER_VMAX_RAD_S * self.config.period_s
-            self._command_gripper_rad = float(
-                np.clip(np.clip(goal_rad, self._command_gripper_rad - step, self._command_gripper_rad + step), 0.0, _GRIPPER_MAX_RAD)
-            )
+            stepped = np.clip(goal_rad, self._command_gripper_rad - step, self._command_gripper_rad + step)
+            self._command_gripper_rad = float(np.clip(stepped, 0.0, _GRIPPER_MAX_RAD))
         kd = self.config.gripper_damping_kd + scale * (self.config.gripper_kd - self.config.gripper_damping_kd)
-        return encode_mit(self._command_gripper_rad, 0.0, scale * self.config.gripper_kp, kd, 0.0, self.ranges[GRIPPER_MOTOR_ID])
+        kp = scale * self.config.gripper_kp
+        return encode_mit(self._command_gripper_rad, 0.0, kp, kd, 0.0, self.ranges[GRIPPER_MOTOR_ID])
 
     def _send(self, frames: list[tuple[int, bytes]], now_s: float) -> None:
         error: BusError | None = None

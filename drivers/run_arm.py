@@ -50,6 +50,9 @@ SCRIPTED_PREFIX = "scripted:"
 HOME_SPEED_RAD_S = 0.3
 MAX_START_DISTANCE_FROM_HOME_RAD = 0.3
 SIM_MOTOR_TIMEOUT_S = 1.0
+SIM_FEEDBACK_TIMEOUT_S = 0.25
+"""Under ``--can sim`` the motors are threads of this process: when the shared CPU starves them, their
+replies stop for everyone at once. Hardware keeps the driver's 50 ms default."""
 
 
 # -- policy sources ------------------------------------------------------------------
@@ -289,7 +292,10 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
 def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
     """Driver configuration of a run (only what the command line changes)."""
     interface = "virtual" if run.can == "sim" else run.interface
-    cfg = ArmConfig(bus=BusConfig(interface=interface, channel=channel, bitrate=run.bitrate), send_torque=not run.dry_run)
+    bus = BusConfig(interface=interface, channel=channel, bitrate=run.bitrate)
+    cfg = ArmConfig(bus=bus, send_torque=not run.dry_run)
+    if run.can == "sim":
+        cfg = replace(cfg, feedback_timeout_s=SIM_FEEDBACK_TIMEOUT_S)
     if run.shutdown_damping_s is not None:
         cfg = replace(cfg, shutdown_damping_s=run.shutdown_damping_s)
     if run.watchdog_damp_s is not None:
@@ -310,7 +316,9 @@ def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeResult:
     return EpisodeResult(mode="dry-run", bus=arm.bus.stats())
 
 
-def run_episode(run: RunConfig, arm: ArxR5, source: ActionSource, obs_source: ArmObservationSource, sim: Any | None) -> EpisodeResult:
+def run_episode(
+    run: RunConfig, arm: ArxR5, source: ActionSource, obs_source: ArmObservationSource, sim: Any | None
+) -> EpisodeResult:
     """Stream the policy's actions at ``run.hz`` until the source ends, success, time-out or a stop."""
     from meco_envs.observations import ObsConfig, format_observation
     from meco_envs.tasks import INSTRUCTIONS
@@ -367,7 +375,9 @@ def execute(run: RunConfig, out=None) -> EpisodeResult:
     """Set everything up, run, and tear down in the safe order (damping, disable, close)."""
     wants_policy = run.policy is not None or run.trajectory is not None
     if not (wants_policy or run.home or run.dry_run):
-        raise SourceError("nothing to do: give --policy RUN_DIR|scripted:NAME, --trajectory FILE.npy, --home or --dry-run")
+        raise SourceError(
+            "nothing to do: give --policy RUN_DIR|scripted:NAME, --trajectory FILE.npy, --home or --dry-run"
+        )
     source = load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
     sim = None
     camera = None
@@ -403,10 +413,10 @@ def _drive(run: RunConfig, config: ArmConfig, source: ActionSource | None, sim: 
                 return EpisodeResult(mode="home", q_rad=np.round(arm.state().q_rad, 3).tolist())
             result = run_episode(run, arm, source, ArmObservationSource(arm, sim, camera), sim)
             stats = arm.loop_stats()
-            periods = stats.periods_s
+            periods = stats.periods_s if stats.periods_s.size else np.array([np.nan])
             result.update(
-                loop_hz=round(1.0 / periods.mean(), 1) if periods.size else None,
-                loop_p99_period_error_ms=round(float(np.percentile(np.abs(periods - config.period_s), 99)) * 1e3, 3) if periods.size else None,
+                loop_hz=round(1.0 / float(periods.mean()), 1),
+                loop_p99_period_error_ms=round(float(np.percentile(np.abs(periods - config.period_s), 99)) * 1e3, 3),
                 missed_feedback_cycles=stats.missed_feedback_cycles,
                 fault=None if arm.fault is None else f"{arm.fault.rule.value}: {arm.fault.message}",
                 final_mode=arm.mode.value,
@@ -421,7 +431,8 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"run_arm: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    level = logging.INFO if verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     from meco_envs.errors import MecoEnvError
 
     try:

@@ -215,7 +215,8 @@ class VirtualArm:
         self._render_data = mujoco.MjData(self.model)
         self._renderers = None
         self._joint_qpos, self._joint_dof, self._finger_qpos, self._tendon = self._resolve_indices()
-        ranges = ranges_for_motors(self.config.motor_models, self.config.model_ranges, self.config.range_overrides_by_id)
+        cfg = self.config
+        ranges = ranges_for_motors(cfg.motor_models, cfg.model_ranges, cfg.range_overrides_by_id)
         actuators = self._setup_motor_actuators(ranges)
         self._motors = {m: _Motor(m, ranges[m], actuators[m]) for m in ranges}
         self._lock = threading.RLock()
@@ -381,8 +382,9 @@ class VirtualArm:
 
     def _physics_step(self) -> None:
         now_s = time.monotonic()
+        timeout_s = self.config.comm_timeout_s
         for motor in self._motors.values():
-            if motor.enabled and self.config.comm_timeout_s > 0 and now_s - motor.last_command_s > self.config.comm_timeout_s:
+            if motor.enabled and timeout_s > 0 and now_s - motor.last_command_s > timeout_s:
                 motor.enabled = False
                 motor.error = MotorError.LOST_COMMUNICATION
                 self._counts["timeouts"] += 1
@@ -405,7 +407,9 @@ class VirtualArm:
         if motor.motor_id == GRIPPER_MOTOR_ID:
             k = GRIPPER_RAD_PER_M
             bias[:3] = (0.0, -k * k * c.kp, -k * k * c.kd)
-            self.data.ctrl[a] = k * (c.kp * (c.position_rad + motor.zero_offset_rad) + c.kd * c.velocity_rad_s + c.torque_nm)
+            self.data.ctrl[a] = k * (
+                c.kp * (c.position_rad + motor.zero_offset_rad) + c.kd * c.velocity_rad_s + c.torque_nm
+            )
         else:
             bias[:3] = (0.0, -c.kp, -c.kd)
             self.data.ctrl[a] = c.kp * (c.position_rad + motor.zero_offset_rad) + c.kd * c.velocity_rad_s + c.torque_nm
@@ -513,7 +517,9 @@ class VirtualArm:
         bus = self._bus
         if bus is None:
             return
-        message = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False, is_error_frame=is_error_frame)
+        message = can.Message(
+            arbitration_id=arbitration_id, data=data, is_extended_id=False, is_error_frame=is_error_frame
+        )
         try:
             bus.send(message)
         except can.CanError as exc:
@@ -556,7 +562,9 @@ class VirtualArm:
         """Counters since construction."""
         with self._lock:
             c = self._counts
-            return VirtualArmStats(c["frames_rx"], c["frames_tx"], c["mit"], c["undecodable"], c["steps"], c["skips"], c["timeouts"])
+            return VirtualArmStats(
+                c["frames_rx"], c["frames_tx"], c["mit"], c["undecodable"], c["steps"], c["skips"], c["timeouts"]
+            )
 
     def task_metrics(self):
         """`meco_envs.tasks.TaskMetrics` of the task scene so far (None for the bare arm)."""

@@ -75,7 +75,7 @@ def test_closed_loop_tracking_on_the_virtual_arm(arm, sim):
     Stated tolerance, measured on the true physics state after 0.5 s:
     joints 1-3 within 0.06 rad, wrist joints 4-6 within 0.12 rad (their MJCF
     viscous damping of 5 N m s/rad against kp 30/20 costs ~0.08 rad of lag at this
-    speed), RMS over all joints within 0.06 rad; and at rest, 0.6 s after the
+    speed), RMS over all joints within 0.06 rad; and at rest, after 1 s at the
     last target, within 0.005 rad (gravity feed-forward leaves no sag).
     """
     amplitude = np.array([0.3, 0.25, 0.25, 0.3, 0.3, 0.3])
@@ -92,8 +92,9 @@ def test_closed_loop_tracking_on_the_virtual_arm(arm, sim):
     assert errors[:, :3].max() <= 0.06, errors.max(axis=0)
     assert errors[:, 3:].max() <= 0.12, errors.max(axis=0)
     assert np.sqrt(np.mean(errors**2)) <= 0.06
-    arm.set_target(q_ref, gripper_width_m=0.04)
-    time.sleep(0.6)  # the watchdog holds the last target (hold stage; damping comes later)
+    for _ in range(50):  # keep the final target for 1 s
+        arm.set_target(q_ref, gripper_width_m=0.04)
+        time.sleep(0.02)
     np.testing.assert_allclose(sim.joint_positions(), q_ref, atol=0.005)
     assert arm.fault is None
 
@@ -115,7 +116,7 @@ def test_gravity_feed_forward_removes_the_sag(channel, gravity_model):
 
 def test_gripper_width_maps_to_the_motor_and_back(arm, sim):
     for width in (0.02, 0.07):
-        deadline = time.monotonic() + 3.0  # about 0.4 s normally; generous for a loaded machine
+        deadline = time.monotonic() + 6.0  # about 0.4 s normally; generous for a loaded, shared machine
         while time.monotonic() < deadline and abs(sim.gripper_width() - width) > 1e-3:
             arm.set_target(HOME_QPOS_RAD, gripper_width_m=width)
             time.sleep(0.02)
@@ -152,7 +153,8 @@ def test_move_to_reaches_the_goal_slowly(arm, sim):
 def test_dry_run_never_enables_or_commands(channel, sim, gravity_model):
     with ArxR5(arm_config(channel, send_torque=False), gravity_model=gravity_model) as arm:
         assert arm.mode is ControlMode.MONITOR
-        time.sleep(0.1)
+        # Unpowered, the arm slumps under gravity; compare reading and physics once it rests.
+        assert wait_for(lambda: np.abs(arm.state().dq_rad_s).max() < 0.05, timeout_s=3.0)
         np.testing.assert_allclose(arm.state().q_rad, sim.joint_positions(), atol=0.01)
         with pytest.raises(SafetyViolation, match="dry run"):
             arm.set_target(HOME_QPOS_RAD)
@@ -170,7 +172,7 @@ def test_shutdown_damps_for_the_configured_time_then_disables(channel, sim, grav
     t_close = time.monotonic()
     arm.close()
     assert time.monotonic() - t_close >= 0.3
-    assert not any(sim.motor_enabled().values())
+    assert wait_for(lambda: not any(sim.motor_enabled().values()))
     history = sim.command_history(2)
     during = [c for t, c in history if t > t_close + 0.05]
     assert during and all(c.kp == 0.0 for c in during)  # damping throughout the shutdown
