@@ -35,9 +35,8 @@ from meco_envs.scene import (  # noqa: E402
     build_scene_spec,
     randomize_scene,
 )
-from meco_envs.tasks import INSTRUCTIONS, TaskMetrics, TaskTracker, sample_start_poses  # noqa: E402
+from meco_envs.tasks import INSTRUCTIONS, TaskMetrics, TaskTracker  # noqa: E402
 from robots.arx_r5 import (  # noqa: E402
-    FINGER_TRAVEL_M,
     GRIPPER_STROKE_M,
     HOME_QPOS_RAD,
     JOINT_LOWER_RAD,
@@ -55,8 +54,6 @@ _INSTABILITY_WARNINGS: tuple[mujoco.mjtWarning, ...] = (
     mujoco.mjtWarning.mjWARN_CNSTRFULL,
 )
 _INSTABILITY_IDX = np.array([int(w) for w in _INSTABILITY_WARNINGS])
-SETTLE_STEPS = 10
-"""Physics steps run after placing the cubes, so soft contacts reach equilibrium."""
 
 
 def action_space() -> spaces.Box:
@@ -191,24 +188,13 @@ class MecoCubeEnv(gym.Env):
             "truncation_reason": self._unstable_reason,
         }
 
-    def _place_start_state(self) -> None:
-        positions, yaws = sample_start_poses(self.task, self.np_random)
-        for adr, pos, yaw in zip(self.probe.handles.cube_qpos, positions, yaws):
-            self.data.qpos[adr : adr + 3] = pos
-            self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-        self.data.qpos[self.probe.arm_qpos] = HOME_QPOS_RAD
-        self.data.qpos[self.probe.finger_qpos] = FINGER_TRAVEL_M
-        self._apply_ctrl(home_action())
-        mujoco.mj_forward(self.model, self.data)
-        mujoco.mj_step(self.model, self.data, nstep=SETTLE_STEPS)
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset to a freshly sampled start state; returns (obs, info)."""
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
         if self.randomized:
             randomize_scene(self.model, self.probe.handles, self._nominal, self.np_random)
-        self._place_start_state()
+        self.probe.set_start_state(self.model, self.data, self.np_random)
         self._t0 = float(self.data.time)
         self._unstable_reason = None
         self._tracker.reset()

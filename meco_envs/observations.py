@@ -95,16 +95,24 @@ def _depth_space(cfg: ObsConfig) -> spaces.Dict:
     )
 
 
+MAX_INTRINSIC_PX = 1e5
+"""Bound of the intrinsics entries (px): focal lengths of very narrow cameras stay below it."""
+MAX_SCENE_EXTENT_M = 10.0
+"""Bound (m) of camera and cube positions; the table plane keeps cubes from falling away."""
+
+
 def _camera_space(cfg: ObsConfig) -> spaces.Dict:
     one = spaces.Dict({
-        "intrinsics": spaces.Box(-np.inf, np.inf, (3, 3), np.float32),
-        "extrinsics": spaces.Box(-np.inf, np.inf, (4, 4), np.float32),
+        "intrinsics": spaces.Box(0.0, MAX_INTRINSIC_PX, (3, 3), np.float32),
+        "extrinsics": spaces.Box(-MAX_SCENE_EXTENT_M, MAX_SCENE_EXTENT_M, (4, 4), np.float32),
     })
     return spaces.Dict({c: one for c in cfg.cameras})
 
 
 def _env_state_space(cfg: ObsConfig) -> spaces.Box:
-    return spaces.Box(-np.inf, np.inf, (21,), np.float32)
+    per_cube_high = np.array([MAX_SCENE_EXTENT_M] * 3 + [1.0] * 4, dtype=np.float32)
+    high = np.tile(per_cube_high, 3)
+    return spaces.Box(-high, high, dtype=np.float32)
 
 
 def _fmt_pixels(src: ObsSource, cfg: ObsConfig) -> dict[str, np.ndarray]:

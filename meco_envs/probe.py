@@ -1,8 +1,9 @@
-"""Read task-relevant state from any (model, data) pair of a task scene.
+"""Read (and reset) task-relevant state of any (model, data) pair of a task scene.
 
 `SceneProbe` is what the env uses to fill `agent_pos`, the privileged cube
-state and the contact-based grasp flags; the CAN virtual arm, which runs the
-same scene physics itself, can use it to score episodes identically.
+state and the contact-based grasp flags, and to place a sampled start state;
+the CAN virtual arm, which runs the same scene physics itself, can use it to
+start and score episodes identically.
 """
 
 from __future__ import annotations
@@ -12,8 +13,18 @@ import numpy as np
 
 from meco_envs.errors import SceneError
 from meco_envs.scene import SceneHandles
-from meco_envs.tasks import CUBE_SETS, CubeState, require_task
-from robots.arx_r5 import GRIPPER_JOINT_NAMES, JOINT_NAMES, TCP_SITE
+from meco_envs.tasks import CUBE_SETS, CubeState, require_task, sample_start_poses
+from robots.arx_r5 import (
+    FINGER_TRAVEL_M,
+    GRIPPER_JOINT_NAMES,
+    GRIPPER_STROKE_M,
+    HOME_QPOS_RAD,
+    JOINT_NAMES,
+    TCP_SITE,
+)
+
+SETTLE_STEPS = 10
+"""Physics steps run after placing the cubes, so soft contacts reach equilibrium."""
 
 GRIPPER_TENDON = "gripper_width"
 ARM_ACTUATORS = tuple(f"act_{name}" for name in JOINT_NAMES)
@@ -63,6 +74,25 @@ class SceneProbe:
         self._geom_to_finger = np.full(model.ngeom, -1, dtype=int)
         for side, geoms in enumerate(self.finger_geoms):
             self._geom_to_finger[geoms] = side
+
+    def set_start_state(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+        """Place freshly sampled cubes, the arm at home with the gripper open, and settle.
+
+        Args:
+            model: The scene model.
+            data: Its data (reset beforehand, e.g. with `mujoco.mj_resetData`).
+            rng: Random generator (the env's ``np_random``).
+        """
+        positions, yaws = sample_start_poses(self.task, rng)
+        for adr, pos, yaw in zip(self.handles.cube_qpos, positions, yaws):
+            data.qpos[adr : adr + 3] = pos
+            data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        data.qpos[self.arm_qpos] = HOME_QPOS_RAD
+        data.qpos[self.finger_qpos] = FINGER_TRAVEL_M
+        data.ctrl[self.arm_actuators] = HOME_QPOS_RAD
+        data.ctrl[self.gripper_actuator] = GRIPPER_STROKE_M
+        mujoco.mj_forward(model, data)
+        mujoco.mj_step(model, data, nstep=SETTLE_STEPS)
 
     def agent_pos(self, data: mujoco.MjData) -> np.ndarray:
         """Six joint positions (rad) and the gripper width (m), float32 (7,)."""

@@ -349,7 +349,7 @@ def build_task_model(
 
     This is the scene the Gymnasium envs run; the CAN virtual arm uses it to
     simulate the same table, cubes and cameras. Cube start poses are state,
-    not model: place them with `meco_envs.env` helpers or by writing qpos.
+    not model: place them with `meco_envs.probe.SceneProbe(model, task).set_start_state`.
 
     Args:
         task: ``"stack"`` or ``"sort"``.

@@ -27,6 +27,14 @@ def test_check_env(env_id: str) -> None:
     env.close()
 
 
+@pytest.mark.filterwarnings("ignore:.*symmetric and normalized")
+@pytest.mark.parametrize("obs_type", ["state", "pixels_depth_agent_pos"])
+def test_check_env_other_obs_types(obs_type: str) -> None:
+    env = gym.make("MecoSortCubes-v0", obs_type=obs_type, cameras=("front", "wrist"), image_size=24)
+    check_env(env.unwrapped)
+    env.close()
+
+
 def test_make_with_module_prefix_in_fresh_interpreter() -> None:
     code = ("import gymnasium as gym; env = gym.make('meco_envs:MecoSortCubes-v0', obs_type='state');"
             "obs, info = env.reset(seed=0); print(info['task'])")
@@ -190,3 +198,20 @@ def test_build_task_model_matches_env_scene() -> None:
     assert data.geom_xpos[table][2] == pytest.approx(0.0)
     base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "base_link")
     np.testing.assert_allclose(data.xpos[base], 0.0)
+
+
+def test_standalone_scene_reproduces_env_start_state() -> None:
+    """What the CAN virtual arm does: its own MjData on build_task_model, started like the env."""
+    from meco_envs.probe import SceneProbe
+
+    model = build_task_model("stack")
+    data = mujoco.MjData(model)
+    probe = SceneProbe(model, "stack")
+    probe.set_start_state(model, data, np.random.default_rng(7))
+    env = gym.make("MecoStackCubes-v0", obs_type="state").unwrapped
+    env.reset(seed=0)
+    env.probe.set_start_state(env.model, env.data, np.random.default_rng(7))
+    np.testing.assert_allclose(probe.cube_poses(data), env.probe.cube_poses(env.data))
+    np.testing.assert_allclose(probe.agent_pos(data), env.agent_pos(), atol=1e-6)
+    state = probe.cube_state(data)
+    np.testing.assert_allclose(state.positions_m[:, 2], state.half_sizes_m, atol=2e-3)
