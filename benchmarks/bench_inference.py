@@ -11,6 +11,7 @@ optimisation step (forward, backward, AdamW) at batch 32 for both variants.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -33,22 +34,28 @@ def _chunk_inputs(config: MecoConfig, seed: int):
     return frame, state, ids
 
 
-def time_inference(preset: str, repeats: int, num_steps: int) -> dict[tuple[str, bool], list[float]]:
-    """Round-robin timings (ms) of predict_actions for {meco, fastwam} x {cached, uncached}."""
+def time_inference(preset: str, repeats: int, num_steps: int) -> tuple[dict, dict]:
+    """Round-robin wall and process-CPU timings (ms) of predict_actions for {meco, fastwam} x {cached, uncached}.
+
+    With one thread the CPU time is close to the latency on an otherwise idle core (it excludes time the
+    process spends descheduled by other jobs); with more threads it sums the threads.
+    """
     models = {v: _deployed(preset, v, seed=0) for v in ("meco", "fastwam")}
     inputs = _chunk_inputs(models["meco"].config, seed=1)
     runs = [(v, c) for v in models for c in (True, False)]
     times: dict[tuple[str, bool], list[float]] = {r: [] for r in runs}
+    cpu: dict[tuple[str, bool], list[float]] = {r: [] for r in runs}
     with torch.inference_mode():
         for _ in range(3):  # warm-up
             for v, c in runs:
                 models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=c)
         for _ in range(repeats):
             for v, c in runs:
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=c)
                 times[(v, c)].append((time.perf_counter() - start) * 1e3)
-    return times
+                cpu[(v, c)].append((time.process_time() - start_cpu) * 1e3)
+    return times, cpu
 
 
 def time_train_step(preset: str, variant: str, batch_size: int, repeats: int) -> float:
@@ -86,17 +93,20 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     steps = args.steps or MecoConfig.create(args.preset, "meco").flow.num_inference_steps
     print(f"preset={args.preset} threads={args.threads} H=32 euler_steps={steps} batch=1 repeats={args.repeats}")
-    times = time_inference(args.preset, args.repeats, steps)
+    print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
+    times, cpu = time_inference(args.preset, args.repeats, steps)
     med = {k: statistics.median(v) for k, v in times.items()}
     for (variant, cached), values in times.items():
         label = f"{variant:8s} {'cached' if cached else 'uncached':8s}"
-        print(f"{label} median {med[(variant, cached)]:7.2f} ms   min {min(values):7.2f} ms")
+        print(f"{label} wall median {med[(variant, cached)]:7.2f} ms  min {min(values):7.2f} ms   "
+              f"cpu median {statistics.median(cpu[(variant, cached)]):7.2f} ms")
     print(f"ratio meco/fastwam (cached)        {med[('meco', True)] / med[('fastwam', True)]:.3f}")
     print(f"ratio meco/fastwam (uncached)      {med[('meco', False)] / med[('fastwam', False)]:.3f}")
     print(f"speed-up from K/V cache (meco)     {med[('meco', False)] / med[('meco', True)]:.2f}x")
     print(f"speed-up from K/V cache (fastwam)  {med[('fastwam', False)] / med[('fastwam', True)]:.2f}x")
     counts = {v: sum(p.numel() for p in _deployed(args.preset, v, 0).parameters()) for v in ("meco", "fastwam")}
     print(f"deployed parameters: meco {counts['meco']:,}  fastwam {counts['fastwam']:,}")
+    print(f"load average after: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.train_step:
         for variant in ("fastwam", "meco"):
             seconds = time_train_step(args.preset, variant, batch_size=32, repeats=5)

@@ -146,13 +146,20 @@ class OutputHead(nn.Module):
         self.width = width
         self.norm = nn.LayerNorm(width, elementwise_affine=False, eps=eps)
         self.adaln = nn.Sequential(nn.SiLU(), nn.Linear(cond_dim, 2 * width))
-        self.modulation = nn.Parameter(torch.randn(2, width) / width**0.5)
+        offset = torch.randn(2, width) / width**0.5
+        offset[1] += 1.0  # row 1 is the multiplicative scale itself (1 + learned)
+        self.modulation = nn.Parameter(offset)
         self.proj = nn.Linear(width, out_dim)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """(B, T, width) future tokens, (B, cond_dim) noisy-time conditioning -> (B, T, out_dim)."""
-        mod = self.adaln(cond).view(-1, 1, 2, self.width) + self.modulation  # (B, 1, 2, width)
-        return self.proj(torch.addcmul(mod[:, :, 0], self.norm(x), 1 + mod[:, :, 1]))
+    def head_modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """(B, G, cond_dim) conditioning -> (B, G, 2, width) shift/scale."""
+        return self.adaln(cond).view(cond.shape[0], cond.shape[1], 2, self.width) + self.modulation
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor | None = None, mod: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, T, width) future tokens and either (B, cond_dim) noisy-time conditioning or a precomputed
+        (B, 1, 2, width) modulation -> (B, T, out_dim)."""
+        mod = self.head_modulation(cond.unsqueeze(1)) if mod is None else mod
+        return self.proj(torch.addcmul(mod[:, :, 0], self.norm(x), mod[:, :, 1]))
 
 
 def _param(*shape: int) -> nn.Parameter:
@@ -470,6 +477,28 @@ class DeployedMecoWAM(nn.Module):
         return self._cached_pass(cache, "action", self.network.embed_actions(noisy_actions), r,
                                  None if self._action_mask_dense else self.mask_action_step)
 
+    def _cached_action_solve(self, cache: PrefillCache, y: torch.Tensor, sigmas: list[float]) -> torch.Tensor:
+        """Euler solve of the actions with every step's conditioning computed up front in one batch.
+
+        Same arithmetic as repeated :meth:`action_velocity` calls; the flow-time MLP and AdaLN projections of
+        the N steps are evaluated together instead of once per step.
+        """
+        net, b = self.network, y.shape[0]
+        r_all = torch.tensor(sigmas[:-1], device=y.device, dtype=y.dtype).expand(b, -1)  # (B, N)
+        cond = net.flow_condition(r_all, cache.language)  # (B, N, cond)
+        width = net.mot.widths["action"]
+        base = net.mot.adaln["action"](cond).view(b, cond.shape[1], 6, width)  # (B, N, 6, width)
+        layer_mods = net.mot.layer_modulations({"action": base})
+        head_mods = net.action_head.head_modulation(cond)  # (B, N, 2, width)
+        prefix = tuple(zip(cache.keys, cache.values))
+        mask = None if self._action_mask_dense else self.mask_action_step
+        for i, (r, r_next) in enumerate(zip(sigmas[:-1], sigmas[1:])):
+            step_mods = tuple({"action": m["action"][:, i:i + 1]} for m in layer_mods)
+            out = net.mot({"action": net.embed_actions(y)}, step_mods, mask, prefix_kv=prefix)
+            velocity = net.action_head(out.tokens["action"], mod=head_mods[:, i:i + 1])
+            y = self.flow.euler_step(y, velocity, r, r_next)
+        return y
+
     def video_velocity(self, cache: PrefillCache, noisy_video: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         """Cached denoising step of the future video slots (B, F - 1, N_patch, D_lat) at time r (B,)."""
         b, frames, n, _ = noisy_video.shape
@@ -524,7 +553,8 @@ class DeployedMecoWAM(nn.Module):
         shape = (frame.shape[0], self.config.slots.horizon, self.config.slots.action_dim)
         if use_cache:
             cache = self.prefill(frame, state, instruction_ids)
-            return self._solve(lambda y, r: self.action_velocity(cache, y, r), shape, frame, num_steps, generator)
+            noise = _noise_like(frame.new_empty(shape), generator)
+            return self._cached_action_solve(cache, noise, self.flow.inference_sigmas(num_steps).tolist())
         step = lambda y, r: self.action_velocity_uncached(frame, state, instruction_ids, y, r)  # noqa: E731
         return self._solve(step, shape, frame, num_steps, generator)
 

@@ -57,6 +57,19 @@ class TimestepEmbedder(nn.Module):
         return self.mlp(sinusoidal_embedding(timesteps, self.freq_dim))
 
 
+class QKNorm(nn.Module):
+    """RMS norm of queries and keys per head (separate learned gains), in one pass over both."""
+
+    def __init__(self, head_dim: int, eps: float) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(2, 1, head_dim))  # rows: query gain, key gain
+
+    def forward(self, qk: torch.Tensor) -> torch.Tensor:
+        """(B, T, 2, heads, head_dim) stacked q and k -> normalised, same shape."""
+        return qk * torch.rsqrt(qk.pow(2).mean(-1, keepdim=True) + self.eps) * self.weight
+
+
 class ExpertBlock(nn.Module):
     """One expert's share of a MoT layer: AdaLN -> QKV -> (joint attention) -> out proj -> AdaLN -> FFN."""
 
@@ -64,12 +77,14 @@ class ExpertBlock(nn.Module):
         super().__init__()
         self.num_heads, self.head_dim = config.num_heads, config.head_dim
         attn_dim = config.attn_dim
-        # Per-layer offset added to the expert's shared conditioning projection (Wan2.2 style).
-        self.modulation = nn.Parameter(torch.randn(6, width) / math.sqrt(width))
+        # Per-layer offset added to the expert's shared conditioning projection (Wan2.2 style). The scale rows
+        # hold the multiplicative factor itself (1 + learned), which saves an add per use at inference.
+        offset = torch.randn(6, width) / math.sqrt(width)
+        offset[[_SCALE1, _SCALE2]] += 1.0
+        self.modulation = nn.Parameter(offset)
         self.norm1 = nn.LayerNorm(width, elementwise_affine=False, eps=config.norm_eps)
         self.qkv = nn.Linear(width, 3 * attn_dim)
-        self.q_norm = nn.RMSNorm(config.head_dim, eps=config.norm_eps) if config.qk_norm else nn.Identity()
-        self.k_norm = nn.RMSNorm(config.head_dim, eps=config.norm_eps) if config.qk_norm else nn.Identity()
+        self.qk_norm = QKNorm(config.head_dim, config.norm_eps) if config.qk_norm else nn.Identity()
         self.out = nn.Linear(attn_dim, width)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=config.norm_eps)
         hidden = int(round(width * config.ffn_ratio))
@@ -86,10 +101,10 @@ class ExpertBlock(nn.Module):
             q, k, v, each (B, heads, T_e, head_dim).
         """
         batch, tokens, _ = x.shape
-        h = torch.addcmul(mod[:, :, _SHIFT1], self.norm1(x), 1 + mod[:, :, _SCALE1])
+        h = torch.addcmul(mod[:, :, _SHIFT1], self.norm1(x), mod[:, :, _SCALE1])
         qkv = self.qkv(h).view(batch, tokens, 3, self.num_heads, self.head_dim)  # (B, T, 3, H, hd)
-        q, k, v = qkv.unbind(2)
-        q, k = self.q_norm(q), self.k_norm(k)
+        q, k = self.qk_norm(qkv[:, :, :2]).unbind(2)
+        v = qkv[:, :, 2]
         return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
 
     def finish(self, x: torch.Tensor, attended: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
@@ -104,7 +119,7 @@ class ExpertBlock(nn.Module):
             (B, T_e, width) residual stream leaving the layer.
         """
         x = torch.addcmul(x, mod[:, :, _GATE1], self.out(attended))
-        h = torch.addcmul(mod[:, :, _SHIFT2], self.norm2(x), 1 + mod[:, :, _SCALE2])
+        h = torch.addcmul(mod[:, :, _SHIFT2], self.norm2(x), mod[:, :, _SCALE2])
         return torch.addcmul(x, mod[:, :, _GATE2], self.ffn(h))
 
 
@@ -121,12 +136,14 @@ class MoTLayer(nn.Module):
         mods: dict[str, torch.Tensor],
         mask: torch.Tensor | None,
         prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+        offset_included: bool = False,
     ) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
         """Run the layer.
 
         Args:
             tokens: Expert name -> (B, T_e, width_e), in sequence order.
-            mods: Expert name -> (B, T_e or 1, 6, width_e) conditioning (without this layer's offset).
+            mods: Expert name -> (B, T_e or 1, 6, width_e) conditioning.
+            offset_included: ``mods`` already contain this layer's learned offset (see ``layer_modulations``).
             mask: (T_q, T_prefix + T_q) bool, True = may attend; None = full attention.
             prefix_kv: Cached (keys, values), each (B, heads, T_prefix, head_dim), placed before the new keys.
 
@@ -136,10 +153,13 @@ class MoTLayer(nn.Module):
         qs, ks, vs, layer_mods = [], [], [], {}
         for name, x in tokens.items():
             block = self.blocks[name]
-            layer_mods[name] = mods[name] + block.modulation
+            layer_mods[name] = mods[name] if offset_included else mods[name] + block.modulation
             q, k, v = block.project_qkv(x, layer_mods[name])
             qs.append(q), ks.append(k), vs.append(v)
-        q, k, v = torch.cat(qs, dim=2), torch.cat(ks, dim=2), torch.cat(vs, dim=2)  # (B, H, T_q, hd)
+        if len(qs) == 1:  # one expert (cached inference steps): no concatenation needed
+            q, k, v = qs[0], ks[0], vs[0]
+        else:
+            q, k, v = torch.cat(qs, dim=2), torch.cat(ks, dim=2), torch.cat(vs, dim=2)  # (B, H, T_q, hd)
         if prefix_kv is not None:
             keys, values = torch.cat([prefix_kv[0], k], dim=2), torch.cat([prefix_kv[1], v], dim=2)
         else:
@@ -206,10 +226,15 @@ class MixtureOfTransformers(nn.Module):
             return mod
         return mod[:, groups]  # (B, T_e, 6, width)
 
+    def layer_modulations(self, mods: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], ...]:
+        """Per-layer modulations (shared conditioning + each layer's offset), e.g. precomputed for all Euler
+        steps at once; pass the result to :meth:`forward` as ``mods``."""
+        return tuple({name: m + layer.blocks[name].modulation for name, m in mods.items()} for layer in self.layers)
+
     def forward(
         self,
         tokens: dict[str, torch.Tensor],
-        mods: dict[str, torch.Tensor],
+        mods: dict[str, torch.Tensor] | tuple[dict[str, torch.Tensor], ...],
         mask: torch.Tensor | None,
         prefix_kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None,
         return_hidden: bool = False,
@@ -219,7 +244,8 @@ class MixtureOfTransformers(nn.Module):
 
         Args:
             tokens: Expert name -> (B, T_e, width_e) input tokens, in sequence order.
-            mods: Expert name -> modulation from :meth:`modulation`.
+            mods: Expert name -> modulation from :meth:`modulation` (shared by all layers), or a per-layer
+                tuple from :meth:`layer_modulations`.
             mask: (T_q, T_prefix + T_q) bool attention mask or None.
             prefix_kv: Per-layer cached (keys, values) of earlier tokens (e.g. the f0/a0 prefill).
             return_hidden: Also return every layer's output tokens.
@@ -231,8 +257,11 @@ class MixtureOfTransformers(nn.Module):
         if prefix_kv is not None and len(prefix_kv) != len(self.layers):
             raise ShapeError(f"prefix_kv: expected {len(self.layers)} layers, got {len(prefix_kv)}")
         hidden, kv = [], []
+        per_layer = isinstance(mods, tuple)
         for i, layer in enumerate(self.layers):
-            tokens, layer_kv = layer(tokens, mods, mask, None if prefix_kv is None else prefix_kv[i])
+            layer_mods = mods[i] if per_layer else mods
+            tokens, layer_kv = layer(tokens, layer_mods, mask, None if prefix_kv is None else prefix_kv[i],
+                                     offset_included=per_layer)
             if return_hidden:
                 hidden.append(tokens)
             if return_kv:
