@@ -209,7 +209,7 @@ def test_standalone_scene_reproduces_env_start_state() -> None:
     probe = SceneProbe(model, "stack")
     probe.set_start_state(model, data, np.random.default_rng(7))
     env = gym.make("MecoStackCubes-v0", obs_type="state").unwrapped
-    env.reset(seed=0)
+    mujoco.mj_resetData(env.model, env.data)
     env.probe.set_start_state(env.model, env.data, np.random.default_rng(7))
     np.testing.assert_allclose(probe.cube_poses(data), env.probe.cube_poses(env.data))
     np.testing.assert_allclose(probe.agent_pos(data), env.agent_pos(), atol=1e-6)
