@@ -75,10 +75,19 @@ def test_cli_json_prints_slots_and_binary_mask():
     assert data["mask"][SLOTS.index("a1")][SLOTS.index("g0")] == 0
 
 
-def test_cli_text_marks_read_edges_and_fastwam_has_no_geo_slots():
-    text = subprocess.run([sys.executable, "-m", "meco_policy.mask", "--variant", "meco", "--read", "on"],
-                          capture_output=True, text=True, check=True).stdout
+def test_cli_text_marks_read_edges_and_fastwam_has_no_geo_slots(capsys):
+    from meco_policy.mask import main
+
+    main(["--variant", "meco", "--read", "on"])
+    text = capsys.readouterr().out
     assert text.splitlines()[2].split()[1:] == list(TABLE["f1"])
-    js = subprocess.run([sys.executable, "-m", "meco_policy.mask", "--variant", "fastwam", "--format", "json"],
-                        capture_output=True, text=True, check=True).stdout
-    assert json.loads(js)["slots"] == SLOTS[:8]
+    main(["--variant", "fastwam", "--format", "json"])
+    assert json.loads(capsys.readouterr().out)["slots"] == SLOTS[:8]
+
+
+def test_cli_png_writes_the_figure(tmp_path):
+    from meco_policy.mask import main
+
+    out = tmp_path / "mask.png"
+    assert main(["--variant", "meco", "--read", "on", "--format", "png", "--out", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
