@@ -37,8 +37,9 @@ class FlowMatching:
         Returns:
             (B,) float32 r in (0, 1].
         """
-        index = torch.randint(0, self.config.num_train_timesteps, (batch,), generator=generator)
-        return self.train_sigmas[index].to(device)
+        source = generator.device if generator is not None else torch.device("cpu")
+        index = torch.randint(0, self.config.num_train_timesteps, (batch,), generator=generator, device=source)
+        return self.train_sigmas.to(source)[index].to(device)
 
     def timesteps(self, r: torch.Tensor) -> torch.Tensor:
         """Network time input r * num_train_timesteps."""

@@ -22,14 +22,16 @@ def read_prob(step: int, config: ReadScheduleConfig) -> float:
 
 
 def sample_read_edge(step: int, config: ReadScheduleConfig, generator: torch.Generator | None = None) -> bool:
-    """Draw gamma_s ~ Bernoulli(p_4d(s)) with a CPU generator (one draw per optimisation step).
+    """Draw gamma_s ~ Bernoulli(p_4d(s)) (one draw per optimisation step).
 
     Probabilities of exactly 0 or 1 are returned without consuming randomness, so a run with the edge always
-    off (or on) has the same random stream as one without the 4D expert.
+    off (or on) has the same random stream as one without the 4D expert. Under data parallelism give every
+    rank a generator with the same seed so all ranks use the same mask in a step.
     """
     p = read_prob(step, config)
     if p <= 0.0:
         return False
     if p >= 1.0:
         return True
-    return bool(torch.rand((), generator=generator).item() < p)
+    device = generator.device if generator is not None else None
+    return bool(torch.rand((), generator=generator, device=device).item() < p)
