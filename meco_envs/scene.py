@@ -32,7 +32,7 @@ from meco_envs.errors import SceneError  # noqa: E402
 from meco_envs.tasks import CUBE_SETS, require_task  # noqa: E402
 from robots.arx_r5 import MJCF_PATH  # noqa: E402
 
-PHYSICS_DT_S = 0.01
+PHYSICS_DT_S = 0.0125
 """Physics time step (s); see README for the speed / grasp-stability trade-off."""
 CONTROL_HZ = 10.0
 """Control (action) rate (Hz)."""
