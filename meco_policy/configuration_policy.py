@@ -61,14 +61,16 @@ class TrainConfig:
         seed: seeds data order, noise and parameter init.
         out: run folder; default `runs/<env>-<variant>-<preset>-s<seed>`.
         resume: continue the run in `out` from its latest checkpoint.
-        time_budget_min: stop after this many wall-clock minutes (summed over resumes) and
-            checkpoint; None means no budget.
+        time_budget_min: stop after this many wall-clock minutes of the optimisation loop (summed
+            over resumes; collection, tokenizer training and caching are not counted) and
+            checkpoint; None means no budget. The cosine schedule still spans `steps`.
         log_every: steps between metrics lines.
         ckpt_every: steps between checkpoints (one is always written at the end).
         keep_checkpoints: how many step checkpoints to keep on disk.
         holdout_episodes: fraction of episodes held out for validation (action MSE, video PSNR).
         tokenizer_steps: tokenizer training steps when the tokenizer is missing (about 0.2 s each at
-            batch 16 on 2 cores for the tiny tokenizer, so the default costs ~4 min once per dataset).
+            batch 16 on 2 idle cores for the tiny tokenizer, so the default costs ~2 min once per dataset;
+            its reconstruction MSE on [-1, 1] pixels is below 0.01 after ~100 steps).
         tokenizer_batch_size: frames per tokenizer step.
         device: "auto" (CUDA if available), "cpu" or "cuda".
         num_threads: torch CPU threads per process; 0 means cores / processes.
@@ -94,7 +96,7 @@ class TrainConfig:
     ckpt_every: int = 500
     keep_checkpoints: int = 2
     holdout_episodes: float = 0.1
-    tokenizer_steps: int = 1000
+    tokenizer_steps: int = 500
     tokenizer_batch_size: int = 16
     device: str = "auto"
     num_threads: int = 0

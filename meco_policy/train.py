@@ -208,7 +208,10 @@ class _StopFlag:
         return self
 
     def _handle(self, signum, frame) -> None:
+        # First signal: finish the step and checkpoint. A second one acts as usual (e.g. KeyboardInterrupt).
         self.set = True
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
 
     def __exit__(self, *exc) -> None:
         for sig, handler in self._old.items():
