@@ -14,9 +14,10 @@ cube repeats the move, so the expert recovers from slips (each retry costs
 one correction in the env metrics).
 
 Noise (`noise` >= 0, 0 = deterministic): Gaussian joint-target noise of std
-``0.02 * noise`` rad on every executed action, and a Gaussian offset of std
-``0.004 * noise`` m on every grasp and place position. Random draws come
-from the env's ``np_random``.
+``0.01 * noise`` rad on the executed actions of the free-space phases
+(approach, lift, transport, retreat; the contact phases stay precise), and a
+Gaussian offset of std ``0.003 * noise`` m on every grasp and place position.
+Random draws come from the env's ``np_random``.
 """
 
 from __future__ import annotations
@@ -33,9 +34,10 @@ from meco_envs.tasks import SORT_X_TOL_M, resting_on, sort_pair_ok
 from robots.arx_r5 import GRIPPER_STROKE_M
 from robots.arx_r5.ik import IKSolver, pose_errors
 
-JOINT_NOISE_RAD = 0.02
-"""Joint-target noise std (rad) per unit of `noise`."""
-OFFSET_NOISE_M = 0.004
+JOINT_NOISE_RAD = 0.01
+"""Joint-target noise std (rad) per unit of `noise`, in the free-space phases."""
+NOISY_PHASES = ("approach", "lift", "transport", "retreat")
+OFFSET_NOISE_M = 0.003
 """Grasp / place offset noise std (m) per unit of `noise`."""
 LINEAR_SPEED_M_S = 0.4
 """Commanded tcp speed (m/s) in free space."""
@@ -240,7 +242,7 @@ class ScriptedExpert:
         result = self.ik.solve(self._pose_cmd, self._q_cmd, max_iters=40, restarts=0)
         self._q_cmd = result.q
         action = np.append(self._q_cmd, self._gripper_cmd)
-        if self.noise:
+        if self.noise and (self.done or PHASES[self._phase_i] in NOISY_PHASES):
             action[:6] += self._rng.normal(0.0, JOINT_NOISE_RAD * self.noise, 6)
         self._phase_steps += 1
         self._advance(goal)
