@@ -6,6 +6,10 @@ One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 acti
 configurations are timed interleaved (round-robin), so background load hits them alike; the script prints the
 median and the minimum per configuration and the ratios measured in this run. ``--train-step`` also times one
 optimisation step (forward, backward, AdamW) at batch 32 for both variants.
+
+On a machine shared with other jobs, OpenMP threads that spin while waiting inflate 2-thread timings several
+times over; ``OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_inference.py`` measures the model rather
+than the contention. The load average is printed before and after for that reason.
 """
 
 from __future__ import annotations
