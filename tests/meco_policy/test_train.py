@@ -73,3 +73,25 @@ def test_time_budget_stops_with_a_checkpoint_and_refuses_overwrite(dataset, tmp_
     assert load_checkpoint(tmp_path / "run", load_training_state=True).training_state["step"] == 1
     with pytest.raises(CheckpointMismatch, match="--resume"):
         train(small_train_config(dataset, tmp_path / "run"), quiet=True)
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_checkpoints_and_exits_cleanly(dataset, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cfg = small_train_config(dataset, tmp_path / "run", steps=100000, ckpt_every=100000)
+    cmd = [sys.executable, "-m", "meco_policy.train", "--dataset", cfg.dataset, "--out", cfg.out, "--steps",
+           "100000", "--ckpt-every", "100000", "--batch-size", "4", "--log-every", "1", "--tokenizer-steps", "4",
+           "--num-threads", "1", "--model-overrides", cfg.model_overrides]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = tmp_path / "run" / "metrics.jsonl"
+    deadline = time.monotonic() + 90
+    while not (metrics.is_file() and metrics.read_text().count("\n") >= 3) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 0
+    state = load_checkpoint(tmp_path / "run", load_training_state=True).training_state
+    assert 3 <= state["step"] < 100000
