@@ -107,6 +107,13 @@ def _env_and_expert(cfg: CollectConfig):
     return _WORKER_CACHE[key]
 
 
+def _close_worker_cache() -> None:
+    """Close the envs cached by in-process attempts (frees their GL contexts)."""
+    for env, _ in _WORKER_CACHE.values():
+        env.close()
+    _WORKER_CACHE.clear()
+
+
 def _run_attempt(cfg: CollectConfig, seed: int, part_dir: str) -> _Attempt:
     """Roll one expert episode out and, if it succeeds, write it to a hidden `.part` file."""
     from meco_envs.rollout import rollout_expert
@@ -210,6 +217,8 @@ def collect(cfg: CollectConfig | None = None, **overrides) -> dict:
         if pool is not None:
             pool.terminate()
             pool.join()
+        else:
+            _close_worker_cache()
     summary = _summary(cfg, out, attempts, saved, time.perf_counter() - t0)
     if saved < cfg.episodes:
         raise CollectError(f"only {saved} of {cfg.episodes} episodes succeeded in {len(attempts)} attempts")

@@ -2,7 +2,7 @@
 
 Layout of ``<root>/episode_XXXXXX.h5`` (T control steps, see docs/CONTRACTS.md)::
 
-    /obs/pixels/<cam>          uint8   (T, H, W, 3)   lzf, chunks of 16 frames
+    /obs/pixels/<cam>          uint8   (T, H, W, 3)   lzf, chunks of 4 frames
     /obs/depth/<cam>           float32 (T, H, W)      metres, shuffle + lzf
     /obs/agent_pos             float32 (T, 7)         six joints (rad) + gripper width (m)
     /action                    float32 (T, 7)         action taken after observation t
@@ -35,8 +35,8 @@ from meco_envs.errors import DatasetError
 
 EPISODE_GLOB = "episode_*.h5"
 _EPISODE_RE = re.compile(r"^episode_(\d{6})\.h5$")
-FRAME_CHUNK = 16
-"""Frames per HDF5 chunk of the image and depth datasets."""
+FRAME_CHUNK = 4
+"""Frames per HDF5 chunk of the image and depth datasets (small, so sparse frame reads stay cheap)."""
 
 
 def episode_filename(index: int) -> str:
@@ -160,11 +160,19 @@ class EpisodeDataset:
             axis; with several, the camera axis follows the time axis.
         load_depth: Whether to return ``depth``, ``intrinsics`` and ``extrinsics``.
         episodes: Optional subset of episode indices (for train/validation splits).
+        cache_images: Keep each episode's decoded images (and depth) in memory
+            after its first read: about 28 kB per 96x96 frame, plus 37 kB with
+            depth. Off by default; the small per-step arrays are always cached.
+        image_offsets: Optional window offsets (e.g. ``(0, 8, 16, 24, 32)``) at
+            which images, depth and extrinsics are returned; their time axis then
+            has ``len(image_offsets)`` entries instead of `window`. Reading fewer
+            frames is the main lever on loader speed.
 
     Items are dicts of numpy arrays: ``pixels`` (window, H, W, 3) uint8, ``depth``
     (window, H, W) float32 in m, ``intrinsics`` (3, 3), ``extrinsics`` (window, 4, 4)
     camera-to-world, ``agent_pos`` and ``action`` (window, 7) float32,
     ``progress`` (window,), ``valid`` (window,) bool, ``task`` str, ``episode_index`` int.
+    With `image_offsets`, the image arrays and ``extrinsics`` hold only those steps.
     """
 
     def __init__(
@@ -174,9 +182,15 @@ class EpisodeDataset:
         cameras: Sequence[str] = ("front",),
         load_depth: bool = True,
         episodes: Sequence[int] | None = None,
+        cache_images: bool = False,
+        image_offsets: Sequence[int] | None = None,
     ) -> None:
         if window < 1:
             raise DatasetError(f"window must be >= 1, got {window}")
+        offsets = np.arange(window) if image_offsets is None else np.asarray(image_offsets, dtype=int)
+        if offsets.ndim != 1 or offsets.size == 0 or offsets.min() < 0 or offsets.max() >= window:
+            raise DatasetError(f"image_offsets must be non-empty offsets in [0, {window}), got {image_offsets}")
+        self.image_offsets = offsets
         if not cameras:
             raise DatasetError("cameras must name at least one camera")
         self.root = Path(root)
@@ -190,6 +204,9 @@ class EpisodeDataset:
         self._starts = np.concatenate([[0], np.cumsum(lengths)])
         self._files: dict[int, h5py.File] = {}
         self._pid = os.getpid()
+        self.cache_images = bool(cache_images)
+        self._image_cache: dict[tuple[int, str], np.ndarray] = {}
+        self._small = [self._read_small(e.path) for e in self._episodes]
 
     def _index(self, paths: list[Path], subset: Sequence[int] | None) -> list[_EpisodeIndex]:
         wanted = None if subset is None else set(int(i) for i in subset)
@@ -206,6 +223,29 @@ class EpisodeDataset:
                         raise DatasetError(f"{path.name} has no depth for camera {cam!r}")
                 out.append(_EpisodeIndex(path, int(f["action"].shape[0]), str(f.attrs["task"]), idx))
         return out
+
+    def _read_small(self, path: Path) -> dict[str, np.ndarray]:
+        """The per-step arrays that are cheap to hold in memory for every episode."""
+        keys = ["obs/agent_pos", "action", "info/progress"]
+        if self.load_depth:
+            keys += [f"camera/{c}/intrinsics" for c in self.cameras]
+            keys += [f"camera/{c}/extrinsics" for c in self.cameras]
+        with h5py.File(path, "r") as f:
+            return {k: f[k][()] for k in keys}
+
+    def _images(self, k: int, key: str, steps: np.ndarray) -> np.ndarray:
+        """Frames `steps` (episode step indices, any order, repeats allowed) of image dataset `key`."""
+        if self.cache_images:
+            if (k, key) not in self._image_cache:
+                self._image_cache[(k, key)] = self._file(k)[key][()]
+            return self._image_cache[(k, key)][steps]
+        unique, inverse = np.unique(steps, return_inverse=True)
+        if unique[-1] - unique[0] + 1 == unique.size:  # contiguous: one slice read
+            frames = self._file(k)[key][int(unique[0]) : int(unique[-1]) + 1]
+        else:  # sparse: one small slice per frame (h5py list selections are much slower)
+            data = self._file(k)[key]
+            frames = np.stack([data[int(i) : int(i) + 1][0] for i in unique])
+        return frames[inverse]
 
     @property
     def num_episodes(self) -> int:
@@ -238,29 +278,26 @@ class EpisodeDataset:
     def __getitem__(self, i: int) -> dict[str, Any]:
         k, t0 = self.locate(int(i))
         ep = self._episodes[k]
-        f = self._file(k)
+        small = self._small[k]
         t1 = min(t0 + self.window, ep.length)
         # Indices into the read slice, clamped so padding repeats the last step.
         take = np.minimum(np.arange(self.window), t1 - t0 - 1)
-
-        def read(key: str) -> np.ndarray:
-            return f[key][t0:t1][take]
-
         item: dict[str, Any] = {
-            "agent_pos": read("obs/agent_pos"),
-            "action": read("action"),
-            "progress": read("info/progress"),
+            "agent_pos": small["obs/agent_pos"][t0:t1][take],
+            "action": small["action"][t0:t1][take],
+            "progress": small["info/progress"][t0:t1][take],
             "valid": np.arange(self.window) < (t1 - t0),
             "task": ep.task,
             "episode_index": ep.episode_index,
         }
-        per_cam = {"pixels": [], "depth": [], "intrinsics": [], "extrinsics": []}
+        img_steps = take[self.image_offsets]  # indices into the t0:t1 slice
+        per_cam: dict[str, list[np.ndarray]] = {"pixels": [], "depth": [], "intrinsics": [], "extrinsics": []}
         for cam in self.cameras:
-            per_cam["pixels"].append(read(f"obs/pixels/{cam}"))
+            per_cam["pixels"].append(self._images(k, f"obs/pixels/{cam}", t0 + img_steps))
             if self.load_depth:
-                per_cam["depth"].append(read(f"obs/depth/{cam}"))
-                per_cam["intrinsics"].append(f[f"camera/{cam}/intrinsics"][()])
-                per_cam["extrinsics"].append(read(f"camera/{cam}/extrinsics"))
+                per_cam["depth"].append(self._images(k, f"obs/depth/{cam}", t0 + img_steps))
+                per_cam["intrinsics"].append(small[f"camera/{cam}/intrinsics"])
+                per_cam["extrinsics"].append(small[f"camera/{cam}/extrinsics"][t0:t1][img_steps])
         time_axis = {"pixels": 1, "depth": 1, "intrinsics": 0, "extrinsics": 1}
         for key, arrays in per_cam.items():
             if arrays:

@@ -35,7 +35,7 @@ from meco_envs.scene import (  # noqa: E402
     build_scene_spec,
     randomize_scene,
 )
-from meco_envs.tasks import INSTRUCTIONS, TaskMetrics, TaskTracker  # noqa: E402
+from meco_envs.tasks import INSTRUCTIONS, TaskMetrics, TaskTracker, require_task  # noqa: E402
 from robots.arx_r5 import (  # noqa: E402
     GRIPPER_STROKE_M,
     HOME_QPOS_RAD,
@@ -114,7 +114,7 @@ class MecoCubeEnv(gym.Env):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         height, width = (image_size, image_size) if np.isscalar(image_size) else image_size
         self.obs_config = ObsConfig(obs_type, tuple(cameras), int(height), int(width))
-        self.task = task
+        self.task = require_task(task)
         self.randomized = bool(randomized)
         self.instruction = INSTRUCTIONS[task]
         self.render_mode = render_mode

@@ -67,6 +67,26 @@ def test_windows_align_and_pad(tmp_path: Path) -> None:
         ds[25]
 
 
+def test_image_cache_returns_identical_windows(tmp_path: Path) -> None:
+    _write(tmp_path, 0, 20)
+    plain, cached = EpisodeDataset(tmp_path, window=8), EpisodeDataset(tmp_path, window=8, cache_images=True)
+    for i in (0, 7, 19):
+        a, b = plain[i], cached[i]
+        for key in ("pixels", "depth", "action", "extrinsics"):
+            np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_image_offsets_select_frames(tmp_path: Path) -> None:
+    _write(tmp_path, 0, 20)
+    ds = EpisodeDataset(tmp_path, window=8, image_offsets=(0, 3, 7))
+    item = ds[16]  # steps 16..19 real, then padding with step 19
+    assert item["pixels"].shape == (3, H, W, 3) and item["action"].shape == (8, 7)
+    np.testing.assert_array_equal(item["pixels"][:, 0, 0, 0], [16, 19, 19])
+    np.testing.assert_array_equal(item["extrinsics"][:, 0, 3], [16, 19, 19])
+    with pytest.raises(DatasetError, match="image_offsets"):
+        EpisodeDataset(tmp_path, window=8, image_offsets=(8,))
+
+
 def test_multi_camera_axis_and_sampling(tmp_path: Path) -> None:
     _write(tmp_path, 0, 12, cams=("front", "wrist"))
     ds = EpisodeDataset(tmp_path, window=4, cameras=("front", "wrist"))

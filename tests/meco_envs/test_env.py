@@ -215,3 +215,17 @@ def test_standalone_scene_reproduces_env_start_state() -> None:
     np.testing.assert_allclose(probe.agent_pos(data), env.agent_pos(), atol=1e-6)
     state = probe.cube_state(data)
     np.testing.assert_allclose(state.positions_m[:, 2], state.half_sizes_m, atol=2e-3)
+
+
+def test_bad_constructor_arguments() -> None:
+    from meco_envs.env import MecoCubeEnv
+    from meco_envs.errors import MecoEnvError, SceneError
+
+    with pytest.raises(MecoEnvError, match="task must be one of"):
+        MecoCubeEnv(task="juggle")
+    with pytest.raises(MecoEnvError, match="obs_type must be one of"):
+        MecoCubeEnv(obs_type="lidar")
+    with pytest.raises(SceneError, match="camera must be one of"):
+        MecoCubeEnv(cameras=("top",))
+    with pytest.raises(ValueError, match="render_mode"):
+        MecoCubeEnv(render_mode="human")
