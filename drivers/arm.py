@@ -758,14 +758,18 @@ class ArxR5:
 
     def _gripper_frame(self, goal_rad: float, measured_tau_nm: float, scale: float) -> bytes:
         """Gripper command; frozen while squeezing an object (|torque| > half max) and closing further."""
-        holding_object = abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM and goal_rad < self._command_gripper_rad
+        dt = self.config.period_s
+        previous = self._command_gripper_rad
+        holding_object = abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM and goal_rad < previous
         if not holding_object:
-            step = _GRIPPER_VMAX_RAD_S * self.config.period_s
-            stepped = np.clip(goal_rad, self._command_gripper_rad - step, self._command_gripper_rad + step)
+            step = _GRIPPER_VMAX_RAD_S * dt
+            stepped = np.clip(goal_rad, previous - step, previous + step)
             self._command_gripper_rad = float(np.clip(stepped, 0.0, _GRIPPER_MAX_RAD))
+        # Velocity feed-forward: the command's own rate, so kd does not brake a commanded motion.
+        velocity = (self._command_gripper_rad - previous) / dt
         kd = self.config.gripper_damping_kd + scale * (self.config.gripper_kd - self.config.gripper_damping_kd)
         kp = scale * self.config.gripper_kp
-        return encode_mit(self._command_gripper_rad, 0.0, kp, kd, 0.0, self.ranges[GRIPPER_MOTOR_ID])
+        return encode_mit(self._command_gripper_rad, velocity, kp, kd, 0.0, self.ranges[GRIPPER_MOTOR_ID])
 
     def _send(self, frames: list[tuple[int, bytes]], now_s: float) -> None:
         error: BusError | None = None

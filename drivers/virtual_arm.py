@@ -23,8 +23,8 @@ and behaves as they do:
 
 Gripper transmission: motor angle = width / stroke * 5.03 (`robots.arx_r5`),
 so a motor torque ``tau`` pushes the width tendon with ``tau * dtheta/dwidth``
-newtons; the tendon force keeps the MJCF gripper actuator's force range (the
-mechanism's grip-force limit), and the reported torque is that force mapped back.
+newtons (57 N per N m), limited by the motor's torque range; the reported torque
+is the tendon force mapped back.
 """
 
 from __future__ import annotations
@@ -103,8 +103,14 @@ class VirtualArmConfig:
         task: Task scene to simulate ("stack", "sort"), or None for the bare arm.
         randomized: Build the randomized task scene.
         seed: Seed of the cube start poses and scene randomization.
-        physics_dt_s: Physics step (s); None keeps the scene's own.
+        physics_dt_s: Physics step (s); None keeps the scene's own. The default 2 ms is the
+            driver's control period and small enough for the stiff reflected gripper law
+            (the env's task scenes use a coarser step, on which the motor-law gripper is unstable).
         comm_timeout_s: Motor communication timeout (s); 0 disables it.
+        gripper_rotor_inertia_kg_m2: Output-side inertia of the gripper motor (kg m^2), added to the
+            fingers as armature through the transmission. A geared motor's rotor dominates what the
+            fingers weigh. Without it, the motor's kd (0.2 N m s/rad, about 650 N s/m at the width)
+            would act on a few grams, a time constant far below the physics step.
         initial_qpos_rad: Joint start pose (6,) rad; None = home.
         initial_gripper_width_m: Gripper start opening (m).
         temp_mos_c: Reported MOS temperature (deg C).
@@ -119,8 +125,9 @@ class VirtualArmConfig:
     task: str | None = None
     randomized: bool = False
     seed: int = 0
-    physics_dt_s: float | None = None
+    physics_dt_s: float | None = 0.002
     comm_timeout_s: float = 0.2
+    gripper_rotor_inertia_kg_m2: float = 4e-4
     initial_qpos_rad: tuple[float, ...] | None = None
     initial_gripper_width_m: float = GRIPPER_STROKE_M
     temp_mos_c: int = 35
@@ -132,6 +139,8 @@ class VirtualArmConfig:
     def __post_init__(self) -> None:
         if self.physics_dt_s is not None and not 0 < self.physics_dt_s <= 0.01:
             raise ConfigError(f"physics_dt_s must be in (0, 0.01] s, got {self.physics_dt_s}")
+        if self.gripper_rotor_inertia_kg_m2 < 0:
+            raise ConfigError(f"gripper_rotor_inertia_kg_m2 must be >= 0, got {self.gripper_rotor_inertia_kg_m2}")
         if self.comm_timeout_s < 0:
             raise ConfigError(f"comm_timeout_s must be >= 0 s, got {self.comm_timeout_s}")
         if self.initial_qpos_rad is not None and len(self.initial_qpos_rad) != NUM_ARM_JOINTS:
@@ -244,6 +253,11 @@ class VirtualArm:
             model = _bare_arm_model()
         if cfg.physics_dt_s is not None:
             model.opt.timestep = cfg.physics_dt_s
+        # Kinetic energy J (k dw/dt)^2 / 2 of the rotor, with each finger moving at dw/dt / 2,
+        # equals an armature of 2 J k^2 on each finger dof.
+        for name in GRIPPER_JOINT_NAMES:
+            dof = model.jnt_dofadr[_require(model, mujoco.mjtObj.mjOBJ_JOINT, name)]
+            model.dof_armature[dof] += 2.0 * cfg.gripper_rotor_inertia_kg_m2 * GRIPPER_RAD_PER_M**2
         # Real gravity: the driver's feed-forward, not the simulator, must hold the arm.
         model.body_gravcomp[:] = 0.0
         return model, probe
@@ -275,12 +289,18 @@ class VirtualArm:
             m.actuator_biastype[a] = mujoco.mjtBias.mjBIAS_AFFINE
             m.actuator_biasprm[a, :] = 0.0
             m.actuator_ctrllimited[a] = 0
-            if motor_id != GRIPPER_MOTOR_ID:
+            if motor_id == GRIPPER_MOTOR_ID:
+                # The motor's own torque limit through the transmission. Not the MJCF's 10 N: the
+                # motor's kd reflects into the width as k^2 kd (about 650 N s/m). MuJoCo integrates that
+                # implicitly without knowing about a force clamp, and a clamped gripper then chatters
+                # in place. The driver's hold rule (|tau| > half max) caps the squeeze instead.
+                limit = GRIPPER_RAD_PER_M * ranges[motor_id].t_max_nm
+            else:
                 limit = ranges[motor_id].t_max_nm
                 if m.actuator_forcelimited[a]:
                     limit = min(limit, float(m.actuator_forcerange[a, 1]))
-                m.actuator_forcelimited[a] = 1
-                m.actuator_forcerange[a] = (-limit, limit)
+            m.actuator_forcelimited[a] = 1
+            m.actuator_forcerange[a] = (-limit, limit)
             actuators[motor_id] = a
         return actuators
 

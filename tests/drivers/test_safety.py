@@ -142,7 +142,11 @@ def test_targets_beyond_limits_are_clamped(arm, sim, limits, caplog):
     # Approach the limits slowly: at the full 5 rad/s the MJCF joint damping (5 N m s/rad) needs more
     # torque than a DM-J4310 has, and the over-current rule would (rightly) trip first.
     arm.set_speed_limit(1.5)
-    stream(arm, q, 1.3)
+    deadline = time.monotonic() + 6.0  # about 1.1 s normally; generous for a loaded, shared machine
+    while time.monotonic() < deadline and abs(sim.last_commands()[6].position_rad - JOINT_UPPER_RAD[4]) > 1e-3:
+        arm.set_target(q)
+        time.sleep(0.02)
+    stream(arm, q, 0.2)
     assert "target clamped to joint limits" in caplog.text and "joint5 3.000 -> 1.570" in caplog.text
     p_joint5 = [c.position_rad for _, c in sim.command_history(6)]
     p_joint2 = [c.position_rad for _, c in sim.command_history(2)]
