@@ -120,7 +120,7 @@ def load_source(policy: str | None, trajectory: Path | None, hz: float) -> Actio
     """
     if trajectory is not None:
         if not trajectory.is_file():
-            raise SourceError(f"trajectory file {trajectory} does not exist")
+            raise SourceError(f"trajectory file {trajectory} does not exist or is not a file")
         try:
             return TrajectorySource(np.load(trajectory))
         except (OSError, ValueError) as exc:
@@ -244,6 +244,7 @@ class RunConfig:
     image_size: int
     shutdown_damping_s: float | None
     watchdog_damp_s: float | None
+    episodes: int
 
 
 class EpisodeResult(dict):
@@ -261,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--task", choices=("stack", "sort"), default=None)
     parser.add_argument("--randomized", action="store_true", help="sim: randomized task scene")
     parser.add_argument("--seed", type=int, default=0, help="sim: cube start poses / randomization")
+    parser.add_argument("--episodes", type=int, default=1, help="sim: episodes with seeds seed, seed+1, ...")
     parser.add_argument("--hz", type=float, default=10.0, help="policy rate (Hz); the envs run at 10 Hz")
     parser.add_argument("--max-seconds", type=float, default=30.0)
     parser.add_argument("--dry-run", action="store_true", help="read and print state; motors stay disabled")
@@ -279,12 +281,14 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
     ns = build_parser().parse_args(argv)
     if not ns.hz > 0 or not ns.max_seconds > 0:
         raise ConfigError(f"--hz and --max-seconds must be > 0, got {ns.hz} and {ns.max_seconds}")
+    if ns.episodes < 1:
+        raise ConfigError(f"--episodes must be >= 1, got {ns.episodes}")
     cfg = RunConfig(
         can=ns.can, interface=ns.interface, bitrate=ns.bitrate, policy=ns.policy, trajectory=ns.trajectory,
         camera=ns.camera, task=ns.task, randomized=ns.randomized, seed=ns.seed, hz=ns.hz,
         max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
         cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
-        shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s,
+        shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s, episodes=ns.episodes,
     )
     return cfg, ns.verbose
 
@@ -371,14 +375,20 @@ def check_start_pose(arm: ArxR5, home_first: bool) -> None:
         )
 
 
-def execute(run: RunConfig, out=None) -> EpisodeResult:
-    """Set everything up, run, and tear down in the safe order (damping, disable, close)."""
+def prepare_source(run: RunConfig) -> ActionSource | None:
+    """The run's action source (None for --dry-run / --home alone); checked before any hardware."""
     wants_policy = run.policy is not None or run.trajectory is not None
     if not (wants_policy or run.home or run.dry_run):
         raise SourceError(
             "nothing to do: give --policy RUN_DIR|scripted:NAME, --trajectory FILE.npy, --home or --dry-run"
         )
-    source = load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
+    if run.episodes > 1 and (run.can != "sim" or not wants_policy):
+        raise ConfigError("--episodes > 1 needs --can sim and a policy (each episode is a fresh virtual scene)")
+    return load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
+
+
+def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeResult:
+    """Set everything up, run, and tear down in the safe order (damping, disable, close)."""
     sim = None
     camera = None
     channel = run.can
@@ -436,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     from meco_envs.errors import MecoEnvError
 
     try:
-        result = execute(run)
+        results = run_episodes(run)
     except MecoEnvError as exc:
         print(f"run_arm: error: simulated scene: {exc}", file=sys.stderr)
         return EXIT_ERROR
@@ -446,11 +456,25 @@ def main(argv: list[str] | None = None) -> int:
     except DriverError as exc:
         print(f"run_arm: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
-    for key, value in result.items():
-        print(f"{key}: {value}")
-    if str(result.get("end", "")).startswith("safety stop") or result.get("fault"):
-        return EXIT_SAFETY_STOP
-    return EXIT_OK
+    stopped = any(str(r.get("end", "")).startswith("safety stop") or r.get("fault") for r in results)
+    return EXIT_SAFETY_STOP if stopped else EXIT_OK
+
+
+def run_episodes(run: RunConfig) -> list[EpisodeResult]:
+    """Run ``run.episodes`` episodes (seeds seed, seed+1, ...) and print each summary."""
+    source = prepare_source(run)
+    results = []
+    for i in range(run.episodes):
+        result = execute(replace(run, seed=run.seed + i), source)
+        results.append(result)
+        if run.episodes > 1:
+            print(f"episode: {i} seed {run.seed + i}")
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    if run.episodes > 1:
+        successes = sum(bool(r.get("success")) for r in results)
+        print(f"success_rate: {successes / run.episodes:.3f} ({successes}/{run.episodes})")
+    return results
 
 
 if __name__ == "__main__":

@@ -81,7 +81,8 @@ ARM_ACTUATORS = tuple(f"act_{name}" for name in JOINT_NAMES)
 GRIPPER_ACTUATOR = "act_gripper"
 GRIPPER_TENDON = "gripper_width"
 _ZERO_COMMAND = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
-_MAX_CATCH_UP_STEPS = 20
+_MAX_CATCH_UP_STEPS = 250
+"""Physics steps run back to back to catch up with wall-clock time after a stall (0.5 s at 2 ms)."""
 _HISTORY = 5000
 _MAX_DRAIN_S = 0.005
 """Longest a due physics step waits while queued frames are still being answered (s)."""
@@ -367,7 +368,7 @@ class VirtualArm:
             self._serve_until(due_s)
             behind = int((time.monotonic() - t0) / dt) - steps_done
             if behind > _MAX_CATCH_UP_STEPS:
-                # Fell far behind (GIL, rendering): skip ahead rather than run a burst of steps.
+                # Hopelessly behind (process stalled for > 0.5 s): skip ahead instead of a long burst.
                 with self._lock:
                     self._counts["skips"] += behind - 1
                 steps_done += behind - 1

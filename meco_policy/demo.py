@@ -27,7 +27,8 @@ def _run_arm(run_dir: Path, out: Path, timeout_s: float) -> str:
     """Run `python -m drivers.run_arm --can sim --policy RUN`; returns a one-line outcome."""
     if importlib.util.find_spec("drivers.run_arm") is None:
         return "skipped: drivers.run_arm does not exist yet"
-    cmd = [sys.executable, "-m", "drivers.run_arm", "--can", "sim", "--policy", str(run_dir)]
+    cmd = [sys.executable, "-m", "drivers.run_arm", "--can", "sim", "--policy", str(run_dir), "--task", "stack",
+           "--max-seconds", "20"]
     log = out / "run_arm.log"
     try:
         with open(log, "w") as f:

@@ -448,6 +448,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
             raise ckpt_io.CheckpointMismatch(f"saved with {ts['world_size']} processes, now {info.world_size}")
         set_rng_state(_unpack_rng(ts["rng"][info.rank]))
         start_step, elapsed = int(ts["step"]), float(ts["elapsed_s"])
+        assets.normalizer = Normalizer.from_dict(resume.normalization)  # exactly the stats trained with
     wrapped = model
     if info.world_size > 1:
         wrapped = torch.nn.parallel.DistributedDataParallel(

@@ -52,7 +52,7 @@ class RecordingPolicy:
 
     def select_action(self, obs):
         self.observations.append(obs)
-        return np.append(obs["agent_pos"][:6], 0.06).astype(np.float32)
+        return np.append(HOME_QPOS_RAD, 0.06).astype(np.float32)
 
 
 def test_run_dir_goes_through_load_policy_with_env_observations(tmp_path, monkeypatch, capsys):
@@ -112,3 +112,20 @@ def test_home_wave_starts_at_home_and_stays_inside_the_action_space():
     np.testing.assert_allclose(actions[0, :6], HOME_QPOS_RAD)
     space = action_space()
     assert all(space.contains(a) for a in actions)
+
+
+def test_several_sim_episodes_report_a_success_rate(tmp_path, capsys):
+    path = tmp_path / "hold.npy"
+    np.save(path, np.tile(np.append(HOME_QPOS_RAD, 0.08), (5, 1)).astype(np.float32))
+    argv = ["--can", "sim", "--trajectory", str(path), "--task", "stack", "--episodes", "2", "--hz", "20", *FAST]
+    assert run_arm.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "episode: 0 seed 0" in out and "episode: 1 seed 1" in out
+    assert out.count("end: trajectory complete") == 2
+    assert "success_rate: 0.000 (0/2)" in out  # holding at home stacks nothing
+
+
+def test_several_episodes_need_the_simulator(capsys):
+    argv = ["--can", "can0", "--policy", "scripted:home-wave", "--episodes", "3"]
+    assert run_arm.main(argv) == run_arm.EXIT_ERROR
+    assert "--episodes > 1 needs --can sim" in capsys.readouterr().err
