@@ -226,8 +226,11 @@ def _make_vec_factory(env_id: str, max_steps: int | None, camera: str):
 
     def make(num_envs: int):
         kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
-        mode = "async" if num_envs > 1 else "sync"
-        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode=mode, **kwargs)
+        if num_envs == 1:
+            return gym.make_vec(env_id, num_envs=1, vectorization_mode="sync", **kwargs)
+        # Spawned workers: a forked one inherits no usable GL state if this process already rendered.
+        return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="async",
+                            vector_kwargs={"context": "spawn"}, **kwargs)
 
     return make
 
