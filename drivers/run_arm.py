@@ -25,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # one clear error line instead of V4L2 warnings
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import logging  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -245,6 +246,7 @@ class RunConfig:
     shutdown_damping_s: float | None
     watchdog_damp_s: float | None
     episodes: int
+    results_json: Path | None = None
 
 
 class EpisodeResult(dict):
@@ -263,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--randomized", action="store_true", help="sim: randomized task scene")
     parser.add_argument("--seed", type=int, default=0, help="sim: cube start poses / randomization")
     parser.add_argument("--episodes", type=int, default=1, help="sim: episodes with seeds seed, seed+1, ...")
+    parser.add_argument("--results-json", type=Path, default=None,
+                        help="also write the episodes' summaries and success rate to this JSON file")
     parser.add_argument("--hz", type=float, default=10.0, help="policy rate (Hz); the envs run at 10 Hz")
     parser.add_argument("--max-seconds", type=float, default=30.0)
     parser.add_argument("--dry-run", action="store_true", help="read and print state; motors stay disabled")
@@ -289,6 +293,7 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
         max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
         cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
         shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s, episodes=ns.episodes,
+        results_json=ns.results_json,
     )
     return cfg, ns.verbose
 
@@ -471,10 +476,26 @@ def run_episodes(run: RunConfig) -> list[EpisodeResult]:
             print(f"episode: {i} seed {run.seed + i}")
         for key, value in result.items():
             print(f"{key}: {value}")
+    successes = sum(bool(r.get("success")) for r in results)
     if run.episodes > 1:
-        successes = sum(bool(r.get("success")) for r in results)
         print(f"success_rate: {successes / run.episodes:.3f} ({successes}/{run.episodes})")
+    if run.results_json is not None:
+        write_results_json(run, results, successes)
     return results
+
+
+def write_results_json(run: RunConfig, results: list[EpisodeResult], successes: int) -> None:
+    """Episode summaries and success rate (percent, like meco_policy.evaluate), written atomically."""
+    doc = {
+        "path": "can_sim" if run.can == "sim" else f"can:{run.can}", "policy": run.policy, "task": run.task,
+        "randomized": run.randomized, "seed": run.seed, "hz": run.hz, "max_seconds": run.max_seconds,
+        "success_rate": 100.0 * successes / len(results), "episodes": [dict(r) for r in results],
+    }
+    path = run.results_json
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
 
 
 if __name__ == "__main__":

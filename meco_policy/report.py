@@ -7,6 +7,8 @@ and `RUN/train_config.json` + `RUN/metrics.jsonl` (training budget). It prints o
 in the paper's real-world layout, plus a compact summary, and with `--readme` replaces the block
 between `<!-- meco-results:start -->` and `<!-- meco-results:end -->` (appended if absent).
 `--ablation FILE` and `--depth-probe FILE` add the tables written by `ablate` and `depth_probe`.
+`RUN/can_sim/*.json` files (from `drivers.run_arm --can sim --policy RUN --results-json ...`) add a
+table of the CAN-path success rate next to the Gym success rate on the same task.
 """
 from __future__ import annotations
 
@@ -111,6 +113,28 @@ def budget_table(run_dirs: Sequence[Path]) -> str:
     return "\n".join(lines)
 
 
+def _env_id(task: str, randomized: bool) -> str:
+    return f"Meco{task.capitalize()}Cubes{'Randomized' if randomized else ''}-v0"
+
+
+def can_path_table(run_dirs: Sequence[Path]) -> str | None:
+    """Markdown: SR through drivers.run_arm on the virtual arm next to the Gym SR, or None without data."""
+    lines = ["| Run | Task env | Gym episodes | Gym SR (%) | CAN-path episodes | CAN-path SR (%) | Gap (points) |",
+             "|---|---|---|---|---|---|---|"]
+    for run in run_dirs:
+        for path in sorted(Path(run).glob("can_sim/*.json")):
+            doc = json.loads(path.read_text())
+            env = _env_id(doc["task"], bool(doc["randomized"]))
+            gym_path = Path(run) / "eval" / env / "results.json"
+            gym = json.loads(gym_path.read_text()) if gym_path.is_file() else None
+            gym_sr = None if gym is None else gym["success_rate"]["mean"]
+            gym_n = "--" if gym is None else len(gym["success_rate"]["per_episode"])
+            gap = "--" if gym_sr is None else f"{doc['success_rate'] - gym_sr:+.1f}"
+            lines.append(f"| {Path(run).name} | {env} | {gym_n} | {'--' if gym_sr is None else f'{gym_sr:.1f}'} | "
+                         f"{len(doc['episodes'])} | {doc['success_rate']:.1f} | {gap} |")
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
 def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None) -> str:
     """The full markdown results section."""
     from meco_policy.evaluate import format_table
@@ -120,6 +144,10 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
     for env, rows in table.items():
         parts += [format_table(rows, task=env), ""]
     parts += ["Training budgets:", "", budget_table(run_dirs), ""]
+    can = can_path_table(run_dirs)
+    if can is not None:
+        parts += ["Same policies through the CAN stack (`drivers.run_arm --can sim`, virtual arm on python-can):", "",
+                  can, ""]
     if ablation is not None:
         parts += [json.loads(Path(ablation).read_text())["table_markdown"], ""]
     if depth_probe is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -117,8 +118,13 @@ def test_home_wave_starts_at_home_and_stays_inside_the_action_space():
 def test_several_sim_episodes_report_a_success_rate(tmp_path, capsys):
     path = tmp_path / "hold.npy"
     np.save(path, np.tile(np.append(HOME_QPOS_RAD, 0.08), (5, 1)).astype(np.float32))
-    argv = ["--can", "sim", "--trajectory", str(path), "--task", "stack", "--episodes", "2", "--hz", "20", *FAST]
+    results = tmp_path / "out" / "can_sim.json"
+    argv = ["--can", "sim", "--trajectory", str(path), "--task", "stack", "--episodes", "2", "--hz", "20",
+            "--results-json", str(results), *FAST]
     assert run_arm.main(argv) == 0
+    doc = json.loads(results.read_text())
+    assert doc["path"] == "can_sim" and doc["task"] == "stack" and doc["success_rate"] == 0.0
+    assert [e["end"] for e in doc["episodes"]] == ["trajectory complete"] * 2
     out = capsys.readouterr().out
     assert "episode: 0 seed 0" in out and "episode: 1 seed 1" in out
     assert out.count("end: trajectory complete") == 2

@@ -1,0 +1,32 @@
+"""Report pieces that need no trained run: the CAN-path table and the README block replacement."""
+import json
+
+from meco_policy.report import END_MARK, START_MARK, can_path_table, replace_block
+
+
+def _write(path, doc):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc))
+
+
+def test_can_path_table_pairs_each_can_run_with_the_gym_result_of_its_task(tmp_path):
+    run = tmp_path / "stack-meco"
+    _write(run / "eval" / "MecoStackCubes-v0" / "results.json",
+           {"env": "MecoStackCubes-v0", "success_rate": {"mean": 60.0, "per_episode": [1, 1, 1, 0, 0]}})
+    _write(run / "can_sim" / "stack.json",
+           {"task": "stack", "randomized": False, "success_rate": 50.0, "episodes": [{}, {}, {}, {}]})
+    _write(run / "can_sim" / "sort-randomized.json",
+           {"task": "sort", "randomized": True, "success_rate": 25.0, "episodes": [{}] * 4})
+    lines = can_path_table([run]).splitlines()
+    assert "| stack-meco | MecoStackCubes-v0 | 5 | 60.0 | 4 | 50.0 | -10.0 |" in lines
+    assert "| stack-meco | MecoSortCubesRandomized-v0 | -- | -- | 4 | 25.0 | -- |" in lines
+
+
+def test_can_path_table_is_absent_without_can_runs(tmp_path):
+    assert can_path_table([tmp_path]) is None
+
+
+def test_replace_block_keeps_the_text_around_the_markers():
+    text = f"head\n{START_MARK}\nold\n{END_MARK}\ntail\n"
+    assert replace_block(text, "new") == f"head\n{START_MARK}\nnew\n{END_MARK}\ntail\n"
+    assert replace_block("plain", "new").endswith(f"{START_MARK}\nnew\n{END_MARK}\n")
