@@ -276,7 +276,7 @@ class ArxR5:
             if self.config.send_torque:
                 self._ramp_gains()
         except DriverError:
-            self._abort_start()
+            self._stop_and_disable()
             raise
 
     def _handshake(self) -> dict[int, TimedFeedback]:
@@ -372,7 +372,8 @@ class ArxR5:
         text = ", ".join(f"{JOINT_NAMES[i]} {q[i]:.3f} rad vs command {command[i]:.3f} rad" for i in far)
         return f"refusing to raise kp: joints more than {self.config.max_start_error_rad} rad from command: {text}"
 
-    def _abort_start(self) -> None:
+    def _stop_and_disable(self) -> None:
+        """Stop the control thread, disable the motors (when torque was on) and close the bus."""
         self._stop_thread()
         if self.config.send_torque and self._bus.is_open:
             self._disable_all()
@@ -791,12 +792,7 @@ class ArxR5:
                 self._mode = ControlMode.DAMPING
             LOG.info("shutdown: damping for %.1f s, then disable", self.config.shutdown_damping_s)
             time.sleep(self.config.shutdown_damping_s)
-        self._stop_thread()
-        if self.config.send_torque and self._bus.is_open:
-            self._disable_all()
-        self._bus.close()
-        with self._lock:
-            self._mode = ControlMode.STOPPED
+        self._stop_and_disable()
 
     def _stop_thread(self) -> None:
         self._stop.set()

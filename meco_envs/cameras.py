@@ -90,26 +90,24 @@ class RendererPool:
         renderer.update_scene(data, camera=cam, scene_option=self._options)
         return renderer.render()
 
-    def depth(self, data: mujoco.MjData, cam: int, height: int, width: int) -> np.ndarray:
-        """Depth float32 (H, W) in metres along the optical axis from camera `cam`."""
+    def _render_mode(self, data: mujoco.MjData, cam: int, height: int, width: int, mode: str) -> np.ndarray:
+        """One render with the renderer switched to `mode` ("depth" or "segmentation") and back."""
         renderer = self._get(height, width)
         renderer.update_scene(data, camera=cam, scene_option=self._options)
-        renderer.enable_depth_rendering()
+        getattr(renderer, f"enable_{mode}_rendering")()
         try:
-            depth = renderer.render()
+            return renderer.render()
         finally:
-            renderer.disable_depth_rendering()
+            getattr(renderer, f"disable_{mode}_rendering")()
+
+    def depth(self, data: mujoco.MjData, cam: int, height: int, width: int) -> np.ndarray:
+        """Depth float32 (H, W) in metres along the optical axis from camera `cam`."""
+        depth = self._render_mode(data, cam, height, width, "depth")
         return depth.astype(np.float32, copy=False)
 
     def segmentation(self, data: mujoco.MjData, cam: int, height: int, width: int) -> np.ndarray:
         """Geom ids int32 (H, W) seen from camera `cam` (-1 for background)."""
-        renderer = self._get(height, width)
-        renderer.update_scene(data, camera=cam, scene_option=self._options)
-        renderer.enable_segmentation_rendering()
-        try:
-            seg = renderer.render()
-        finally:
-            renderer.disable_segmentation_rendering()
+        seg = self._render_mode(data, cam, height, width, "segmentation")
         geom_ids = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
         return geom_ids.astype(np.int32)
 
