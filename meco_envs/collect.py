@@ -65,6 +65,10 @@ class CollectConfig:
     overwrite: bool = False
 
     def __post_init__(self) -> None:
+        from meco_envs import ENV_IDS
+
+        if self.env_id not in ENV_IDS:
+            raise CollectError(f"env_id: unknown task id {self.env_id!r}; expected one of {sorted(ENV_IDS)}")
         if self.episodes < 1:
             raise CollectError(f"episodes must be >= 1, got {self.episodes}")
         if self.workers < 1:

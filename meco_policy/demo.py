@@ -86,4 +86,6 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    main()
+    from meco_policy.cli import run_cli
+
+    run_cli("python -m meco_policy.demo", main)

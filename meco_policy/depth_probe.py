@@ -200,4 +200,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from meco_policy.cli import run_cli
+
+    run_cli("python -m meco_policy.depth_probe", main)

@@ -184,4 +184,6 @@ def main(argv: Sequence[str] | None = None) -> str:
 
 
 if __name__ == "__main__":
-    main()
+    from meco_policy.cli import run_cli
+
+    run_cli("python -m meco_policy.report", main)
