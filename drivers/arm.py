@@ -749,7 +749,9 @@ class ArxR5:
         self._holding = False
         if seq != self._seen_seq:
             self._seen_seq = seq
-            interval = times[-1] - times[-2] if len(times) == 2 else self.config.period_s
+            # Before two targets have arrived the policy's period is unknown: use the configured one,
+            # not one control cycle, or the first target is reached in a jump.
+            interval = times[-1] - times[-2] if len(times) == 2 else self.config.first_segment_s
             duration = float(np.clip(interval, self.config.period_s, _MAX_SEGMENT_S))
             self._segment = (self._command_q.copy(), target, now_s, duration)
         start, goal, t0, duration = self._segment

@@ -83,6 +83,8 @@ class ArmConfig:
         max_start_error_rad: kp is never raised while a joint is farther than this from its command (rad).
         watchdog_hold_s: Target age after which the arm holds (s).
         watchdog_damp_s: Target age after which the arm goes to damping (s).
+        first_segment_s: Duration of the interpolation toward the first target, before an interval between
+            targets has been measured (s); the policy period (run_arm sets 1 / --hz).
         feedback_timeout_s: Feedback age from any motor that triggers damping (s).
         overcurrent_fraction: |torque| above this fraction of the joint's torque max counts as over-current.
         overcurrent_cycles: Consecutive over-current cycles that trigger damping.
@@ -108,6 +110,7 @@ class ArmConfig:
     max_start_error_rad: float = 0.2
     watchdog_hold_s: float = 0.3
     watchdog_damp_s: float = 1.0
+    first_segment_s: float = 0.1
     feedback_timeout_s: float = 0.05
     overcurrent_fraction: float = 0.95
     overcurrent_cycles: int = 20
@@ -129,6 +132,7 @@ class ArmConfig:
             "startup_timeout_s",
             "max_start_error_rad",
             "feedback_timeout_s",
+            "first_segment_s",
             "overcurrent_fraction",
         )
         for name in positive:

@@ -302,7 +302,7 @@ def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
     """Driver configuration of a run (only what the command line changes)."""
     interface = "virtual" if run.can == "sim" else run.interface
     bus = BusConfig(interface=interface, channel=channel, bitrate=run.bitrate)
-    cfg = ArmConfig(bus=bus, send_torque=not run.dry_run)
+    cfg = ArmConfig(bus=bus, send_torque=not run.dry_run, first_segment_s=1.0 / run.hz)
     if run.can == "sim":
         cfg = replace(cfg, feedback_timeout_s=SIM_FEEDBACK_TIMEOUT_S)
     if run.shutdown_damping_s is not None:
