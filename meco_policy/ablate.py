@@ -160,6 +160,7 @@ class AblateConfig:
         eval_workers: parallel envs during evaluation.
         eval_max_steps: per-episode step cap; None = the env's limit.
         windows: held-out windows for the video/action metrics.
+        num_threads: torch CPU threads of the training runs; 0 means all cores.
         out: sweep folder; runs go to `<out>/<variant>/s<seed>`.
     """
 
@@ -178,6 +179,7 @@ class AblateConfig:
     eval_workers: int = 2
     eval_max_steps: int | None = None
     windows: int = 64
+    num_threads: int = 0
     out: str = "runs/ablation"
 
     def variant_list(self) -> list[str]:
@@ -198,7 +200,7 @@ def _train_config(cfg: AblateConfig, variant: str, seed: int):
     return TrainConfig(env=cfg.env, dataset=cfg.dataset, variant=variant, seed=seed, steps=cfg.steps,
                        batch_size=cfg.batch_size, time_budget_min=cfg.time_budget_min, out=str(run),
                        model_overrides=cfg.model_overrides, ckpt_every=max(1, cfg.steps // 4),
-                       resume=(run / "checkpoints" / "latest").is_file(), **extra)
+                       resume=(run / "checkpoints" / "latest").is_file(), num_threads=cfg.num_threads, **extra)
 
 
 def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> dict:
