@@ -35,7 +35,9 @@ def _run_arm(run_dir: Path, out: Path, timeout_s: float) -> str:
             proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return f"stopped after {timeout_s:.0f} s (log: {log})"
-    return f"exit code {proc.returncode} (log: {log})"
+    ends = [line.strip() for line in log.read_text().splitlines() if line.startswith("end:")]
+    outcome = ends[-1] if ends else "no episode summary"
+    return f"exit code {proc.returncode}, {outcome} (log: {log})"
 
 
 def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int, steps: int,
