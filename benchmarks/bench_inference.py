@@ -7,9 +7,10 @@ configurations are timed interleaved (round-robin), so background load hits them
 median and the minimum per configuration and the ratios measured in this run. ``--train-step`` also times one
 optimisation step (forward, backward, AdamW) at batch 32 for both variants.
 
-On a machine shared with other jobs, OpenMP threads that spin while waiting inflate 2-thread timings several
-times over; ``OMP_WAIT_POLICY=PASSIVE .venv/bin/python benchmarks/bench_inference.py`` measures the model rather
-than the contention. The load average is printed before and after for that reason.
+Run it on an idle machine with the default OpenMP wait policy: that is the deployment setting. On an idle
+2-core machine, ``OMP_WAIT_POLICY=PASSIVE`` makes the 2-thread timings about 4x slower (77 ms against 19 ms),
+because every small op waits for sleeping threads to wake. Use PASSIVE only on a machine shared with other jobs,
+where spinning threads fight the other jobs instead. The load average is printed before and after.
 """
 
 from __future__ import annotations
