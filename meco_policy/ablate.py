@@ -236,20 +236,26 @@ def ablation_table(runs: Sequence[dict], variants: Sequence[str]) -> str:
         cells = []
         for key, _, digits in COLUMNS:
             m, h = mean_ci95([r[key] for r in mine])
-            cells.append(f"{m:.{digits}f} ± {h:.{digits}f}")
+            # One seed has no interval: show the value alone rather than a misleading "± 0".
+            cells.append(f"{m:.{digits}f}" if len(mine) == 1 else f"{m:.{digits}f} ± {h:.{digits}f}")
         lines.append(f"| {v} | {len(mine)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def ablation_markdown(cfg: AblateConfig, runs: Sequence[dict]) -> str:
+    """The ablation section: the budget behind the runs, then the table."""
+    budget = (f"Budget per run: {cfg.steps} steps x batch {cfg.batch_size}"
+              + (f", at most {cfg.time_budget_min} min" if cfg.time_budget_min else "")
+              + f"; SR over {cfg.eval_episodes} episodes on {cfg.env} / {cfg.random_env_id()}; "
+              f"video/action metrics on {cfg.windows} held-out windows; ± is the 95% CI over seeds"
+              + (" (one seed: no interval)." if len(cfg.seed_list()) == 1 else "."))
+    return "### Ablation\n\n" + budget + "\n\n" + ablation_table(runs, cfg.variant_list())
 
 
 def ablate(cfg: AblateConfig, quiet: bool = True) -> dict:
     """Run the sweep; writes `<out>/ablation.json` and `<out>/ablation.md`; returns the JSON dict."""
     runs = [run_one(cfg, v, s, quiet) for v in cfg.variant_list() for s in cfg.seed_list()]
-    table = ablation_table(runs, cfg.variant_list())
-    budget = (f"Budget per run: {cfg.steps} steps x batch {cfg.batch_size}"
-              + (f", at most {cfg.time_budget_min} min" if cfg.time_budget_min else "")
-              + f"; SR over {cfg.eval_episodes} episodes on {cfg.env} / {cfg.random_env_id()}; "
-              f"video/action metrics on {cfg.windows} held-out windows; ± is the 95% CI over seeds.")
-    out = {"config": dataclasses.asdict(cfg), "runs": runs, "table_markdown": "### Ablation\n\n" + budget + "\n\n" + table}
+    out = {"config": dataclasses.asdict(cfg), "runs": runs, "table_markdown": ablation_markdown(cfg, runs)}
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(cfg.out) / "ablation.json", out)
     (Path(cfg.out) / "ablation.md").write_text(out["table_markdown"] + "\n")

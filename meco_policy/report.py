@@ -151,7 +151,10 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
         parts += ["Same policies through the CAN stack (`drivers.run_arm --can sim`, virtual arm on python-can):", "",
                   can, ""]
     if ablation is not None:
-        parts += [json.loads(Path(ablation).read_text())["table_markdown"], ""]
+        from meco_policy.ablate import AblateConfig, ablation_markdown
+
+        sweep = json.loads(Path(ablation).read_text())
+        parts += [ablation_markdown(AblateConfig(**sweep["config"]), sweep["runs"]), ""]
     if depth_probe is not None:
         parts += [json.loads(Path(depth_probe).read_text())["table_markdown"], ""]
     return "\n".join(parts)

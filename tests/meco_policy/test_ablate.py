@@ -37,6 +37,8 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path):
         assert np.isfinite(r["video_psnr"]) and 0 < r["video_psnr"] < 60 and -1 <= r["video_ssim"] <= 1
         assert r["action_mse_x10"] > 0 and r["windows"] == 6 and r["sr_clean"] == 0.0
     assert "| fastwam | 1 |" in out["table_markdown"] and (tmp_path / "abl" / "ablation.md").is_file()
+    fastwam_row = next(line for line in out["table_markdown"].splitlines() if line.startswith("| fastwam |"))
+    assert "±" not in fastwam_row and "one seed: no interval" in out["table_markdown"]
 
     runs = [str(tmp_path / "abl" / "fastwam" / "s0"), str(tmp_path / "abl" / "meco" / "s0")]
     probe = probe_main(["--runs", *runs, "--steps", "20", "--every", "8", "--out", str(tmp_path / "probe.json")])
