@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 from pathlib import Path
 from typing import Sequence
 
@@ -72,7 +73,8 @@ def run_summary(run_dir: Path) -> dict:
     last = metrics[-1] if metrics else {}
     return {
         "run": run_dir.name, "variant": cfg.get("variant"), "preset": cfg.get("preset"), "env": cfg.get("env"),
-        "seed": cfg.get("seed"), "steps": last.get("step"), "train_minutes": (last.get("elapsed_s") or 0) / 60.0,
+        "seed": cfg.get("seed"), "threads": cfg.get("num_threads"), "steps": last.get("step"),
+        "train_minutes": (last.get("elapsed_s") or 0) / 60.0,
         "final_loss": last.get("loss"),
     }
 
@@ -104,11 +106,13 @@ def summary_table(table: dict[str, dict[str, dict]]) -> str:
 
 def budget_table(run_dirs: Sequence[Path]) -> str:
     """Markdown: the training budget behind each run."""
-    lines = ["| Run | Variant | Preset | Train env | Steps | CPU minutes | Final loss |", "|---|---|---|---|---|---|---|"]
+    lines = ["| Run | Variant | Preset | Train env | Steps | Torch threads | Wall minutes | Final loss |",
+             "|---|---|---|---|---|---|---|---|"]
     for run in run_dirs:
         s = run_summary(Path(run))
         loss = "--" if s["final_loss"] is None else f"{s['final_loss']:.4f}"
-        lines.append(f"| {s['run']} | {s['variant']} | {s['preset']} | {s['env']} | {s['steps']} | "
+        threads = "all cores" if not s["threads"] else s["threads"]
+        lines.append(f"| {s['run']} | {s['variant']} | {s['preset']} | {s['env']} | {s['steps']} | {threads} | "
                      f"{s['train_minutes']:.1f} | {loss} |")
     return "\n".join(lines)
 
@@ -119,8 +123,8 @@ def _env_id(task: str, randomized: bool) -> str:
 
 def can_path_table(run_dirs: Sequence[Path]) -> str | None:
     """Markdown: SR through drivers.run_arm on the virtual arm next to the Gym SR, or None without data."""
-    lines = ["| Run | Task env | Gym episodes | Gym SR (%) | CAN-path episodes | CAN-path SR (%) | Gap (points) |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| Run | Task env | Gym episodes | Gym SR (%) | CAN-path episodes | CAN-path SR (%) | Gap (points) | "
+             "CAN-path episodes ended by |", "|---|---|---|---|---|---|---|---|"]
     for run in run_dirs:
         for path in sorted(Path(run).glob("can_sim/*.json")):
             doc = json.loads(path.read_text())
@@ -130,8 +134,10 @@ def can_path_table(run_dirs: Sequence[Path]) -> str | None:
             gym_sr = None if gym is None else gym["success_rate"]["mean"]
             gym_n = "--" if gym is None else len(gym["success_rate"]["per_episode"])
             gap = "--" if gym_sr is None else f"{doc['success_rate'] - gym_sr:+.1f}"
+            ends = Counter(str(e.get("end", "?")).split(" for ")[0] for e in doc["episodes"])
+            ended = ", ".join(f"{n}x {why}" for why, n in ends.most_common())
             lines.append(f"| {Path(run).name} | {env} | {gym_n} | {'--' if gym_sr is None else f'{gym_sr:.1f}'} | "
-                         f"{len(doc['episodes'])} | {doc['success_rate']:.1f} | {gap} |")
+                         f"{len(doc['episodes'])} | {doc['success_rate']:.1f} | {gap} | {ended} |")
     return "\n".join(lines) if len(lines) > 2 else None
 
 
