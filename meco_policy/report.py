@@ -118,7 +118,10 @@ def budget_table(run_dirs: Sequence[Path]) -> str:
 
 
 def _env_id(task: str, randomized: bool) -> str:
-    return f"Meco{task.capitalize()}Cubes{'Randomized' if randomized else ''}-v0"
+    """The registered env id of a task variant (from the registration table, not a rebuilt name)."""
+    from meco_envs import ENV_IDS
+
+    return next(env for env, kw in ENV_IDS.items() if kw == {"task": task, "randomized": randomized})
 
 
 def can_path_table(run_dirs: Sequence[Path]) -> str | None:
