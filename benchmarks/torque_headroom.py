@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/torque_headroom.py [--policy RUN] [--env MecoStackCubes-v0] [--seeds 3]
 
-The env's position actuators saturate at the MJCF forcerange (the vendor's joint torque maxima), while the
+The env's position actuators saturate at the MJCF forcerange (`JOINT_TORQUE_LIMIT_NM`), and the
 CAN driver encodes torque within the motors' MIT T range (Damiao factory defaults: DM-J4340 28 N m on joints
 1-3, DM-J4310 10 N m on joints 4-6) and damps after `overcurrent_cycles` above `overcurrent_fraction` of it.
 A rollout that spends long runs above that line in the env trips the over-current rule on the CAN path.
@@ -24,7 +24,7 @@ import meco_envs  # noqa: E402, F401
 from drivers.config import ArmConfig  # noqa: E402
 from drivers.motors import ranges_for_motors  # noqa: E402
 from drivers.arm import JOINT_MOTOR_IDS  # noqa: E402
-from robots.arx_r5 import JOINT_TORQUE_MAX_NM  # noqa: E402
+from robots.arx_r5 import JOINT_TORQUE_LIMIT_NM  # noqa: E402
 
 
 def _longest_run(flags: np.ndarray) -> int:
@@ -46,7 +46,7 @@ def main() -> None:
     cfg = ArmConfig()
     ranges = ranges_for_motors(cfg.motor_models, cfg.model_ranges, cfg.range_overrides_by_id)
     motor_t_max = np.array([ranges[m].t_max_nm for m in JOINT_MOTOR_IDS])
-    line = cfg.overcurrent_fraction * np.minimum(motor_t_max, JOINT_TORQUE_MAX_NM)
+    line = cfg.overcurrent_fraction * np.minimum(motor_t_max, JOINT_TORQUE_LIMIT_NM)
 
     forces: list[np.ndarray] = []
     recording = [False]
@@ -58,6 +58,7 @@ def main() -> None:
 
     obs_type = "state" if args.policy is None else "pixels_agent_pos"
     env = gym.make(args.env, obs_type=obs_type)
+    env_forcerange = env.unwrapped.model.actuator_forcerange[:6, 1].copy()
     if args.policy is None:
         source = meco_envs.make_expert(env)
         act = source.act
@@ -95,7 +96,7 @@ def main() -> None:
           "steps above line | longest run above (s) |")
     print("|---|---|---|---|---|---|---|")
     for j in range(6):
-        print(f"| joint{j + 1} | {motor_t_max[j]:.0f} | {line[j]:.1f} | {JOINT_TORQUE_MAX_NM[j]:.0f} | "
+        print(f"| joint{j + 1} | {motor_t_max[j]:.0f} | {line[j]:.1f} | {env_forcerange[j]:.0f} | "
               f"{f[:, j].max():.1f} | {over[:, j].mean():.1%} | {_longest_run(over[:, j]) * dt:.3f} |")
 
 

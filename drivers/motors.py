@@ -21,6 +21,7 @@ from types import MappingProxyType
 from typing import Mapping
 
 from drivers.errors import ConfigError
+from robots.arx_r5 import MOTOR_MODEL_TORQUE_MAX_NM
 
 
 @dataclass(frozen=True)
@@ -53,8 +54,8 @@ class MitRanges:
 
 DAMIAO_FACTORY_RANGES: Mapping[str, MitRanges] = MappingProxyType(
     {
-        "DM-J4310": MitRanges(p_max_rad=12.5, v_max_rad_s=30.0, t_max_nm=10.0),
-        "DM-J4340": MitRanges(p_max_rad=12.5, v_max_rad_s=8.0, t_max_nm=28.0),
+        "DM-J4310": MitRanges(p_max_rad=12.5, v_max_rad_s=30.0, t_max_nm=MOTOR_MODEL_TORQUE_MAX_NM["DM-J4310"]),
+        "DM-J4340": MitRanges(p_max_rad=12.5, v_max_rad_s=8.0, t_max_nm=MOTOR_MODEL_TORQUE_MAX_NM["DM-J4340"]),
     }
 )
 """Damiao factory-default MIT ranges keyed by motor model."""

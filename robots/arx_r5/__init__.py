@@ -64,7 +64,16 @@ JOINT_LOWER_RAD: np.ndarray = np.array([j.lower_rad for j in ARM_JOINTS.values()
 JOINT_UPPER_RAD: np.ndarray = np.array([j.upper_rad for j in ARM_JOINTS.values()])
 JOINT_VMAX_RAD_S: np.ndarray = np.array([j.vmax_rad_s for j in ARM_JOINTS.values()])
 JOINT_TORQUE_MAX_NM: np.ndarray = np.array([j.torque_max_nm for j in ARM_JOINTS.values()])
-for _a in (JOINT_LOWER_RAD, JOINT_UPPER_RAD, JOINT_VMAX_RAD_S, JOINT_TORQUE_MAX_NM):
+
+MOTOR_MODEL_TORQUE_MAX_NM: Mapping[str, float] = MappingProxyType({"DM-J4310": 10.0, "DM-J4340": 28.0})
+"""Torque a Damiao motor can be commanded in MIT mode: its factory T range (N m)."""
+
+JOINT_TORQUE_LIMIT_NM: np.ndarray = np.minimum(
+    JOINT_TORQUE_MAX_NM, [MOTOR_MODEL_TORQUE_MAX_NM[j.motor_model] for j in ARM_JOINTS.values()]
+)
+"""Torque each joint can actually get: min(joint peak, motor MIT T range). The MJCF actuators saturate here,
+so the simulated arm never has torque the real motors cannot be asked for."""
+for _a in (JOINT_LOWER_RAD, JOINT_UPPER_RAD, JOINT_VMAX_RAD_S, JOINT_TORQUE_MAX_NM, JOINT_TORQUE_LIMIT_NM):
     _a.setflags(write=False)
 
 HOME_QPOS_RAD: np.ndarray = np.array([0.0, 0.251, 0.314, 0.0, 0.0, 0.0])
@@ -154,10 +163,12 @@ __all__ = [
     "HOME_QPOS_RAD",
     "JOINT_LOWER_RAD",
     "JOINT_NAMES",
+    "JOINT_TORQUE_LIMIT_NM",
     "JOINT_TORQUE_MAX_NM",
     "JOINT_UPPER_RAD",
     "JOINT_VMAX_RAD_S",
     "JointSpec",
+    "MOTOR_MODEL_TORQUE_MAX_NM",
     "LINK_MASSES_KG",
     "MASTER_ID_OFFSET",
     "MJCF_PATH",

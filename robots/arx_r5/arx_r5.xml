@@ -25,13 +25,13 @@
             solref="0.005 1" solimp="0.95 0.99 0.001" rgba="0.22 0.22 0.24 1"/>
       <joint type="hinge" limited="true" actuatorgravcomp="true"/>
       <default class="big_joint">
-        <joint armature="0.1" damping="5" frictionloss="0"/>
+        <joint armature="0.1" damping="1" frictionloss="0"/>
       </default>
       <default class="wrist_joint">
-        <joint armature="0.05" damping="5"/>
+        <joint armature="0.05" damping="1"/>
       </default>
       <default class="hand_joint">
-        <joint armature="0.02" damping="1.5"/>
+        <joint armature="0.02" damping="0.5"/>
       </default>
       <default class="finger">
         <joint type="slide" range="0 0.044" armature="0.01" damping="10"/>
@@ -49,24 +49,24 @@
 
       <body name="link1" pos="0 0 0.0565" gravcomp="1">
         <inertial pos="0.01 0 0.025" mass="0.097" diaginertia="5.0e-5 5.0e-5 5.9e-5"/>
-        <joint name="joint1" class="big_joint" axis="0 0 1" range="-3.14 2.618" actuatorfrcrange="-30 30"/>
+        <joint name="joint1" class="big_joint" axis="0 0 1" range="-3.14 2.618" actuatorfrcrange="-28 28"/>
         <geom name="link1_geom" type="cylinder" pos="0.01 0 0.02" size="0.038 0.02"/>
 
         <body name="link2" pos="0.02 0 0.047" gravcomp="1">
           <inertial pos="-0.132 0 0" mass="1.148" diaginertia="5.17e-4 6.93e-3 6.93e-3"/>
-          <joint name="joint2" class="big_joint" axis="0 1 0" range="-0.05 3.5" actuatorfrcrange="-40 40"/>
+          <joint name="joint2" class="big_joint" axis="0 1 0" range="-0.05 3.5" actuatorfrcrange="-28 28"/>
           <geom name="link2_hub" type="cylinder" quat="0.7071068 0.7071068 0 0" size="0.035 0.04"/>
           <geom name="link2_geom" type="capsule" fromto="-0.03 0 0 -0.234 0 0" size="0.028"/>
 
           <body name="link3" pos="-0.264 0 0" quat="0 1 0 0" gravcomp="1">
             <inertial pos="0.12 0 -0.03" mass="0.741" diaginertia="2.32e-4 3.98e-3 3.98e-3"/>
-            <joint name="joint3" class="big_joint" axis="0 1 0" range="-0.1 3.2" actuatorfrcrange="-30 30"/>
+            <joint name="joint3" class="big_joint" axis="0 1 0" range="-0.1 3.2" actuatorfrcrange="-28 28"/>
             <geom name="link3_hub" type="cylinder" quat="0.7071068 0.7071068 0 0" size="0.032 0.035"/>
             <geom name="link3_geom" type="capsule" fromto="0.03 0 -0.01 0.215 0 -0.055" size="0.024"/>
 
             <body name="link4" pos="0.245 0 -0.06" gravcomp="1">
               <inertial pos="0.034 0 -0.043" mass="0.117" diaginertia="1.0e-4 1.0e-4 6.0e-5"/>
-              <joint name="joint4" class="wrist_joint" axis="0 1 0" range="-1.6 1.55" actuatorfrcrange="-15 15"/>
+              <joint name="joint4" class="wrist_joint" axis="0 1 0" range="-1.6 1.55" actuatorfrcrange="-10 10"/>
               <geom name="link4_geom" type="capsule" fromto="0 0 0 0.06775 0 -0.06" size="0.026"/>
 
               <body name="link5" pos="0.06775 -5e-05 -0.0865" gravcomp="1">
@@ -113,12 +113,12 @@
   </equality>
 
   <actuator>
-    <position name="act_joint1" joint="joint1" kp="80" ctrlrange="-3.14 2.618" forcerange="-30 30"/>
-    <position name="act_joint2" joint="joint2" kp="80" ctrlrange="-0.05 3.5" forcerange="-40 40"/>
-    <position name="act_joint3" joint="joint3" kp="80" ctrlrange="-0.1 3.2" forcerange="-30 30"/>
-    <position name="act_joint4" joint="joint4" kp="40" ctrlrange="-1.6 1.55" forcerange="-15 15"/>
-    <position name="act_joint5" joint="joint5" kp="10" ctrlrange="-1.57 1.57" forcerange="-10 10"/>
-    <position name="act_joint6" joint="joint6" kp="10" ctrlrange="-2.0 2.0" forcerange="-10 10"/>
+    <position name="act_joint1" joint="joint1" kp="80" kv="2" ctrlrange="-3.14 2.618" forcerange="-28 28"/>
+    <position name="act_joint2" joint="joint2" kp="70" kv="2" ctrlrange="-0.05 3.5" forcerange="-28 28"/>
+    <position name="act_joint3" joint="joint3" kp="70" kv="2" ctrlrange="-0.1 3.2" forcerange="-28 28"/>
+    <position name="act_joint4" joint="joint4" kp="30" kv="1" ctrlrange="-1.6 1.55" forcerange="-10 10"/>
+    <position name="act_joint5" joint="joint5" kp="30" kv="1" ctrlrange="-1.57 1.57" forcerange="-10 10"/>
+    <position name="act_joint6" joint="joint6" kp="20" kv="0.7" ctrlrange="-2.0 2.0" forcerange="-10 10"/>
     <!-- ctrl = total gripper width (m); force (N) acts on each finger through the tendon. -->
     <position name="act_gripper" tendon="gripper_width" kp="400" ctrlrange="0 0.088" forcerange="-10 10"/>
   </actuator>

@@ -11,13 +11,16 @@ import pytest
 
 from robots.arx_r5 import (
     ARM_JOINTS,
+    DRIVER_KP,
     FINGER_TRAVEL_M,
     GRIPPER_JOINT_NAMES,
     GRIPPER_STROKE_M,
     HOME_QPOS_RAD,
     JOINT_LOWER_RAD,
     JOINT_NAMES,
+    JOINT_TORQUE_LIMIT_NM,
     JOINT_TORQUE_MAX_NM,
+    MOTOR_MODEL_TORQUE_MAX_NM,
     JOINT_UPPER_RAD,
     LINK_MASSES_KG,
     MJCF_PATH,
@@ -143,9 +146,11 @@ def test_mjcf_contract_names_keyframe_and_actuators(mj_model):
         act = mj_model.actuator(f"act_{name}")
         assert mj_model.joint(act.trnid[0]).name == name
         np.testing.assert_allclose(act.ctrlrange, (JOINT_LOWER_RAD[k], JOINT_UPPER_RAD[k]))
-        torque_range = (-JOINT_TORQUE_MAX_NM[k], JOINT_TORQUE_MAX_NM[k])
+        torque_range = (-JOINT_TORQUE_LIMIT_NM[k], JOINT_TORQUE_LIMIT_NM[k])
         np.testing.assert_allclose(act.forcerange, torque_range)
-        # PD + gravity feed-forward together stay within the motor's peak torque.
+        # The env's servo has the real driver's stiffness.
+        np.testing.assert_allclose(act.gainprm[0], DRIVER_KP[k])
+        # PD + gravity feed-forward together stay within what the motor can be commanded.
         np.testing.assert_allclose(mj_model.jnt_actfrcrange[mj_model.joint(name).id], torque_range)
         assert mj_model.jnt_actgravcomp[mj_model.joint(name).id] == 1
     np.testing.assert_allclose(mj_model.actuator("act_gripper").ctrlrange, (0.0, GRIPPER_STROKE_M))
@@ -182,3 +187,10 @@ def test_mjcf_attaches_with_mjspec_and_dm_control(tmp_path):
     physics = mjcf.Physics.from_mjcf_model(arena)
     assert physics.model.nu == 7
     assert physics.model.site("arx_r5/tcp").id >= 0
+
+
+def test_joint_torque_limit_is_the_smaller_of_joint_peak_and_motor_range():
+    for k, spec in enumerate(ARM_JOINTS.values()):
+        motor = MOTOR_MODEL_TORQUE_MAX_NM[spec.motor_model]
+        assert JOINT_TORQUE_LIMIT_NM[k] == min(JOINT_TORQUE_MAX_NM[k], motor)
+    np.testing.assert_allclose(JOINT_TORQUE_LIMIT_NM, [28, 28, 28, 10, 10, 10])
