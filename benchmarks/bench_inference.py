@@ -2,9 +2,12 @@
 
     .venv/bin/python benchmarks/bench_inference.py [--preset tiny] [--threads 2] [--repeats 40] [--train-step]
 
-One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 action tokens, batch 1. The four
-configurations are timed interleaved (round-robin), so background load hits them alike; the script prints the
-median and the minimum per configuration and the ratios measured in this run. ``--train-step`` also times one
+One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 action tokens, batch 1. Three modes
+per variant: ``traced`` (the policy's default: the cached graph traced into one TorchScript graph,
+`meco_policy.traced_sampler`), ``cached`` (the same graph in eager PyTorch) and ``uncached`` (f0 and a0
+recomputed at every Euler step). The six configurations are timed interleaved (round-robin), so background
+load hits them alike; the script prints the median and the minimum per configuration and the ratios measured
+in this run. ``--train-step`` also times one
 optimisation step (forward, backward, AdamW) at batch 32 for both variants.
 
 Run it on an idle machine with the default OpenMP wait policy: that is the deployment setting. On an idle
@@ -24,6 +27,9 @@ import torch
 
 from meco_policy.configuration_meco import MecoConfig
 from meco_policy.modeling_meco import MecoWAM, TrainBatch
+from meco_policy.traced_sampler import TracedActionSampler
+
+MODES = ("traced", "cached", "uncached")
 
 
 def _deployed(preset: str, variant: str, seed: int):
@@ -40,26 +46,32 @@ def _chunk_inputs(config: MecoConfig, seed: int):
 
 
 def time_inference(preset: str, repeats: int, num_steps: int) -> tuple[dict, dict]:
-    """Round-robin wall and process-CPU timings (ms) of predict_actions for {meco, fastwam} x {cached, uncached}.
+    """Round-robin wall and process-CPU timings (ms) of one chunk for {meco, fastwam} x MODES.
 
     With one thread the CPU time is close to the latency on an otherwise idle core (it excludes time the
     process spends descheduled by other jobs); with more threads it sums the threads.
     """
     models = {v: _deployed(preset, v, seed=0) for v in ("meco", "fastwam")}
+    samplers = {v: TracedActionSampler(m) for v, m in models.items()}
     inputs = _chunk_inputs(models["meco"].config, seed=1)
-    runs = [(v, c) for v in models for c in (True, False)]
-    times: dict[tuple[str, bool], list[float]] = {r: [] for r in runs}
-    cpu: dict[tuple[str, bool], list[float]] = {r: [] for r in runs}
-    with torch.inference_mode():
-        for _ in range(3):  # warm-up
-            for v, c in runs:
-                models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=c)
+    chunk = {
+        "traced": lambda v: samplers[v](*inputs, num_steps=num_steps),
+        "cached": lambda v: models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=True),
+        "uncached": lambda v: models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=False),
+    }
+    runs = [(v, mode) for v in models for mode in MODES]
+    times: dict[tuple[str, str], list[float]] = {r: [] for r in runs}
+    cpu: dict[tuple[str, str], list[float]] = {r: [] for r in runs}
+    with torch.no_grad():
+        for _ in range(3):  # warm-up (the first traced call builds the graph)
+            for v, mode in runs:
+                chunk[mode](v)
         for _ in range(repeats):
-            for v, c in runs:
+            for v, mode in runs:
                 start, start_cpu = time.perf_counter(), time.process_time()
-                models[v].predict_actions(*inputs, num_steps=num_steps, use_cache=c)
-                times[(v, c)].append((time.perf_counter() - start) * 1e3)
-                cpu[(v, c)].append((time.process_time() - start_cpu) * 1e3)
+                chunk[mode](v)
+                times[(v, mode)].append((time.perf_counter() - start) * 1e3)
+                cpu[(v, mode)].append((time.process_time() - start_cpu) * 1e3)
     return times, cpu
 
 
@@ -101,14 +113,16 @@ def main() -> None:
     print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     times, cpu = time_inference(args.preset, args.repeats, steps)
     med = {k: statistics.median(v) for k, v in times.items()}
-    for (variant, cached), values in times.items():
-        label = f"{variant:8s} {'cached' if cached else 'uncached':8s}"
-        print(f"{label} wall median {med[(variant, cached)]:7.2f} ms  min {min(values):7.2f} ms   "
-              f"cpu median {statistics.median(cpu[(variant, cached)]):7.2f} ms")
-    print(f"ratio meco/fastwam (cached)        {med[('meco', True)] / med[('fastwam', True)]:.3f}")
-    print(f"ratio meco/fastwam (uncached)      {med[('meco', False)] / med[('fastwam', False)]:.3f}")
-    print(f"speed-up from K/V cache (meco)     {med[('meco', False)] / med[('meco', True)]:.2f}x")
-    print(f"speed-up from K/V cache (fastwam)  {med[('fastwam', False)] / med[('fastwam', True)]:.2f}x")
+    for (variant, mode), values in times.items():
+        print(f"{variant:8s} {mode:8s} wall median {med[(variant, mode)]:7.2f} ms  min {min(values):7.2f} ms   "
+              f"cpu median {statistics.median(cpu[(variant, mode)]):7.2f} ms")
+    for mode in MODES:
+        print(f"ratio meco/fastwam ({mode})".ljust(35) + f"{med[('meco', mode)] / med[('fastwam', mode)]:.3f}")
+    for variant in ("meco", "fastwam"):
+        print(f"speed-up from K/V cache ({variant})".ljust(35)
+              + f"{med[(variant, 'uncached')] / med[(variant, 'cached')]:.2f}x (eager)")
+        print(f"speed-up from tracing ({variant})".ljust(35)
+              + f"{med[(variant, 'cached')] / med[(variant, 'traced')]:.2f}x (both cached)")
     counts = {v: sum(p.numel() for p in _deployed(args.preset, v, 0).parameters()) for v in ("meco", "fastwam")}
     print(f"deployed parameters: meco {counts['meco']:,}  fastwam {counts['fastwam']:,}")
     print(f"load average after: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")

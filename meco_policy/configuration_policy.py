@@ -24,12 +24,16 @@ class PolicyConfig:
         num_inference_steps: Euler steps of the action flow at inference.
         camera: the camera whose image is the visual context f0.
         device: torch device for inference.
+        traced: sample chunks from a traced TorchScript graph of the deployed model (same numbers, far less
+            Python overhead per op on a CPU; each new batch size costs a few seconds of tracing once).
+            False runs the eager graph.
     """
 
     n_action_steps: int = 8
     num_inference_steps: int = 10
     camera: str = "front"
     device: str = "cpu"
+    traced: bool = True
 
     def __post_init__(self) -> None:
         if self.n_action_steps < 1:

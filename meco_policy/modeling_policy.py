@@ -27,6 +27,7 @@ import torch
 from meco_policy.configuration_policy import PolicyConfig
 from meco_policy.errors import ShapeError
 from meco_policy.normalization import Normalizer
+from meco_policy.traced_sampler import TracedActionSampler
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +77,7 @@ class MecoPolicy:
         self.default_task = default_task
         self.device = torch.device(config.device)
         self._queue: deque[np.ndarray] = deque(maxlen=config.n_action_steps)
+        self._sample = TracedActionSampler(self.deployed) if config.traced else self.deployed.predict_actions
 
     # ------------------------------------------------------------------ LeRobot-style API
     def reset(self) -> None:
@@ -90,9 +92,8 @@ class MecoPolicy:
             float32 (H, 7) for a single observation, (B, H, 7) for a batched one; raw units.
         """
         inputs = self.prepare_inputs(obs)
-        actions = self.deployed.predict_actions(
-            inputs.frame_tokens, inputs.state, inputs.instruction_ids,
-            num_steps=self.config.num_inference_steps)  # (B, H, 7) normalised
+        actions = self._sample(inputs.frame_tokens, inputs.state, inputs.instruction_ids,
+                               num_steps=self.config.num_inference_steps)  # (B, H, 7) normalised
         raw = self.normalizer.unnormalize_action(actions.float()).cpu().numpy().astype(np.float32)
         return raw if inputs.batched else raw[0]
 

@@ -267,3 +267,24 @@ def test_overfits_one_batch():
             break
     assert losses[-1] < losses[0] / 10, f"loss {losses[0]:.3f} -> {losses[-1]:.3f} after {step + 1} steps"
     assert time.perf_counter() - start < 30.0
+
+
+def test_traced_sampler_gives_the_eager_chunk_and_keeps_one_graph_per_shape(meco):
+    from meco_policy.traced_sampler import TracedActionSampler
+
+    deployed = meco.deploy()
+    x = _inputs(meco)
+    frame = x.video[:, 0]
+    sampler = TracedActionSampler(deployed)
+    for steps in (10, 3):
+        eager = deployed.predict_actions(frame, x.state, x.instruction_ids, num_steps=steps,
+                                         generator=torch.Generator().manual_seed(2))
+        traced = sampler(frame, x.state, x.instruction_ids, num_steps=steps, generator=torch.Generator().manual_seed(2))
+        torch.testing.assert_close(traced, eager, rtol=1e-5, atol=1e-5)
+    # A different observation through the same graph: the trace did not freeze the inputs.
+    other = sampler(frame + 1.0, x.state, x.instruction_ids, num_steps=3, generator=torch.Generator().manual_seed(2))
+    expected = deployed.predict_actions(frame + 1.0, x.state, x.instruction_ids, num_steps=3,
+                                        generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(other, expected, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(other, traced)
+    assert len(sampler._graphs) == 2

@@ -1,0 +1,79 @@
+"""The deployed action sampler as one traced TorchScript graph.
+
+At the tiny preset a chunk is about a thousand small tensor ops (prefill, then N Euler steps through every
+layer), and on a CPU most of the eager time is Python dispatch between them, not arithmetic. Tracing the
+whole chunk (`DeployedMecoWAM.prefill` plus the cached Euler solve) into one frozen TorchScript graph runs
+the same ops without the interpreter in between.
+
+A trace fixes the batch size, the number of Euler steps, dtype and device, so one graph is built per
+combination, on first use (a few seconds at the tiny preset). The initial noise is an input, so sampling
+stays controlled by the caller's generator. Frozen graphs copy the weights: build the sampler after the
+weights are loaded.
+
+TorchScript is deprecated in favour of `torch.compile`. Here `torch.compile` did not lower the latency (it
+took 96 s to compile and left the per-op dispatch in place), while the trace is built in seconds.
+"""
+from __future__ import annotations
+
+import warnings
+
+import torch
+from torch import nn
+
+from meco_policy.modeling_meco import DeployedMecoWAM, _noise_like
+
+
+class _ChunkGraph(nn.Module):
+    """(frame tokens, state, instruction ids, noise) -> normalised action chunk, for fixed Euler times."""
+
+    def __init__(self, deployed: DeployedMecoWAM, sigmas: list[float]) -> None:
+        super().__init__()
+        self.deployed, self.sigmas = deployed, sigmas
+
+    def forward(self, frame_tokens: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
+                noise: torch.Tensor) -> torch.Tensor:
+        cache = self.deployed.prefill(frame_tokens, state, instruction_ids)
+        return self.deployed._cached_action_solve(cache, noise, self.sigmas)
+
+
+class TracedActionSampler:
+    """Same result as ``deployed.predict_actions(..., use_cache=True)``, from a traced graph.
+
+    Args:
+        deployed: The inference graph from `MecoWAM.deploy()`, with its final weights.
+    """
+
+    def __init__(self, deployed: DeployedMecoWAM) -> None:
+        self.deployed = deployed.eval()
+        self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def graph(self, batch: int, num_steps: int, dtype: torch.dtype, device: torch.device) -> torch.jit.ScriptModule:
+        """The frozen graph for one (batch, Euler steps, dtype, device), traced on first request."""
+        key = (batch, num_steps, dtype, str(device))
+        if key not in self._graphs:
+            cfg = self.deployed.config
+            sigmas = self.deployed.flow.inference_sigmas(num_steps).tolist()
+            example = (
+                torch.zeros(batch, cfg.tokens_per_frame, cfg.latent_token_dim, dtype=dtype, device=device),
+                torch.zeros(batch, cfg.slots.state_dim, dtype=dtype, device=device),
+                torch.full((batch, cfg.language.max_tokens), 2, dtype=torch.long, device=device),
+                torch.zeros(batch, cfg.slots.horizon, cfg.slots.action_dim, dtype=dtype, device=device),
+            )
+            with torch.no_grad(), warnings.catch_warnings():
+                # The tracer warns that the Euler times and shapes become constants: that is the intent.
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                # TorchScript is deprecated in favour of torch.compile, which did not lower this latency.
+                warnings.simplefilter("ignore", DeprecationWarning)
+                traced = torch.jit.trace(_ChunkGraph(self.deployed, sigmas).eval(), example, check_trace=False)
+                self._graphs[key] = torch.jit.freeze(traced)
+        return self._graphs[key]
+
+    @torch.no_grad()
+    def __call__(self, frame_latents_or_tokens: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
+                 num_steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sample a normalised action chunk (B, H, action_dim); arguments as `DeployedMecoWAM.predict_actions`."""
+        frame = self.deployed.frame_tokens(frame_latents_or_tokens)
+        n = self.deployed.config.flow.num_inference_steps if num_steps is None else num_steps
+        cfg = self.deployed.config.slots
+        noise = _noise_like(frame.new_empty((frame.shape[0], cfg.horizon, cfg.action_dim)), generator)
+        return self.graph(frame.shape[0], n, frame.dtype, frame.device)(frame, state, instruction_ids, noise)
