@@ -1,28 +1,18 @@
 """Control-loop timing of the ARX-R5 driver against the virtual arm on python-can's virtual bus.
 
-Runs the driver (500 Hz control thread, gravity feed-forward) against the
-MuJoCo-backed virtual arm for a fixed time while a 50 Hz target stream moves
-the arm, then prints period statistics, compute time per cycle, missed
-feedback and bus rates. Targets from the issue: 500 Hz, p99 period error
-<= 0.5 ms, zero missed feedback. Numbers are printed as measured.
+Runs the driver (500 Hz control thread, gravity feed-forward) and the
+MuJoCo-backed virtual arm in one process for a fixed time while a 50 Hz
+target stream moves the arm, then prints period statistics, compute time per
+cycle, missed feedback and bus rates. Targets from the issue: 500 Hz, p99
+period error <= 0.5 ms, zero missed feedback. Numbers are printed as measured.
 
-``--arm process`` (default) runs the virtual arm in its own process
-(`drivers.virtual_arm_server`) on python-can's ``udp_multicast`` interface, as a
-real arm is its own device. ``--arm thread`` runs it in the driver's process on
-the ``virtual`` interface, where its physics competes with the control thread
-for the GIL (the setting of the tests and of ``run_arm --can sim``).
-
-Usage: python benchmarks/bench_control_loop.py [--seconds 10] [--hz 500] [--arm process|thread]
+Usage: python benchmarks/bench_control_loop.py [--seconds 10] [--hz 500]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import random
-import subprocess
-import sys
 import time
 import uuid
 
@@ -36,51 +26,17 @@ from drivers.virtual_arm import VirtualArm, VirtualArmConfig  # noqa: E402
 from robots.arx_r5 import HOME_QPOS_RAD  # noqa: E402
 
 
-class _ArmProcess:
-    """The virtual arm in a child process; `stats()` is available after the context exits."""
-
-    def __init__(self, channel: str, task: str | None) -> None:
-        self._cmd = [sys.executable, "-m", "drivers.virtual_arm_server", "--interface", "udp_multicast",
-                     "--channel", channel] + (["--task", task] if task else [])
-        self._stats: dict | None = None
-
-    def __enter__(self) -> "_ArmProcess":
-        self._proc = subprocess.Popen(self._cmd, stdout=subprocess.PIPE, text=True)
-        line = self._proc.stdout.readline().strip()
-        if line != "ready":
-            self._proc.kill()
-            raise SystemExit(f"virtual arm process did not start (got {line!r}); is msgpack installed?")
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self._proc.terminate()
-        out, _ = self._proc.communicate(timeout=10)
-        lines = out.strip().splitlines()
-        self._stats = json.loads(lines[-1]) if lines else None
-
-    def stats(self) -> dict | None:
-        return self._stats
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--hz", type=float, default=500.0)
     parser.add_argument("--task", default=None, help="simulate a task scene (stack|sort) instead of the bare arm")
-    parser.add_argument("--arm", choices=["process", "thread"], default="process",
-                        help="virtual arm in its own process (udp_multicast) or in this one (virtual)")
     args = parser.parse_args()
-    if args.arm == "process":
-        interface, channel = "udp_multicast", f"239.74.{random.randint(0, 255)}.{random.randint(1, 254)}"
-        sim_context = _ArmProcess(channel, args.task)
-    else:
-        interface, channel = "virtual", f"bench-{uuid.uuid4().hex[:8]}"
-        sim_context = VirtualArm(VirtualArmConfig(channel=channel, task=args.task))
+    channel = f"bench-{uuid.uuid4().hex[:8]}"
     config = ArmConfig(
-        bus=BusConfig(interface=interface, channel=channel), control_hz=args.hz, gain_ramp_s=0.5,
-        shutdown_damping_s=0.2,
+        bus=BusConfig(interface="virtual", channel=channel), control_hz=args.hz, gain_ramp_s=0.5, shutdown_damping_s=0.2
     )
-    with sim_context as sim, ArxR5(config) as arm:
+    with VirtualArm(VirtualArmConfig(channel=channel, task=args.task)) as sim, ArxR5(config) as arm:
         before = arm.loop_stats()
         t0 = time.monotonic()
         errors = []
@@ -91,11 +47,8 @@ def main() -> None:
             time.sleep(0.02)
         after = arm.loop_stats()
         bus = arm.bus.stats()
+        sim_stats = sim.stats()
         fault = arm.fault
-        if args.arm == "thread":
-            sim_stats = sim.stats()._asdict()
-    if args.arm == "process":
-        sim_stats = sim.stats() or {}
     n = after.cycles - before.cycles
     periods = after.periods_s[-(n - 1):]
     busy = after.busy_s[-(n - 1):]
@@ -104,8 +57,7 @@ def main() -> None:
     load = os.getloadavg()
     print(f"control loop vs virtual arm, {args.seconds:.1f} s, target {args.hz:.0f} Hz ({target * 1e3:.3f} ms)")
     print(f"  machine                   {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} (1 / 5 min); "
-          + ("virtual arm in its own process (udp_multicast)" if args.arm == "process"
-             else "driver, virtual arm physics and bus share one Python process (virtual)"))
+          "driver, virtual arm physics and bus share one Python process")
     print(f"  cycles                    {n}  (expected {int(args.seconds * args.hz)}), achieved {n / args.seconds:.1f} Hz")
     print(f"  period mean / std         {periods.mean() * 1e3:.3f} / {periods.std() * 1e3:.3f} ms")
     print(f"  period min / max          {periods.min() * 1e3:.3f} / {periods.max() * 1e3:.3f} ms")
@@ -115,8 +67,7 @@ def main() -> None:
     print(f"  missed feedback           {after.missed_feedback_cycles - before.missed_feedback_cycles} cycles, "
           f"{after.missed_feedback_frames - before.missed_feedback_frames} frames (target 0)")
     print(f"  bus rx / tx rate          {bus.rx_rate_hz:.0f} / {bus.tx_rate_hz:.0f} frames/s, decode errors {bus.decode_errors}, send errors {bus.send_errors}")
-    print(f"  virtual arm               {sim_stats.get('physics_steps')} physics steps, "
-          f"{sim_stats.get('catch_up_skips')} skipped, {sim_stats.get('comm_timeouts')} comm timeouts")
+    print(f"  virtual arm               {sim_stats.physics_steps} physics steps, {sim_stats.catch_up_skips} skipped, {sim_stats.comm_timeouts} comm timeouts")
     e = np.array(errors)[int(1.0 / 0.02):]  # skip the first second
     print(f"  tracking |q - q_ref| max / mean over joints: {e.max():.4f} / {e.mean():.4f} rad (50 Hz targets, 0.25 Hz sine)")
     print(f"  fault                     {fault}")

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import enum
 import logging
-import sys
 import threading
 import time
 from typing import Callable, Mapping, NamedTuple
@@ -181,7 +180,6 @@ class ArxR5:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._saved_switch_interval_s: float | None = None
         self._mode = ControlMode.STOPPED
         self._fault: Fault | None = None
         self._faults: list[Fault] = []
@@ -273,9 +271,6 @@ class ArxR5:
                 self._mode = ControlMode.DAMPING if self.config.send_torque else ControlMode.MONITOR
             self._segment = (self._command_q.copy(), self._command_q.copy(), time.monotonic(), 1.0)
             self._stop.clear()
-            if self.config.gil_switch_interval_s is not None:
-                self._saved_switch_interval_s = sys.getswitchinterval()
-                sys.setswitchinterval(self.config.gil_switch_interval_s)
             self._thread = threading.Thread(target=self._run, name="arx-r5-control", daemon=True)
             self._thread.start()
             if self.config.send_torque:
@@ -806,9 +801,6 @@ class ArxR5:
         if self._thread is not None:
             self._thread.join(timeout=1.0)
             self._thread = None
-        if self._saved_switch_interval_s is not None:
-            sys.setswitchinterval(self._saved_switch_interval_s)
-            self._saved_switch_interval_s = None
 
     def _disable_all(self) -> None:
         for motor_id in ALL_MOTOR_IDS:

@@ -94,10 +94,6 @@ class ArmConfig:
         motor_models: Motor id -> Damiao model name (arm joints plus gripper).
         model_ranges: Model name -> MIT field ranges (must match the motors' PMAX/VMAX/TMAX).
         range_overrides_by_id: Motor id -> ranges replacing the model's for that motor.
-        gil_switch_interval_s: Python's thread switch interval while the control thread runs (s): the
-            longest another thread of the process (policy, camera, a virtual arm) can hold the GIL while a
-            control cycle waits for it. None keeps the interpreter's setting (5 ms by default, which can
-            delay a 2 ms cycle by more than two periods).
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
@@ -124,12 +120,8 @@ class ArmConfig:
     motor_models: Mapping[int, str] = field(default_factory=_default_motor_models)
     model_ranges: Mapping[str, MitRanges] = field(default_factory=lambda: DAMIAO_FACTORY_RANGES)
     range_overrides_by_id: Mapping[int, MitRanges] | None = None
-    gil_switch_interval_s: float | None = 0.0002
 
     def __post_init__(self) -> None:
-        if self.gil_switch_interval_s is not None and not 0 < self.gil_switch_interval_s <= 0.1:
-            raise ConfigError(f"ArmConfig.gil_switch_interval_s must be None or in (0, 0.1] s, "
-                              f"got {self.gil_switch_interval_s!r}")
         for name in ("kp", "kd", "damping_kd"):
             values = getattr(self, name)
             if len(values) != NUM_ARM_JOINTS or not all(math.isfinite(v) and v >= 0 for v in values):

@@ -195,14 +195,3 @@ def test_every_frame_is_answered_and_received(arm, sim):
     # Late answers (a cycle starting before the previous cycle's replies arrived) happen when this
     # shared machine deschedules the process; benchmarks/bench_control_loop.py reports the rate.
     assert stats.missed_feedback_cycles < 0.5 * stats.cycles
-
-
-def test_gil_switch_interval_is_shortened_while_running_and_restored_after(channel, sim, gravity_model):
-    import sys
-
-    before = sys.getswitchinterval()
-    with ArxR5(arm_config(channel, gil_switch_interval_s=0.0003), gravity_model=gravity_model):
-        assert sys.getswitchinterval() == pytest.approx(0.0003)
-    assert sys.getswitchinterval() == pytest.approx(before)
-    with ArxR5(arm_config(channel, gil_switch_interval_s=None), gravity_model=gravity_model):
-        assert sys.getswitchinterval() == pytest.approx(before)

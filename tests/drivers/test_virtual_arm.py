@@ -125,27 +125,3 @@ def test_task_scene_is_the_envs_scene_with_real_gravity(channel):
         assert state.shape == (21,) and np.all(state[2::7] > 0)  # cubes rest on the table (z > 0)
         assert sim.render("front", 32, 32).shape == (32, 32, 3)
         assert sim.task_metrics().is_success is False
-
-
-def test_server_entry_point_serves_then_reports_its_counters():
-    import json
-    import subprocess
-    import sys
-
-    out = subprocess.run([sys.executable, "-m", "drivers.virtual_arm_server", "--interface", "virtual",
-                          "--channel", "server-test", "--seconds", "0.5"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    lines = out.stdout.strip().splitlines()
-    assert lines[0] == "ready"
-    stats = json.loads(lines[-1])
-    assert stats["physics_steps"] > 0 and stats["frames_rx"] == 0
-
-
-def test_server_entry_point_reports_a_missing_interface_clearly():
-    import subprocess
-    import sys
-
-    out = subprocess.run([sys.executable, "-m", "drivers.virtual_arm_server", "--interface", "no_such_interface",
-                          "--seconds", "0.1"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2
-    assert "error:" in out.stderr and "no_such_interface" in out.stderr
