@@ -9,6 +9,9 @@ H = 32 actions from the current observation and queues the first `n_action_steps
 default: re-plan every 0.8 s at 10 Hz). Actions come out in raw units (rad, m), un-normalised with
 the stats stored in the checkpoint.
 
+Chunks come from `TracedActionSampler`, the deployed graph traced into one TorchScript graph (the same
+numbers as the eager graph, without Python between the ops); `PolicyConfig(traced=False)` runs it eagerly.
+
 Observations may be a single env's dict (`agent_pos` (7,), `pixels[cam]` (H, W, 3)) or a vector
 env's batched dict (`agent_pos` (B, 7), `pixels[cam]` (B, H, W, 3)); outputs follow the same
 batching. An optional `obs["task"]` (str or list of str) overrides the instruction stored with the
