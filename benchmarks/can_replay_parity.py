@@ -1,0 +1,78 @@
+"""Replay recorded expert actions in the Gym env and through the CAN path; compare success.
+
+    .venv/bin/python benchmarks/can_replay_parity.py [--dataset data/MecoStackCubes-v0] [--episodes 10]
+
+A trained policy's CAN-path success mixes two things: how good the policy is, and how faithfully the CAN path
+(driver, safety layer, Damiao frames, virtual motors at 2 ms physics) reproduces the env (position servos at
+12.5 ms physics). This script isolates the second. It takes demonstration episodes, whose seeds fix the cube
+start poses in both the env and the virtual arm, and replays each episode's actions open loop, at 10 Hz, then
+holds the last action for `--hold-s`. In the env the replay is exact by construction; any success lost on the
+CAN path is the path's own gap. It prints one row per episode and both success rates.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym  # noqa: E402
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+
+import meco_envs  # noqa: E402, F401
+from drivers.run_arm import TrajectorySource, execute, parse_args  # noqa: E402
+
+TASK_OF_ENV = {"MecoStackCubes-v0": "stack", "MecoSortCubes-v0": "sort"}
+
+
+def replay_in_env(env_id: str, seed: int, actions: np.ndarray) -> tuple[bool, float]:
+    """Open-loop replay in the Gym env; (success at any step, final progress)."""
+    env = gym.make(env_id, obs_type="state", max_episode_steps=len(actions) + 1)
+    env.reset(seed=seed)
+    success, info = False, {"progress": 0.0}
+    for action in actions:
+        _, _, terminated, truncated, info = env.step(action)
+        success = success or bool(info["is_success"])
+        if terminated or truncated:
+            break
+    env.close()
+    return success, float(info["progress"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path, default=Path("data/MecoStackCubes-v0"))
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--hold-s", type=float, default=2.0, help="hold the last action this long after the replay")
+    args = parser.parse_args()
+    files = sorted(args.dataset.glob("episode_*.h5"))[: args.episodes]
+    if not files:
+        raise SystemExit(f"no episode_*.h5 files in {args.dataset}")
+    rows = []
+    for path in files:
+        with h5py.File(path, "r") as f:
+            actions, seed, env_id = np.asarray(f["action"]), int(f.attrs["seed"]), str(f.attrs["env_id"])
+        actions = np.concatenate([actions, np.repeat(actions[-1:], int(round(args.hold_s * 10)), axis=0)])
+        gym_success, gym_progress = replay_in_env(env_id, seed, actions)
+        run, _ = parse_args(["--can", "sim", "--task", TASK_OF_ENV[env_id], "--seed", str(seed),
+                             "--max-seconds", str(len(actions) / 10 + 5), "--trajectory", str(path)])
+        start = time.monotonic()
+        result = execute(run, TrajectorySource(actions))
+        rows.append((path.name, seed, gym_success, gym_progress, bool(result.get("success")),
+                     result.get("progress"), result.get("end"), time.monotonic() - start))
+    print(f"open-loop replay of {len(rows)} demonstrations from {args.dataset}, 10 Hz, hold {args.hold_s} s")
+    print("| episode | seed | Gym success | Gym progress | CAN-path success | CAN-path progress | CAN-path end |")
+    print("|---|---|---|---|---|---|---|")
+    for name, seed, gs, gp, cs, cp, end, _ in rows:
+        print(f"| {name} | {seed} | {gs} | {gp:.2f} | {cs} | {cp:.2f} | {end} |")
+    n = len(rows)
+    gym_sr, can_sr = 100.0 * sum(r[2] for r in rows) / n, 100.0 * sum(r[4] for r in rows) / n
+    print(f"Gym replay SR {gym_sr:.0f}%   CAN-path replay SR {can_sr:.0f}%   gap {can_sr - gym_sr:+.0f} points")
+    print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+if __name__ == "__main__":
+    main()
