@@ -7,11 +7,13 @@ A trained policy's CAN-path success mixes two things: how good the policy is, an
 12.5 ms physics). This script isolates the second. It takes demonstration episodes, whose seeds fix the cube
 start poses in both the env and the virtual arm, and replays each episode's actions open loop, at 10 Hz, then
 holds the last action for `--hold-s`. In the env the replay is exact by construction; any success lost on the
-CAN path is the path's own gap. It prints one row per episode and both success rates.
+CAN path is the path's own gap. It prints one row per episode and both success rates; `--out FILE.json` also
+writes them for `python -m meco_policy.report --can-replay FILE.json`, which puts the summary in the README.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from pathlib import Path
@@ -24,6 +26,7 @@ import numpy as np  # noqa: E402
 
 import meco_envs  # noqa: E402, F401
 from drivers.run_arm import TrajectorySource, execute, parse_args  # noqa: E402
+from meco_policy.report import can_replay_table  # noqa: E402
 
 TASK_OF_ENV = {"MecoStackCubes-v0": "stack", "MecoSortCubes-v0": "sort"}
 
@@ -47,6 +50,7 @@ def main() -> None:
     parser.add_argument("--dataset", type=Path, default=Path("data/MecoStackCubes-v0"))
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--hold-s", type=float, default=2.0, help="hold the last action this long after the replay")
+    parser.add_argument("--out", type=Path, default=None, help="also write the results to this JSON file")
     args = parser.parse_args()
     files = sorted(args.dataset.glob("episode_*.h5"))[: args.episodes]
     if not files:
@@ -63,14 +67,21 @@ def main() -> None:
         result = execute(run, TrajectorySource(actions))
         rows.append((path.name, seed, gym_success, gym_progress, bool(result.get("success")),
                      result.get("progress"), result.get("end"), time.monotonic() - start))
-    print(f"open-loop replay of {len(rows)} demonstrations from {args.dataset}, 10 Hz, hold {args.hold_s} s")
+    n = len(rows)
+    episodes = [dict(zip(("episode", "seed", "gym_success", "gym_progress", "can_success", "can_progress", "can_end",
+                          "wall_s"), row)) for row in rows]
+    doc = {"dataset": str(args.dataset), "env_id": env_id, "hold_s": args.hold_s,
+           "gym_success_rate": 100.0 * sum(r[2] for r in rows) / n, "can_success_rate": 100.0 * sum(r[4] for r in rows) / n,
+           "episodes": episodes}
+    print(f"open-loop replay of {n} demonstrations from {args.dataset}, 10 Hz, hold {args.hold_s} s")
     print("| episode | seed | Gym success | Gym progress | CAN-path success | CAN-path progress | CAN-path end |")
     print("|---|---|---|---|---|---|---|")
     for name, seed, gs, gp, cs, cp, end, _ in rows:
         print(f"| {name} | {seed} | {gs} | {gp:.2f} | {cs} | {cp:.2f} | {end} |")
-    n = len(rows)
-    gym_sr, can_sr = 100.0 * sum(r[2] for r in rows) / n, 100.0 * sum(r[4] for r in rows) / n
-    print(f"Gym replay SR {gym_sr:.0f}%   CAN-path replay SR {can_sr:.0f}%   gap {can_sr - gym_sr:+.0f} points")
+    print(can_replay_table([doc]))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(doc, indent=2) + "\n")
     print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

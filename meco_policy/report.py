@@ -8,7 +8,9 @@ in the paper's real-world layout, plus a compact summary, and with `--readme` re
 between `<!-- meco-results:start -->` and `<!-- meco-results:end -->` (appended if absent).
 `--ablation FILE` and `--depth-probe FILE` add the tables written by `ablate` and `depth_probe`.
 `RUN/can_sim/*.json` files (from `drivers.run_arm --can sim --policy RUN --results-json ...`) add a
-table of the CAN-path success rate next to the Gym success rate on the same task.
+table of the CAN-path success rate next to the Gym success rate on the same task. `--can-replay FILE...` adds
+the tables of `benchmarks/can_replay_parity.py` (demonstrations replayed open loop in the env and on the CAN
+path).
 """
 from __future__ import annotations
 
@@ -144,7 +146,21 @@ def can_path_table(run_dirs: Sequence[Path]) -> str | None:
     return "\n".join(lines) if len(lines) > 2 else None
 
 
-def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None) -> str:
+def can_replay_table(docs: Sequence[dict]) -> str:
+    """Markdown: Gym and CAN-path success of open-loop demonstration replays (benchmarks/can_replay_parity.py)."""
+    lines = ["| Demonstrations | Episodes | Gym replay SR (%) | CAN-path replay SR (%) | Gap (points) | "
+             "CAN-path episodes ended by |", "|---|---|---|---|---|---|"]
+    for doc in docs:
+        ends = Counter(str(e["can_end"]).split(" for ")[0] for e in doc["episodes"])
+        ended = ", ".join(f"{n}x {why}" for why, n in ends.most_common())
+        gap = doc["can_success_rate"] - doc["gym_success_rate"]
+        lines.append(f"| {doc['env_id']} | {len(doc['episodes'])} | {doc['gym_success_rate']:.0f} | "
+                     f"{doc['can_success_rate']:.0f} | {gap:+.0f} | {ended} |")
+    return "\n".join(lines)
+
+
+def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None,
+                 can_replay: Sequence[Path] = ()) -> str:
     """The full markdown results section."""
     from meco_policy.evaluate import format_table
 
@@ -159,6 +175,10 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
     if can is not None:
         parts += ["Same policies through the CAN stack (`drivers.run_arm --can sim`, virtual arm on python-can):", "",
                   can, ""]
+    if can_replay:
+        parts += ["The CAN path itself, without a policy: demonstrations replayed open loop from their seeds' start "
+                  "poses (`benchmarks/can_replay_parity.py`):", "",
+                  can_replay_table([json.loads(Path(p).read_text()) for p in can_replay]), ""]
     if ablation is not None:
         from meco_policy.ablate import AblateConfig, ablation_markdown
 
@@ -184,10 +204,11 @@ def main(argv: Sequence[str] | None = None) -> str:
     parser.add_argument("--runs", nargs="+", required=True, help="run folders with eval/<env>/results.json")
     parser.add_argument("--ablation", default=None, help="ablation results.json from meco_policy.ablate")
     parser.add_argument("--depth-probe", default=None, help="results.json from meco_policy.depth_probe")
+    parser.add_argument("--can-replay", nargs="*", default=(), help="JSON files from benchmarks/can_replay_parity.py")
     parser.add_argument("--readme", default=None, help="markdown file whose marked block is replaced")
     parser.add_argument("--out", default=None, help="also write the report to this markdown file")
     args = parser.parse_args(argv)
-    report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe)
+    report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe, args.can_replay)
     print(report)
     if args.out:
         Path(args.out).write_text(report + "\n")

@@ -32,3 +32,13 @@ def test_replace_block_keeps_the_text_around_the_markers():
     text = f"head\n{START_MARK}\nold\n{END_MARK}\ntail\n"
     assert replace_block(text, "new") == f"head\n{START_MARK}\nnew\n{END_MARK}\ntail\n"
     assert replace_block("plain", "new").endswith(f"{START_MARK}\nnew\n{END_MARK}\n")
+
+
+def test_can_replay_table_has_one_row_per_replay_file_with_the_gap():
+    from meco_policy.report import can_replay_table
+
+    doc = {"env_id": "MecoStackCubes-v0", "gym_success_rate": 100.0, "can_success_rate": 75.0,
+           "episodes": [{"can_end": "task success"}] * 3 + [{"can_end": "max-seconds"}]}
+    lines = can_replay_table([doc, {**doc, "env_id": "MecoSortCubes-v0", "can_success_rate": 100.0}]).splitlines()
+    assert lines[2] == "| MecoStackCubes-v0 | 4 | 100 | 75 | -25 | 3x task success, 1x max-seconds |"
+    assert lines[3].startswith("| MecoSortCubes-v0 | 4 | 100 | 100 | +0 |")
