@@ -5,8 +5,8 @@ layer), and on a CPU most of the eager time is Python dispatch between them, not
 whole chunk (`DeployedMecoWAM.prefill` plus the cached Euler solve) into one frozen TorchScript graph runs
 the same ops without the interpreter in between.
 
-A trace fixes the batch size, the number of Euler steps, dtype and device, so one graph is built per
-combination, on first use (a few seconds at the tiny preset). The initial noise is an input, so sampling
+A trace fixes the input shapes (batch size), the number of Euler steps, dtype and device, so one graph is
+built per combination, on first use (a few seconds at the tiny preset). The initial noise is an input, so sampling
 stays controlled by the caller's generator. Frozen graphs copy the weights: build the sampler after the
 weights are loaded.
 
@@ -47,24 +47,19 @@ class TracedActionSampler:
         self.deployed = deployed.eval()
         self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
 
-    def graph(self, batch: int, num_steps: int, dtype: torch.dtype, device: torch.device) -> torch.jit.ScriptModule:
-        """The frozen graph for one (batch, Euler steps, dtype, device), traced on first request."""
-        key = (batch, num_steps, dtype, str(device))
+    def graph(self, frame_tokens: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
+              noise: torch.Tensor, num_steps: int) -> torch.jit.ScriptModule:
+        """The frozen graph for these inputs' shapes, dtypes and device and `num_steps`, traced on first request."""
+        inputs = (frame_tokens, state, instruction_ids, noise)
+        key = (num_steps, *((tuple(x.shape), x.dtype, str(x.device)) for x in inputs))
         if key not in self._graphs:
-            cfg = self.deployed.config
             sigmas = self.deployed.flow.inference_sigmas(num_steps).tolist()
-            example = (
-                torch.zeros(batch, cfg.tokens_per_frame, cfg.latent_token_dim, dtype=dtype, device=device),
-                torch.zeros(batch, cfg.slots.state_dim, dtype=dtype, device=device),
-                torch.full((batch, cfg.language.max_tokens), 2, dtype=torch.long, device=device),
-                torch.zeros(batch, cfg.slots.horizon, cfg.slots.action_dim, dtype=dtype, device=device),
-            )
             with torch.no_grad(), warnings.catch_warnings():
                 # The tracer warns that the Euler times and shapes become constants: that is the intent.
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 # TorchScript is deprecated in favour of torch.compile, which did not lower this latency.
                 warnings.simplefilter("ignore", DeprecationWarning)
-                traced = torch.jit.trace(_ChunkGraph(self.deployed, sigmas).eval(), example, check_trace=False)
+                traced = torch.jit.trace(_ChunkGraph(self.deployed, sigmas).eval(), inputs, check_trace=False)
                 self._graphs[key] = torch.jit.freeze(traced)
         return self._graphs[key]
 
@@ -74,6 +69,6 @@ class TracedActionSampler:
         """Sample a normalised action chunk (B, H, action_dim); arguments as `DeployedMecoWAM.predict_actions`."""
         frame = self.deployed.frame_tokens(frame_latents_or_tokens)
         n = self.deployed.config.flow.num_inference_steps if num_steps is None else num_steps
-        cfg = self.deployed.config.slots
-        noise = _noise_like(frame.new_empty((frame.shape[0], cfg.horizon, cfg.action_dim)), generator)
-        return self.graph(frame.shape[0], n, frame.dtype, frame.device)(frame, state, instruction_ids, noise)
+        slots = self.deployed.config.slots
+        noise = _noise_like(frame.new_empty((frame.shape[0], slots.horizon, slots.action_dim)), generator)
+        return self.graph(frame, state, instruction_ids, noise, n)(frame, state, instruction_ids, noise)

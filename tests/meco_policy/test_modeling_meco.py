@@ -287,4 +287,9 @@ def test_traced_sampler_gives_the_eager_chunk_and_keeps_one_graph_per_shape(meco
                                         generator=torch.Generator().manual_seed(2))
     torch.testing.assert_close(other, expected, rtol=1e-5, atol=1e-5)
     assert not torch.allclose(other, traced)
+    ids = torch.randint(2, meco.config.language.vocab_size, x.instruction_ids.shape, generator=torch.Generator().manual_seed(5))
+    worded = sampler(frame, x.state, ids, num_steps=3, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(worded, deployed.predict_actions(frame, x.state, ids, num_steps=3,
+                                                                generator=torch.Generator().manual_seed(2)),
+                               rtol=1e-5, atol=1e-5)
     assert len(sampler._graphs) == 2
