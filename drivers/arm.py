@@ -196,6 +196,7 @@ class ArxR5:
         # Owned by the control thread.
         self._command_q = np.zeros(NUM_ARM_JOINTS)
         self._command_gripper_rad = 0.0
+        self._gripper_holding = False
         self._segment = (np.zeros(NUM_ARM_JOINTS), np.zeros(NUM_ARM_JOINTS), 0.0, 1.0)
         self._seen_seq = 0
         self._holding = False
@@ -760,11 +761,17 @@ class ArxR5:
         return start + alpha * (goal - start), velocity
 
     def _gripper_frame(self, goal_rad: float, measured_tau_nm: float, scale: float) -> bytes:
-        """Gripper command; frozen while squeezing an object (|torque| > half max) and closing further."""
+        """Gripper command; frozen from the first cycle it squeezes an object (|torque| > half max) until the
+        goal opens again."""
         dt = self.config.period_s
         previous = self._command_gripper_rad
-        holding_object = abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM and goal_rad < previous
-        if not holding_object:
+        if goal_rad > previous:
+            self._gripper_holding = False
+        elif abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM:
+            # Latched: contact torque chatters, and a cycle that reads low must not let the squeeze creep on
+            # until the motor stalls at its torque limit (that is the over-current rule's line).
+            self._gripper_holding = True
+        if not self._gripper_holding:
             step = _GRIPPER_VMAX_RAD_S * dt
             stepped = np.clip(goal_rad, previous - step, previous + step)
             self._command_gripper_rad = float(np.clip(stepped, 0.0, _GRIPPER_MAX_RAD))

@@ -195,3 +195,33 @@ def test_every_frame_is_answered_and_received(arm, sim):
     # Late answers (a cycle starting before the previous cycle's replies arrived) happen when this
     # shared machine deschedules the process; benchmarks/bench_control_loop.py reports the rate.
     assert stats.missed_feedback_cycles < 0.5 * stats.cycles
+
+
+def test_gripper_squeeze_stays_frozen_once_holding_until_the_goal_opens(arm, sim):
+    """Contact torque chatters: one low reading must not let the squeeze creep on toward the motor's stall."""
+    open_rad = 0.08 / GRIPPER_STROKE_M * 5.03
+
+    def gripper_command() -> float:
+        return sim.last_commands()[8].position_rad
+
+    def drive(width: float, seconds: float) -> None:
+        for _ in range(int(seconds / 0.02)):
+            arm.set_target(HOME_QPOS_RAD, gripper_width_m=width)
+            time.sleep(0.02)
+
+    def drive_until_open() -> bool:
+        deadline = time.monotonic() + 6.0  # generous for a loaded, shared machine
+        while time.monotonic() < deadline and abs(gripper_command() - open_rad) > 1e-3:
+            drive(0.08, 0.02)
+        return abs(gripper_command() - open_rad) <= 1e-3
+
+    assert drive_until_open()
+    sim.override_torque_reading(8, -1.0)  # squeezing an object: |tau| above half the 1.5 N m max
+    drive(0.0, 0.3)
+    frozen = gripper_command()
+    assert frozen > 1.0  # stopped well before the closed goal (0 rad)
+    sim.override_torque_reading(8, -0.1)  # the next readings dip below the line
+    drive(0.0, 0.3)
+    assert gripper_command() == pytest.approx(frozen, abs=1e-6)
+    sim.override_torque_reading(8, None)
+    assert drive_until_open()  # opening releases the hold
