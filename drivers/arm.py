@@ -70,6 +70,8 @@ MOTOR_NAMES: Mapping[int, str] = {**{s.motor_id: s.name for s in ARM_JOINTS.valu
 
 _GRIPPER_MAX_RAD = gripper_width_to_motor_rad(GRIPPER_STROKE_M)
 _GRIPPER_VMAX_RAD_S = gripper_width_to_motor_rad(GRIPPER_VMAX_M_S)
+_GRIPPER_HOLD_TORQUE_NM = 0.5 * GRIPPER_TORQUE_MAX_NM
+"""Squeeze torque of a held object: the vendor's hold line, half the gripper's max torque."""
 _STARTUP_RESEND_S = 0.1
 _MAX_SEGMENT_S = 0.5
 _PERIOD_HISTORY = 60_000
@@ -196,7 +198,6 @@ class ArxR5:
         # Owned by the control thread.
         self._command_q = np.zeros(NUM_ARM_JOINTS)
         self._command_gripper_rad = 0.0
-        self._gripper_holding = False
         self._segment = (np.zeros(NUM_ARM_JOINTS), np.zeros(NUM_ARM_JOINTS), 0.0, 1.0)
         self._seen_seq = 0
         self._holding = False
@@ -655,7 +656,7 @@ class ArxR5:
 
     def _command_frames(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> list[tuple[int, bytes]]:
         q = np.array([snap[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
-        gripper_tau = snap[GRIPPER_MOTOR_ID].feedback.torque_nm
+        gripper_rad = snap[GRIPPER_MOTOR_ID].feedback.position_rad
         with self._lock:
             mode = self._mode
             watchdog = self._watchdog.status(now_s)
@@ -677,7 +678,7 @@ class ArxR5:
                 motors = tuple(JOINT_MOTOR_IDS[i] for i in far)
                 self._latch(Fault(FaultRule.COMMAND_ERROR, self._far_message(q, self._command_q, far), motors, now_s))
                 return self._damping_frames(q, ff)
-        return self._tracking_frames(now_s, mode, watchdog, ff, gripper_tau)
+        return self._tracking_frames(now_s, mode, watchdog, ff, gripper_rad)
 
     def _gravity_ff(self, q: np.ndarray) -> np.ndarray:
         if self._gravity is None:
@@ -704,7 +705,7 @@ class ArxR5:
         return frames
 
     def _tracking_frames(
-        self, now_s: float, mode: ControlMode, watchdog: WatchdogStatus, ff: np.ndarray, gripper_tau: float
+        self, now_s: float, mode: ControlMode, watchdog: WatchdogStatus, ff: np.ndarray, gripper_rad: float
     ) -> list[tuple[int, bytes]]:
         dt = self.config.period_s
         desired, velocity = self._interpolate(now_s, watchdog)
@@ -729,7 +730,7 @@ class ArxR5:
             (m, encode_mit(self._command_q[i], velocity[i], kp[i], kd[i], ff[i], self.ranges[m]))
             for i, m in enumerate(JOINT_MOTOR_IDS)
         ]
-        frames.append((GRIPPER_MOTOR_ID, self._gripper_frame(gripper_goal, gripper_tau, scale)))
+        frames.append((GRIPPER_MOTOR_ID, self._gripper_frame(gripper_goal, gripper_rad, scale)))
         return frames
 
     def _interpolate(self, now_s: float, watchdog: WatchdogStatus) -> tuple[np.ndarray, np.ndarray]:
@@ -760,23 +761,24 @@ class ArxR5:
         velocity = (goal - start) / duration if alpha < 1.0 else np.zeros(NUM_ARM_JOINTS)
         return start + alpha * (goal - start), velocity
 
-    def _gripper_frame(self, goal_rad: float, measured_tau_nm: float, scale: float) -> bytes:
-        """Gripper command; frozen from the first cycle it squeezes an object (|torque| > half max) until the
-        goal opens again."""
+    def _gripper_frame(self, goal_rad: float, measured_rad: float, scale: float) -> bytes:
+        """Gripper command, rate-limited, and never more than the hold torque's worth of kp below the
+        measured angle: squeezing an object costs at most half the motor's max torque."""
         dt = self.config.period_s
         previous = self._command_gripper_rad
-        if goal_rad > previous:
-            self._gripper_holding = False
-        elif abs(measured_tau_nm) > 0.5 * GRIPPER_TORQUE_MAX_NM:
-            # Latched: contact torque chatters, and a cycle that reads low must not let the squeeze creep on
-            # until the motor stalls at its torque limit (that is the over-current rule's line).
-            self._gripper_holding = True
-        if not self._gripper_holding:
-            step = _GRIPPER_VMAX_RAD_S * dt
-            stepped = np.clip(goal_rad, previous - step, previous + step)
-            self._command_gripper_rad = float(np.clip(stepped, 0.0, _GRIPPER_MAX_RAD))
-        # Velocity feed-forward: the command's own rate, so kd does not brake a commanded motion.
-        velocity = (self._command_gripper_rad - previous) / dt
+        step = _GRIPPER_VMAX_RAD_S * dt
+        command = float(np.clip(goal_rad, previous - step, previous + step))
+        # The vendor freezes the command while |torque| > half max. Bounding the command by position does the
+        # same without reading the contact torque, which chatters: a rule re-checked on it every cycle let the
+        # squeeze creep on to the motor's stall torque, over the over-current line.
+        floor = measured_rad - _GRIPPER_HOLD_TORQUE_NM / self.config.gripper_kp
+        holding = command < floor
+        if holding:
+            command = min(floor, previous + step)
+        self._command_gripper_rad = float(np.clip(command, 0.0, _GRIPPER_MAX_RAD))
+        # Velocity feed-forward: the command's own rate, so kd does not brake a commanded motion (none while
+        # holding: the fingers are not meant to move then).
+        velocity = 0.0 if holding else (self._command_gripper_rad - previous) / dt
         kd = self.config.gripper_damping_kd + scale * (self.config.gripper_kd - self.config.gripper_damping_kd)
         kp = scale * self.config.gripper_kp
         return encode_mit(self._command_gripper_rad, velocity, kp, kd, 0.0, self.ranges[GRIPPER_MOTOR_ID])

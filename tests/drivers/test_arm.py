@@ -197,8 +197,8 @@ def test_every_frame_is_answered_and_received(arm, sim):
     assert stats.missed_feedback_cycles < 0.5 * stats.cycles
 
 
-def test_gripper_squeeze_stays_frozen_once_holding_until_the_goal_opens(arm, sim):
-    """Contact torque chatters: one low reading must not let the squeeze creep on toward the motor's stall."""
+def test_gripper_squeeze_on_an_object_is_capped_at_the_hold_torque(arm, sim):
+    """Closing on an object stops the command the hold torque's worth of kp inside the fingers' angle."""
     open_rad = 0.08 / GRIPPER_STROKE_M * 5.03
 
     def gripper_command() -> float:
@@ -216,12 +216,10 @@ def test_gripper_squeeze_stays_frozen_once_holding_until_the_goal_opens(arm, sim
         return abs(gripper_command() - open_rad) <= 1e-3
 
     assert drive_until_open()
-    sim.override_torque_reading(8, -1.0)  # squeezing an object: |tau| above half the 1.5 N m max
-    drive(0.0, 0.3)
-    frozen = gripper_command()
-    assert frozen > 1.0  # stopped well before the closed goal (0 rad)
-    sim.override_torque_reading(8, -0.1)  # the next readings dip below the line
-    drive(0.0, 0.3)
-    assert gripper_command() == pytest.approx(frozen, abs=1e-6)
-    sim.override_torque_reading(8, None)
-    assert drive_until_open()  # opening releases the hold
+    sim.override_position_reading([8], 2.0)  # the fingers stop on an object at 2.0 rad
+    drive(0.0, 0.5)
+    hold_rad = 2.0 - 0.5 * 1.5 / arm.config.gripper_kp  # kp * (command - angle) = -0.75 N m
+    assert gripper_command() == pytest.approx(hold_rad, abs=1e-3)
+    assert arm.fault is None  # the over-current line (95 % of 1.5 N m) is never reached
+    sim.override_position_reading([8], None)
+    assert drive_until_open()  # opening is not held back
