@@ -127,9 +127,9 @@ def _env_id(task: str, randomized: bool) -> str:
 
 
 def can_path_table(run_dirs: Sequence[Path]) -> str | None:
-    """Markdown: SR through drivers.run_arm on the virtual arm next to the Gym SR, or None without data."""
-    lines = ["| Run | Task env | Gym episodes | Gym SR (%) | CAN-path episodes | CAN-path SR (%) | Gap (points) | "
-             "CAN-path episodes ended by |", "|---|---|---|---|---|---|---|---|"]
+    """Markdown: SR and PR through drivers.run_arm on the virtual arm next to the Gym ones, or None without data."""
+    lines = ["| Run | Task env | Gym episodes | Gym SR (%) | Gym PR (%) | CAN-path episodes | CAN-path SR (%) | "
+             "CAN-path PR (%) | SR gap (points) | CAN-path episodes ended by |", "|---|---|---|---|---|---|---|---|---|---|"]
     for run in run_dirs:
         for path in sorted(Path(run).glob("can_sim/*.json")):
             doc = json.loads(path.read_text())
@@ -137,12 +137,15 @@ def can_path_table(run_dirs: Sequence[Path]) -> str | None:
             gym_path = Path(run) / "eval" / env / "results.json"
             gym = json.loads(gym_path.read_text()) if gym_path.is_file() else None
             gym_sr = None if gym is None else gym["success_rate"]["mean"]
+            gym_pr = "--" if gym is None else f"{gym['progress_rate']['mean']:.1f}"
             gym_n = "--" if gym is None else len(gym["success_rate"]["per_episode"])
             gap = "--" if gym_sr is None else f"{doc['success_rate'] - gym_sr:+.1f}"
+            progress = [e["progress"] for e in doc["episodes"] if e.get("progress") is not None]
+            can_pr = f"{100.0 * sum(progress) / len(progress):.1f}" if progress else "--"
             ends = Counter(str(e.get("end", "?")).split(" for ")[0] for e in doc["episodes"])
             ended = ", ".join(f"{n}x {why}" for why, n in ends.most_common())
             lines.append(f"| {Path(run).name} | {env} | {gym_n} | {'--' if gym_sr is None else f'{gym_sr:.1f}'} | "
-                         f"{len(doc['episodes'])} | {doc['success_rate']:.1f} | {gap} | {ended} |")
+                         f"{gym_pr} | {len(doc['episodes'])} | {doc['success_rate']:.1f} | {can_pr} | {gap} | {ended} |")
     return "\n".join(lines) if len(lines) > 2 else None
 
 

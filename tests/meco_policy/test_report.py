@@ -12,16 +12,18 @@ def _write(path, doc):
 def test_can_path_table_pairs_each_can_run_with_the_gym_result_of_its_task(tmp_path):
     run = tmp_path / "stack-meco"
     _write(run / "eval" / "MecoStackCubes-v0" / "results.json",
-           {"env": "MecoStackCubes-v0", "success_rate": {"mean": 60.0, "per_episode": [1, 1, 1, 0, 0]}})
+           {"env": "MecoStackCubes-v0", "success_rate": {"mean": 60.0, "per_episode": [1, 1, 1, 0, 0]},
+            "progress_rate": {"mean": 70.0, "per_episode": [1, 1, 1, 0.5, 0]}})
     _write(run / "can_sim" / "stack.json",
            {"task": "stack", "randomized": False, "success_rate": 50.0,
-            "episodes": [{"end": "task success"}] * 2 + [{"end": "safety stop: over-current for 20 cycles: 4"}] * 2})
+            "episodes": [{"end": "task success", "progress": 1.0}] * 2
+            + [{"end": "safety stop: over-current for 20 cycles: 4", "progress": 0.5}] * 2})
     _write(run / "can_sim" / "sort-randomized.json",
            {"task": "sort", "randomized": True, "success_rate": 25.0, "episodes": [{}] * 4})
     lines = can_path_table([run]).splitlines()
-    assert ("| stack-meco | MecoStackCubes-v0 | 5 | 60.0 | 4 | 50.0 | -10.0 | "
+    assert ("| stack-meco | MecoStackCubes-v0 | 5 | 60.0 | 70.0 | 4 | 50.0 | 75.0 | -10.0 | "
             "2x task success, 2x safety stop: over-current |") in lines
-    assert "| stack-meco | MecoSortCubesRandomized-v0 | -- | -- | 4 | 25.0 | -- | 4x ? |" in lines
+    assert "| stack-meco | MecoSortCubesRandomized-v0 | -- | -- | -- | 4 | 25.0 | -- | -- | 4x ? |" in lines
 
 
 def test_can_path_table_is_absent_without_can_runs(tmp_path):
