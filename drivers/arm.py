@@ -771,7 +771,8 @@ class ArxR5:
         # The vendor freezes the command while |torque| > half max. Bounding the command by position does the
         # same without reading the contact torque, which chatters: a rule re-checked on it every cycle let the
         # squeeze creep on to the motor's stall torque, over the over-current line.
-        floor = measured_rad - _GRIPPER_HOLD_TORQUE_NM / self.config.gripper_kp
+        kp_full = self.config.gripper_kp
+        floor = measured_rad - _GRIPPER_HOLD_TORQUE_NM / kp_full if kp_full > 0 else -np.inf
         holding = command < floor
         if holding:
             command = min(floor, previous + step)
