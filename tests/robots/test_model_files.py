@@ -11,6 +11,7 @@ import pytest
 
 from robots.arx_r5 import (
     ARM_JOINTS,
+    DRIVER_KD,
     DRIVER_KP,
     FINGER_TRAVEL_M,
     GRIPPER_JOINT_NAMES,
@@ -148,8 +149,9 @@ def test_mjcf_contract_names_keyframe_and_actuators(mj_model):
         np.testing.assert_allclose(act.ctrlrange, (JOINT_LOWER_RAD[k], JOINT_UPPER_RAD[k]))
         torque_range = (-JOINT_TORQUE_LIMIT_NM[k], JOINT_TORQUE_LIMIT_NM[k])
         np.testing.assert_allclose(act.forcerange, torque_range)
-        # The env's servo has the real driver's stiffness.
+        # The env's servo has the real driver's stiffness and damping (position actuator bias: -kp q - kv dq).
         np.testing.assert_allclose(act.gainprm[0], DRIVER_KP[k])
+        np.testing.assert_allclose(act.biasprm[:3], (0.0, -DRIVER_KP[k], -DRIVER_KD[k]))
         # PD + gravity feed-forward together stay within what the motor can be commanded.
         np.testing.assert_allclose(mj_model.jnt_actfrcrange[mj_model.joint(name).id], torque_range)
         assert mj_model.jnt_actgravcomp[mj_model.joint(name).id] == 1
