@@ -352,7 +352,11 @@ def run_episode(
             break
         if action.shape != (7,):
             raise SourceError(f"policy action must have shape (7,), got {action.shape}")
-        arm.set_target(action[:6], float(action[6]))
+        try:
+            arm.set_target(action[:6], float(action[6]))
+        except SafetyViolation as exc:  # a fault latched after the check above
+            reason = f"safety stop: {arm.fault.message if arm.fault is not None else exc}"
+            break
         steps += 1
         metrics = sim.task_metrics() if sim is not None else None
         if metrics is not None and metrics.is_success:

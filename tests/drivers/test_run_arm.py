@@ -135,3 +135,41 @@ def test_several_episodes_need_the_simulator(capsys):
     argv = ["--can", "can0", "--policy", "scripted:home-wave", "--episodes", "3"]
     assert run_arm.main(argv) == run_arm.EXIT_ERROR
     assert "--episodes > 1 needs --can sim" in capsys.readouterr().err
+
+
+def test_a_fault_latched_between_check_and_target_ends_the_episode_as_a_safety_stop():
+    from types import SimpleNamespace
+
+    from drivers.errors import SafetyViolation
+    from drivers.run_arm import TrajectorySource, parse_args, run_episode
+
+    class FaultingArm:
+        """Accepts two targets, then latches a fault inside set_target (the control thread's race)."""
+
+        fault = None
+        targets = 0
+
+        def agent_pos(self):
+            return np.zeros(7)
+
+        def set_target(self, q, width):
+            self.targets += 1
+            if self.targets == 3:
+                self.fault = SimpleNamespace(message="over-current for 20 cycles: 4 (joint3)")
+                raise SafetyViolation("arm is damping after a fault and accepts no targets")
+
+    class StateOnly:
+        def __init__(self, arm):
+            self.arm = arm
+
+        def agent_pos(self):
+            return self.arm.agent_pos()
+
+        def environment_state(self):
+            return np.zeros(21)
+
+    run, _ = parse_args(["--can", "sim", "--obs-type", "state", "--max-seconds", "5"])
+    arm = FaultingArm()
+    result = run_episode(run, arm, TrajectorySource(np.zeros((10, 7))), StateOnly(arm), sim=None)
+    assert result["end"] == "safety stop: over-current for 20 cycles: 4 (joint3)"
+    assert result["steps"] == 2
