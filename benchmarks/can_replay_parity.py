@@ -69,6 +69,8 @@ def dataset_episodes(folder: Path, n: int) -> list[tuple[str, int, str, np.ndarr
     for path in files:
         with h5py.File(path, "r") as f:
             episodes.append((path.name, int(f.attrs["seed"]), str(f.attrs["env_id"]), np.asarray(f["action"])))
+    if episodes[0][2] not in TASK_OF_ENV:
+        raise SystemExit(f"{folder}: env {episodes[0][2]!r} has no CAN-path scene here; use one of {sorted(TASK_OF_ENV)}")
     return episodes
 
 
