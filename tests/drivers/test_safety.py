@@ -193,9 +193,10 @@ def test_non_finite_target_is_rejected_and_held(arm, sim, limits, caplog):
 def test_watchdog_holds_then_damps(arm, sim, limits, caplog):
     t0 = time.monotonic()
     while time.monotonic() - t0 < 0.4:
-        arm.set_target(HOME_QPOS_RAD + np.array([0.3 * np.sin(8 * (time.monotonic() - t0)), 0, 0, 0, 0, 0]))
+        # Stamped before the call: a sleep that oversleeps on a loaded machine must not shift the window below.
+        last_target_s = time.monotonic()
+        arm.set_target(HOME_QPOS_RAD + np.array([0.3 * np.sin(8 * (last_target_s - t0)), 0, 0, 0, 0, 0]))
         time.sleep(0.01)
-    last_target_s = time.monotonic()
     assert wait_for(lambda: "holding position" in caplog.text, 0.5)
     assert arm.fault is None  # hold first ...
     assert_safe_state(arm, sim, FaultRule.WATCHDOG, caplog)  # ... then damping
