@@ -15,8 +15,11 @@ from drivers.config import ArmConfig, BusConfig
 from drivers.virtual_arm import VirtualArm, VirtualArmConfig
 from robots.arx_r5 import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 
-# MuJoCo's joint limits are soft constraints: allow this much penetration under load (rad).
-LIMIT_TOLERANCE_RAD = 0.01
+# MuJoCo's joint limits are soft constraints: allow this much penetration under load (rad). Held against its
+# lower limit under gravity, joint2 measured 0.0105-0.0121 rad once the passive joint damping became
+# friction-level (1 N m s/rad instead of 5, the torque-parity revision); the commands themselves are checked
+# to stop exactly at the limits.
+LIMIT_TOLERANCE_RAD = 0.015
 
 # Short ramps and shutdowns keep the suite fast. Timeouts are looser than the defaults because this
 # 2-core machine is shared: the whole test process can be descheduled for a few hundred ms, which
@@ -78,6 +81,7 @@ class LimitMonitor:
         self._period_s = period_s
         self._stop = threading.Event()
         self.worst_violation_rad = 0.0
+        self.worst_joint: int | None = None
         self.samples = 0
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -85,8 +89,9 @@ class LimitMonitor:
     def _run(self) -> None:
         while not self._stop.is_set():
             q = self._sim.joint_positions()
-            violation = np.maximum(JOINT_LOWER_RAD - q, q - JOINT_UPPER_RAD).max()
-            self.worst_violation_rad = max(self.worst_violation_rad, float(violation))
+            per_joint = np.maximum(JOINT_LOWER_RAD - q, q - JOINT_UPPER_RAD)
+            if per_joint.max() > self.worst_violation_rad:
+                self.worst_violation_rad, self.worst_joint = float(per_joint.max()), int(per_joint.argmax()) + 1
             self.samples += 1
             time.sleep(self._period_s)
 

@@ -124,7 +124,7 @@ def finish(arm: ArxR5, sim: VirtualArm, limits: LimitMonitor) -> None:
     """Shut down (damping, then disable) and check no joint went beyond its limits."""
     arm.close()
     assert wait_for(lambda: not any(sim.motor_enabled().values()))
-    assert limits.stop() <= LIMIT_TOLERANCE_RAD
+    assert limits.stop() <= LIMIT_TOLERANCE_RAD, f"joint{limits.worst_joint} {limits.worst_violation_rad:.4f} rad"
     assert limits.samples > 10
 
 
@@ -139,8 +139,7 @@ def test_targets_beyond_limits_are_clamped(arm, sim, limits, caplog):
     q = HOME_QPOS_RAD.copy()
     q[4] = 3.0  # joint5 upper limit 1.57
     q[1] = -1.0  # joint2 lower limit -0.05
-    # Approach the limits slowly: at the full 5 rad/s the MJCF joint damping (5 N m s/rad) needs more
-    # torque than a DM-J4310 has, and the over-current rule would (rightly) trip first.
+    # Approach the limits slowly, as a careful bring-up would; the full 5 rad/s is not what this rule is about.
     arm.set_speed_limit(1.5)
     deadline = time.monotonic() + 6.0  # about 1.1 s normally; generous for a loaded, shared machine
     while time.monotonic() < deadline and abs(sim.last_commands()[6].position_rad - JOINT_UPPER_RAD[4]) > 1e-3:
@@ -306,7 +305,7 @@ def test_gain_ramp_refused_when_a_joint_sags_too_far(channel, gravity_model, cap
             arm.start()
         assert arm.mode is ControlMode.STOPPED
         assert wait_for(lambda: not any(sim.motor_enabled().values()))
-        assert limits.stop() <= LIMIT_TOLERANCE_RAD
+        assert limits.stop() <= LIMIT_TOLERANCE_RAD, f"joint{limits.worst_joint} {limits.worst_violation_rad:.4f} rad"
     assert "arm -> damping (command_error)" in caplog.text
 
 
