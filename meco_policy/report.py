@@ -18,7 +18,7 @@ import argparse
 import json
 from collections import Counter
 from pathlib import Path
-from typing import Sequence
+from typing import Iterable, Sequence
 
 START_MARK = "<!-- meco-results:start -->"
 END_MARK = "<!-- meco-results:end -->"
@@ -126,6 +126,12 @@ def _env_id(task: str, randomized: bool) -> str:
     return next(env for env, kw in ENV_IDS.items() if kw == {"task": task, "randomized": randomized})
 
 
+def _ended_by(reasons: Iterable[object]) -> str:
+    """How episodes ended, most common first ("9x max-seconds, 1x task success"); details after " for " dropped."""
+    counts = Counter(str(reason).split(" for ")[0] for reason in reasons)
+    return ", ".join(f"{n}x {why}" for why, n in counts.most_common())
+
+
 def can_path_table(run_dirs: Sequence[Path]) -> str | None:
     """Markdown: SR and PR through drivers.run_arm on the virtual arm next to the Gym ones, or None without data."""
     lines = ["| Run | Task env | Gym episodes | Gym SR (%) | Gym PR (%) | CAN-path episodes | CAN-path SR (%) | "
@@ -142,8 +148,7 @@ def can_path_table(run_dirs: Sequence[Path]) -> str | None:
             gap = "--" if gym_sr is None else f"{doc['success_rate'] - gym_sr:+.1f}"
             progress = [e["progress"] for e in doc["episodes"] if e.get("progress") is not None]
             can_pr = f"{100.0 * sum(progress) / len(progress):.1f}" if progress else "--"
-            ends = Counter(str(e.get("end", "?")).split(" for ")[0] for e in doc["episodes"])
-            ended = ", ".join(f"{n}x {why}" for why, n in ends.most_common())
+            ended = _ended_by(e.get("end", "?") for e in doc["episodes"])
             lines.append(f"| {Path(run).name} | {env} | {gym_n} | {'--' if gym_sr is None else f'{gym_sr:.1f}'} | "
                          f"{gym_pr} | {len(doc['episodes'])} | {doc['success_rate']:.1f} | {can_pr} | {gap} | {ended} |")
     return "\n".join(lines) if len(lines) > 2 else None
@@ -154,8 +159,7 @@ def can_replay_table(docs: Sequence[dict]) -> str:
     lines = ["| Demonstrations | Episodes | Gym replay SR (%) | CAN-path replay SR (%) | Gap (points) | "
              "CAN-path episodes ended by |", "|---|---|---|---|---|---|"]
     for doc in docs:
-        ends = Counter(str(e["can_end"]).split(" for ")[0] for e in doc["episodes"])
-        ended = ", ".join(f"{n}x {why}" for why, n in ends.most_common())
+        ended = _ended_by(e["can_end"] for e in doc["episodes"])
         gap = doc["can_success_rate"] - doc["gym_success_rate"]
         lines.append(f"| {doc['env_id']} | {len(doc['episodes'])} | {doc['gym_success_rate']:.0f} | "
                      f"{doc['can_success_rate']:.0f} | {gap:+.0f} | {ended} |")
