@@ -21,7 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 from drivers.arm import ArxR5  # noqa: E402
-from drivers.config import ArmConfig, BusConfig  # noqa: E402
+from drivers.config import REALTIME_PRIORITY, ArmConfig, BusConfig  # noqa: E402
+from drivers.realtime import thread_policy  # noqa: E402
 from drivers.virtual_arm import VirtualArm, VirtualArmConfig  # noqa: E402
 from robots.arx_r5 import HOME_QPOS_RAD  # noqa: E402
 
@@ -31,12 +32,23 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--hz", type=float, default=500.0)
     parser.add_argument("--task", default=None, help="simulate a task scene (stack|sort) instead of the bare arm")
+    parser.add_argument(
+        "--priority", type=int, default=REALTIME_PRIORITY,
+        help="SCHED_FIFO priority of the control, receive and virtual-arm threads; 0 = normal scheduling",
+    )
     args = parser.parse_args()
+    priority = args.priority or None
     channel = f"bench-{uuid.uuid4().hex[:8]}"
     config = ArmConfig(
-        bus=BusConfig(interface="virtual", channel=channel), control_hz=args.hz, gain_ramp_s=0.5, shutdown_damping_s=0.2
+        bus=BusConfig(interface="virtual", channel=channel, receive_priority=priority),
+        control_hz=args.hz, control_priority=priority, gain_ramp_s=0.5, shutdown_damping_s=0.2,
     )
-    with VirtualArm(VirtualArmConfig(channel=channel, task=args.task)) as sim, ArxR5(config) as arm:
+    sim_config = VirtualArmConfig(channel=channel, task=args.task, realtime_priority=priority)
+    with VirtualArm(sim_config) as sim, ArxR5(config) as arm:
+        policies = {
+            "control": thread_policy(arm.control_thread), "receive": thread_policy(arm.bus.receive_thread),
+            "virtual arm": thread_policy(sim.motor_thread),
+        }
         before = arm.loop_stats()
         t0 = time.monotonic()
         errors = []
@@ -58,6 +70,7 @@ def main() -> None:
     print(f"control loop vs virtual arm, {args.seconds:.1f} s, target {args.hz:.0f} Hz ({target * 1e3:.3f} ms)")
     print(f"  machine                   {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} (1 / 5 min); "
           "driver, virtual arm physics and bus share one Python process")
+    print("  thread scheduling         " + ", ".join(f"{k} {v}" for k, v in policies.items()))
     print(f"  cycles                    {n}  (expected {int(args.seconds * args.hz)}), achieved {n / args.seconds:.1f} Hz")
     print(f"  period mean / std         {periods.mean() * 1e3:.3f} / {periods.std() * 1e3:.3f} ms")
     print(f"  period min / max          {periods.min() * 1e3:.3f} / {periods.max() * 1e3:.3f} ms")

@@ -41,6 +41,7 @@ from drivers.damiao import (
 )
 from drivers.errors import BusError, ConfigError, DriverError, NotConnected, SafetyViolation, StartupError, TargetError
 from drivers.motors import MitRanges, ranges_for_motors
+from drivers.realtime import promote_current_thread
 from drivers import safety
 from drivers.safety import Fault, FaultRule, WatchdogStatus
 from robots.arx_r5 import (
@@ -245,6 +246,11 @@ class ArxR5:
     def bus(self) -> CanBus:
         """The CAN bus (for its counters)."""
         return self._bus
+
+    @property
+    def control_thread(self) -> threading.Thread | None:
+        """The control thread while it runs (for its scheduling policy)."""
+        return self._thread
 
     # -- start-up --------------------------------------------------------------------
     def start(self) -> None:
@@ -554,6 +560,7 @@ class ArxR5:
 
     # -- control thread --------------------------------------------------------------
     def _run(self) -> None:
+        promote_current_thread(self.config.control_priority, "control")
         period_s = self.config.period_s
         next_s = time.monotonic()
         previous_s: float | None = None

@@ -22,6 +22,7 @@ from drivers.config import BusConfig
 from drivers.damiao import MotorFeedback, decode_feedback
 from drivers.errors import BusError, CodecError, ConfigError, NotConnected, StaleFeedback
 from drivers.motors import MitRanges
+from drivers.realtime import promote_current_thread
 
 LOG = logging.getLogger(__name__)
 
@@ -121,6 +122,11 @@ class CanBus:
     def is_open(self) -> bool:
         """True between a successful `open()` and `close()`."""
         return self._bus is not None
+
+    @property
+    def receive_thread(self) -> threading.Thread | None:
+        """The receive thread while the bus is open (for its scheduling policy)."""
+        return self._thread
 
     def open(self) -> None:
         """Open the interface and start the receive thread.
@@ -245,6 +251,7 @@ class CanBus:
 
     # -- receive thread -------------------------------------------------------------
     def _receive_loop(self) -> None:
+        promote_current_thread(self.config.receive_priority, "CAN receive")
         bus = self._bus
         while not self._stop.is_set() and bus is not None:
             try:

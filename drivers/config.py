@@ -14,6 +14,7 @@ from typing import Mapping
 
 from drivers.errors import ConfigError
 from drivers.motors import DAMIAO_FACTORY_RANGES, MitRanges
+from drivers.realtime import check_priority
 from robots.arx_r5 import (
     ARM_JOINTS,
     DRIVER_KD,
@@ -25,6 +26,10 @@ from robots.arx_r5 import (
     MASTER_ID_OFFSET,
     NUM_ARM_JOINTS,
 )
+
+REALTIME_PRIORITY: int = 50
+"""Default SCHED_FIFO priority of the control and receive threads: above every normal process,
+below the kernel's own real-time threads (ros2_control's default too)."""
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,8 @@ class BusConfig:
         master_id_offset: Feedback id minus motor id.
         send_timeout_s: Longest a send may block before it counts as a send error (s).
         receive_poll_s: Receive thread wake-up period when the bus is silent (s).
+        receive_priority: SCHED_FIFO priority of the receive thread (1..99), None for normal
+            scheduling; without permission it runs normally and logs one warning (`drivers.realtime`).
     """
 
     interface: str = "socketcan"
@@ -46,8 +53,10 @@ class BusConfig:
     master_id_offset: int = MASTER_ID_OFFSET
     send_timeout_s: float = 0.005
     receive_poll_s: float = 0.05
+    receive_priority: int | None = REALTIME_PRIORITY
 
     def __post_init__(self) -> None:
+        check_priority(self.receive_priority, "BusConfig.receive_priority")
         if not self.interface:
             raise ConfigError("BusConfig.interface must name a python-can interface, got an empty string")
         if self.bitrate <= 0:
@@ -71,6 +80,8 @@ class ArmConfig:
     Attributes:
         bus: CAN interface settings.
         control_hz: Control loop rate (Hz).
+        control_priority: SCHED_FIFO priority of the control thread (1..99), None for normal scheduling;
+            without permission it runs normally and logs one warning (`drivers.realtime`).
         kp: Running joint stiffness (N m/rad), 6 values.
         kd: Running joint damping (N m s/rad), 6 values.
         damping_kd: Raised joint damping of the safe state (N m s/rad), 6 values.
@@ -98,6 +109,7 @@ class ArmConfig:
 
     bus: BusConfig = field(default_factory=BusConfig)
     control_hz: float = 500.0
+    control_priority: int | None = REALTIME_PRIORITY
     kp: tuple[float, ...] = tuple(float(x) for x in DRIVER_KP)
     kd: tuple[float, ...] = tuple(float(x) for x in DRIVER_KD)
     damping_kd: tuple[float, ...] = (4.0, 4.0, 4.0, 1.5, 1.5, 1.0)
@@ -122,6 +134,7 @@ class ArmConfig:
     range_overrides_by_id: Mapping[int, MitRanges] | None = None
 
     def __post_init__(self) -> None:
+        check_priority(self.control_priority, "ArmConfig.control_priority")
         for name in ("kp", "kd", "damping_kd"):
             values = getattr(self, name)
             if len(values) != NUM_ARM_JOINTS or not all(math.isfinite(v) and v >= 0 for v in values):
@@ -162,4 +175,4 @@ class ArmConfig:
         return 1.0 / self.control_hz
 
 
-__all__ = ["ArmConfig", "BusConfig"]
+__all__ = ["ArmConfig", "BusConfig", "REALTIME_PRIORITY"]

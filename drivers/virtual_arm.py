@@ -36,7 +36,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import logging  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
-from collections import deque  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from typing import Iterable, Mapping, NamedTuple  # noqa: E402
 
@@ -59,6 +58,7 @@ from drivers.damiao import (  # noqa: E402
 )
 from drivers.errors import CodecError, ConfigError, NotConnected  # noqa: E402
 from drivers.motors import DAMIAO_FACTORY_RANGES, MitRanges, ranges_for_motors  # noqa: E402
+from drivers.realtime import check_priority, promote_current_thread  # noqa: E402
 from robots.arx_r5 import (  # noqa: E402
     ARM_JOINTS,
     GRIPPER_JOINT_NAMES,
@@ -84,6 +84,7 @@ _ZERO_COMMAND = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
 _MAX_CATCH_UP_STEPS = 250
 """Physics steps run back to back to catch up with wall-clock time after a stall (0.5 s at 2 ms)."""
 _HISTORY = 5000
+"""Accepted MIT commands kept per motor for tests (10 s at 500 Hz)."""
 _MAX_DRAIN_S = 0.005
 """Longest a due physics step waits while queued frames are still being answered (s)."""
 
@@ -119,6 +120,9 @@ class VirtualArmConfig:
         motor_models: Motor id -> model; its ranges encode the frames.
         model_ranges: Model -> MIT ranges (must match the driver's).
         range_overrides_by_id: Motor id -> ranges replacing the model's.
+        realtime_priority: SCHED_FIFO priority of the motor/physics thread (1..99), None for normal
+            scheduling. Real motors answer from their own firmware; a benchmark that stands the
+            virtual arm in for them gives it the driver's priority so that it answers as promptly.
     """
 
     interface: str = "virtual"
@@ -136,8 +140,10 @@ class VirtualArmConfig:
     motor_models: Mapping[int, str] = field(default_factory=_default_motor_models)
     model_ranges: Mapping[str, MitRanges] = field(default_factory=lambda: DAMIAO_FACTORY_RANGES)
     range_overrides_by_id: Mapping[int, MitRanges] | None = None
+    realtime_priority: int | None = None
 
     def __post_init__(self) -> None:
+        check_priority(self.realtime_priority, "VirtualArmConfig.realtime_priority")
         if self.physics_dt_s is not None and not 0 < self.physics_dt_s <= 0.01:
             raise ConfigError(f"physics_dt_s must be in (0, 0.01] s, got {self.physics_dt_s}")
         if self.gripper_rotor_inertia_kg_m2 < 0:
@@ -161,6 +167,29 @@ class VirtualArmStats(NamedTuple):
     comm_timeouts: int
 
 
+class _CommandHistory:
+    """Ring buffer of (arrival time, MIT command) in one float array.
+
+    Not a deque of tuples: 500 Hz x 7 motors of small tuples that live for
+    seconds fill the GC's oldest generation, whose collections then stall the
+    process for milliseconds (30 ms measured), longer than a control period.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self._rows = np.zeros((capacity, 6))
+        self._n = 0
+
+    def append(self, stamp_s: float, command: MitCommand) -> None:
+        self._rows[self._n % len(self._rows)] = (stamp_s, *command)
+        self._n += 1
+
+    def items(self) -> list[tuple[float, MitCommand]]:
+        """Kept entries, oldest first."""
+        capacity = len(self._rows)
+        rows = np.roll(self._rows, -self._n, axis=0) if self._n > capacity else self._rows[: self._n]
+        return [(float(r[0]), MitCommand(*map(float, r[1:]))) for r in rows]
+
+
 @dataclass
 class _Motor:
     """Emulated state of one Damiao motor."""
@@ -178,7 +207,7 @@ class _Motor:
     position_override_rad: float | None = None
     feedback_drop_p: float = 0.0
     command_drop_p: float = 0.0
-    history: deque = field(default_factory=lambda: deque(maxlen=_HISTORY))
+    history: _CommandHistory = field(default_factory=lambda: _CommandHistory(_HISTORY))
 
     @property
     def outputs_torque(self) -> bool:
@@ -338,6 +367,11 @@ class VirtualArm:
         self._thread = threading.Thread(target=self._run, name="virtual-arm", daemon=True)
         self._thread.start()
 
+    @property
+    def motor_thread(self) -> threading.Thread | None:
+        """The motor/physics thread while it runs (for its scheduling policy)."""
+        return self._thread
+
     def stop(self) -> None:
         """Stop the thread and leave the bus (idempotent)."""
         self._stop.set()
@@ -360,6 +394,7 @@ class VirtualArm:
 
     # -- main loop -------------------------------------------------------------------
     def _run(self) -> None:
+        promote_current_thread(self.config.realtime_priority, "virtual arm")
         dt = self.model.opt.timestep
         t0 = time.monotonic()
         steps_done = 0
@@ -462,7 +497,7 @@ class VirtualArm:
             if motor.enabled:
                 motor.command = command
                 motor.last_command_s = now_s
-                motor.history.append((now_s, command))
+                motor.history.append(now_s, command)
         self._reply(motor)
 
     def _handle_register(self, data: bytes) -> None:
@@ -509,9 +544,9 @@ class VirtualArm:
         return MotorFeedback(
             motor_id=motor.motor_id,
             error_code=motor.error,
-            position_rad=float(np.clip(position, -r.p_max_rad, r.p_max_rad)),
-            velocity_rad_s=float(np.clip(velocity, -r.v_max_rad_s, r.v_max_rad_s)),
-            torque_nm=float(np.clip(torque, -r.t_max_nm, r.t_max_nm)),
+            position_rad=_clamp(position, r.p_max_rad),
+            velocity_rad_s=_clamp(velocity, r.v_max_rad_s),
+            torque_nm=_clamp(torque, r.t_max_nm),
             temp_mos_c=self.config.temp_mos_c,
             temp_rotor_c=self.config.temp_rotor_c,
         )
@@ -577,7 +612,7 @@ class VirtualArm:
     def command_history(self, motor_id: int) -> list[tuple[float, MitCommand]]:
         """Last accepted MIT commands of a motor with their monotonic arrival times (oldest first)."""
         with self._lock:
-            return list(self._select([motor_id])[0].history)
+            return self._select([motor_id])[0].history.items()
 
     def stats(self) -> VirtualArmStats:
         """Counters since construction."""
@@ -704,6 +739,11 @@ class VirtualArm:
                 arbitration_id = int(rng.choice(feedback_ids)) if rng.random() < 0.8 else int(rng.integers(0, 0x7FF))
                 length = 8 if rng.random() < 0.7 else int(rng.integers(0, 9))
                 self._send(arbitration_id, rng.integers(0, 256, size=length, dtype=np.uint8).tobytes())
+
+
+def _clamp(x: float, limit: float) -> float:
+    """``x`` limited to [-limit, limit]; a scalar min/max, as np.clip costs several us per frame."""
+    return min(max(x, -limit), limit)
 
 
 def _joint_index(motor_id: int) -> int:

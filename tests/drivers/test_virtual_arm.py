@@ -125,3 +125,44 @@ def test_task_scene_is_the_envs_scene_with_real_gravity(channel):
         assert state.shape == (21,) and np.all(state[2::7] > 0)  # cubes rest on the table (z > 0)
         assert sim.render("front", 32, 32).shape == (32, 32, 3)
         assert sim.task_metrics().is_success is False
+
+
+def test_command_history_keeps_accepted_commands_in_order(fast_timeout_sim, raw_bus):
+    sim, bus = fast_timeout_sim, raw_bus
+    bus.send(5, encode_special(SpecialCommand.ENABLE))
+    assert wait_for(lambda: sim.motor_enabled()[5])
+    positions = [0.1 * k for k in range(5)]
+    for p in positions:
+        bus.send(5, encode_mit(p, 0.0, 0.0, 1.0, 0.0, J4310))
+    assert wait_for(lambda: len(sim.command_history(5)) == len(positions))
+    history = sim.command_history(5)
+    assert [c.position_rad for _, c in history] == pytest.approx(positions, abs=J4310.p_max_rad * 2 / 65535)
+    stamps = [t for t, _ in history]
+    assert stamps == sorted(stamps)
+
+
+def test_command_history_ring_drops_the_oldest_and_allocates_no_tracked_objects():
+    import gc
+
+    from drivers.damiao import MitCommand
+    from drivers.virtual_arm import _CommandHistory
+
+    history = _CommandHistory(4)
+    for k in range(6):
+        history.append(float(k), MitCommand(k, 0.0, 1.0, 0.1, 0.0))
+    assert [t for t, _ in history.items()] == [2.0, 3.0, 4.0, 5.0]
+    assert [c.position_rad for _, c in history.items()] == [2.0, 3.0, 4.0, 5.0]
+    # A deque of (time, command) tuples kept two GC-tracked objects per command alive; the oldest GC
+    # generation then filled at 3500 commands/s and its collections stalled the process for ~30 ms.
+    history = _CommandHistory(5000)
+    commands = [MitCommand(0.1, 0.0, 1.0, 0.1, 0.0) for _ in range(2000)]
+    gc.collect()
+    gc.disable()
+    try:
+        before = len(gc.get_objects())
+        for k, command in enumerate(commands):
+            history.append(float(k), command)
+        grown = len(gc.get_objects()) - before
+    finally:
+        gc.enable()
+    assert grown < 50
