@@ -37,7 +37,8 @@ from typing import Any, Protocol  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivers.arm import ArxR5  # noqa: E402
-from drivers.config import ArmConfig, BusConfig  # noqa: E402
+from drivers.config import REALTIME_PRIORITY, ArmConfig, BusConfig  # noqa: E402
+from drivers.realtime import check_priority  # noqa: E402
 from drivers.errors import ConfigError, DriverError, SafetyViolation, SourceError  # noqa: E402
 from drivers.safety import FaultRule, SignalStop  # noqa: E402
 from robots.arx_r5 import GRIPPER_STROKE_M, HOME_QPOS_RAD, JOINT_NAMES  # noqa: E402
@@ -247,6 +248,7 @@ class RunConfig:
     watchdog_damp_s: float | None
     episodes: int
     results_json: Path | None = None
+    rt_priority: int | None = REALTIME_PRIORITY
 
 
 class EpisodeResult(dict):
@@ -277,6 +279,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--shutdown-damping-s", type=float, default=None, help="override the 2 s shutdown damping")
     parser.add_argument("--watchdog-damp-s", type=float, default=None,
                         help="override the target age (s) after which the arm goes to damping (slow policies)")
+    parser.add_argument("--rt-priority", type=int, default=REALTIME_PRIORITY,
+                        help="SCHED_FIFO priority of the control and CAN receive threads (and the virtual "
+                             "motors); 0 = normal scheduling")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -287,13 +292,14 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
         raise ConfigError(f"--hz and --max-seconds must be > 0, got {ns.hz} and {ns.max_seconds}")
     if ns.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {ns.episodes}")
+    check_priority(ns.rt_priority or None, "--rt-priority (0 = normal scheduling)")
     cfg = RunConfig(
         can=ns.can, interface=ns.interface, bitrate=ns.bitrate, policy=ns.policy, trajectory=ns.trajectory,
         camera=ns.camera, task=ns.task, randomized=ns.randomized, seed=ns.seed, hz=ns.hz,
         max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
         cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
         shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s, episodes=ns.episodes,
-        results_json=ns.results_json,
+        results_json=ns.results_json, rt_priority=ns.rt_priority or None,
     )
     return cfg, ns.verbose
 
@@ -301,8 +307,10 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
 def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
     """Driver configuration of a run (only what the command line changes)."""
     interface = "virtual" if run.can == "sim" else run.interface
-    bus = BusConfig(interface=interface, channel=channel, bitrate=run.bitrate)
-    cfg = ArmConfig(bus=bus, send_torque=not run.dry_run, first_segment_s=1.0 / run.hz)
+    bus = BusConfig(interface=interface, channel=channel, bitrate=run.bitrate, receive_priority=run.rt_priority)
+    cfg = ArmConfig(
+        bus=bus, send_torque=not run.dry_run, first_segment_s=1.0 / run.hz, control_priority=run.rt_priority
+    )
     if run.can == "sim":
         cfg = replace(cfg, feedback_timeout_s=SIM_FEEDBACK_TIMEOUT_S)
     if run.shutdown_damping_s is not None:
@@ -408,8 +416,10 @@ def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeRes
             channel = f"sim-{uuid.uuid4().hex[:8]}"
             # The virtual motors share this process (and its CPU) with the driver, the renderer and the
             # policy; a generous motor timeout keeps a descheduled process from looking like a dead bus.
+            # They stand in for motor firmware, so they get the driver's real-time priority.
             sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized,
-                                              seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S))
+                                              seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S,
+                                              realtime_priority=run.rt_priority))
             sim.start()
         needs_camera = source is not None and "pixels" in run.obs_type
         if needs_camera and (run.camera is not None or sim is None):

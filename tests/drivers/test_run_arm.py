@@ -173,3 +173,18 @@ def test_a_fault_latched_between_check_and_target_ends_the_episode_as_a_safety_s
     result = run_episode(run, arm, TrajectorySource(np.zeros((10, 7))), StateOnly(arm), sim=None)
     assert result["end"] == "safety stop: over-current for 20 cycles: 4 (joint3)"
     assert result["steps"] == 2
+
+
+def test_rt_priority_flag_reaches_the_driver_threads_and_is_checked():
+    from drivers.config import REALTIME_PRIORITY
+    from drivers.errors import ConfigError
+    from drivers.run_arm import arm_config_for, parse_args
+
+    default, _ = parse_args(["--can", "sim"])
+    config = arm_config_for(default, "chan")
+    assert config.control_priority == config.bus.receive_priority == REALTIME_PRIORITY
+    normal, _ = parse_args(["--can", "sim", "--rt-priority", "0"])
+    config = arm_config_for(normal, "chan")
+    assert config.control_priority is None and config.bus.receive_priority is None
+    with pytest.raises(ConfigError, match="--rt-priority"):
+        parse_args(["--can", "sim", "--rt-priority", "120"])
