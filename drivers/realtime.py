@@ -59,6 +59,7 @@ def promote_current_thread(priority: int | None, role: str) -> bool:
             "priority to None to silence this.",
         )
         return False
+    LOG.info("%s thread runs under SCHED_FIFO priority %d", role, priority)
     return True
 
 
