@@ -446,6 +446,7 @@ def _drive(run: RunConfig, config: ArmConfig, source: ActionSource | None, sim: 
             result.update(
                 loop_hz=round(1.0 / float(periods.mean()), 1),
                 loop_p99_period_error_ms=round(float(np.percentile(np.abs(periods - config.period_s), 99)) * 1e3, 3),
+                loop_cycles=stats.cycles,
                 missed_feedback_cycles=stats.missed_feedback_cycles,
                 fault=None if arm.fault is None else f"{arm.fault.rule.value}: {arm.fault.message}",
                 final_mode=arm.mode.value,

@@ -125,6 +125,9 @@ def test_several_sim_episodes_report_a_success_rate(tmp_path, capsys):
     doc = json.loads(results.read_text())
     assert doc["path"] == "can_sim" and doc["task"] == "stack" and doc["success_rate"] == 0.0
     assert [e["end"] for e in doc["episodes"]] == ["trajectory complete"] * 2
+    for episode in doc["episodes"]:  # the control loop's own record of the episode
+        assert episode["loop_cycles"] > 0 and 0 <= episode["missed_feedback_cycles"] <= episode["loop_cycles"]
+        assert 100 < episode["loop_hz"] < 600 and episode["loop_p99_period_error_ms"] >= 0
     out = capsys.readouterr().out
     assert "episode: 0 seed 0" in out and "episode: 1 seed 1" in out
     assert out.count("end: trajectory complete") == 2
