@@ -132,10 +132,23 @@ def _ended_by(reasons: Iterable[object]) -> str:
     return ", ".join(f"{n}x {why}" for why, n in counts.most_common())
 
 
+def _loop_summary(episodes: Sequence[dict]) -> str:
+    """Control-loop figures over a CAN-path run's episodes: mean rate, worst p99 period error, missed feedback."""
+    loops = [e for e in episodes if e.get("loop_cycles")]
+    if not loops:
+        return "--"
+    hz = sum(e["loop_hz"] for e in loops) / len(loops)
+    p99 = max(e["loop_p99_period_error_ms"] for e in loops)
+    missed = sum(e["missed_feedback_cycles"] for e in loops)
+    cycles = sum(e["loop_cycles"] for e in loops)
+    return f"{hz:.0f} Hz, p99 error <= {p99:.2f} ms, missed feedback {missed} of {cycles} cycles"
+
+
 def can_path_table(run_dirs: Sequence[Path]) -> str | None:
     """Markdown: SR and PR through drivers.run_arm on the virtual arm next to the Gym ones, or None without data."""
     lines = ["| Run | Task env | Gym episodes | Gym SR (%) | Gym PR (%) | CAN-path episodes | CAN-path SR (%) | "
-             "CAN-path PR (%) | SR gap (points) | CAN-path episodes ended by |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "CAN-path PR (%) | SR gap (points) | CAN-path episodes ended by | Control loop |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for run in run_dirs:
         for path in sorted(Path(run).glob("can_sim/*.json")):
             doc = json.loads(path.read_text())
@@ -150,7 +163,8 @@ def can_path_table(run_dirs: Sequence[Path]) -> str | None:
             can_pr = f"{100.0 * sum(progress) / len(progress):.1f}" if progress else "--"
             ended = _ended_by(e.get("end", "?") for e in doc["episodes"])
             lines.append(f"| {Path(run).name} | {env} | {gym_n} | {'--' if gym_sr is None else f'{gym_sr:.1f}'} | "
-                         f"{gym_pr} | {len(doc['episodes'])} | {doc['success_rate']:.1f} | {can_pr} | {gap} | {ended} |")
+                         f"{gym_pr} | {len(doc['episodes'])} | {doc['success_rate']:.1f} | {can_pr} | {gap} | {ended} | "
+                         f"{_loop_summary(doc['episodes'])} |")
     return "\n".join(lines) if len(lines) > 2 else None
 
 

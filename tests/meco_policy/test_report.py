@@ -16,14 +16,17 @@ def test_can_path_table_pairs_each_can_run_with_the_gym_result_of_its_task(tmp_p
             "progress_rate": {"mean": 70.0, "per_episode": [1, 1, 1, 0.5, 0]}})
     _write(run / "can_sim" / "stack.json",
            {"task": "stack", "randomized": False, "success_rate": 50.0,
-            "episodes": [{"end": "task success", "progress": 1.0}] * 2
-            + [{"end": "safety stop: over-current for 20 cycles: 4", "progress": 0.5}] * 2})
+            "episodes": [{"end": "task success", "progress": 1.0, "loop_hz": 500.0, "loop_p99_period_error_ms": 0.1,
+                          "loop_cycles": 1000, "missed_feedback_cycles": 0}] * 2
+            + [{"end": "safety stop: over-current for 20 cycles: 4", "progress": 0.5, "loop_hz": 480.0,
+                "loop_p99_period_error_ms": 0.4, "loop_cycles": 500, "missed_feedback_cycles": 3}] * 2})
     _write(run / "can_sim" / "sort-randomized.json",
            {"task": "sort", "randomized": True, "success_rate": 25.0, "episodes": [{}] * 4})
     lines = can_path_table([run]).splitlines()
     assert ("| stack-meco | MecoStackCubes-v0 | 5 | 60.0 | 70.0 | 4 | 50.0 | 75.0 | -10.0 | "
-            "2x task success, 2x safety stop: over-current |") in lines
-    assert "| stack-meco | MecoSortCubesRandomized-v0 | -- | -- | -- | 4 | 25.0 | -- | -- | 4x ? |" in lines
+            "2x task success, 2x safety stop: over-current | "
+            "490 Hz, p99 error <= 0.40 ms, missed feedback 6 of 3000 cycles |") in lines
+    assert "| stack-meco | MecoSortCubesRandomized-v0 | -- | -- | -- | 4 | 25.0 | -- | -- | 4x ? | -- |" in lines
 
 
 def test_can_path_table_is_absent_without_can_runs(tmp_path):
