@@ -6,7 +6,7 @@ target stream moves the arm, then prints period statistics, compute time per
 cycle, missed feedback and bus rates. Targets from the issue: 500 Hz, p99
 period error <= 0.5 ms, zero missed feedback. Numbers are printed as measured.
 
-Usage: python benchmarks/bench_control_loop.py [--seconds 10] [--hz 500]
+Usage: python benchmarks/bench_control_loop.py [--seconds 10] [--hz 500] [--priority 50] [--plot loop.png]
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import argparse
 import os
 import time
 import uuid
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -36,6 +37,7 @@ def main() -> None:
         "--priority", type=int, default=REALTIME_PRIORITY,
         help="SCHED_FIFO priority of the control, receive and virtual-arm threads; 0 = normal scheduling",
     )
+    parser.add_argument("--plot", type=Path, default=None, help="also save a PNG of the periods and their errors")
     args = parser.parse_args()
     priority = args.priority or None
     channel = f"bench-{uuid.uuid4().hex[:8]}"
@@ -84,6 +86,30 @@ def main() -> None:
     e = np.array(errors)[int(1.0 / 0.02):]  # skip the first second
     print(f"  tracking |q - q_ref| max / mean over joints: {e.max():.4f} / {e.mean():.4f} rad (50 Hz targets, 0.25 Hz sine)")
     print(f"  fault                     {fault}")
+    if args.plot is not None:
+        _plot(args.plot, periods, target, policies["control"])
+        print(f"  plot                      {args.plot}")
+
+
+def _plot(path: Path, periods: np.ndarray, target_s: float, scheduling: str) -> None:
+    """Period over time and the distribution of its error (log counts, so the tail shows)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_h) = plt.subplots(1, 2, figsize=(11, 3.5))
+    ax_t.plot(np.cumsum(periods), periods * 1e3, lw=0.5)
+    ax_t.axhline(target_s * 1e3, color="k", lw=0.8, ls="--")
+    ax_t.set(xlabel="time (s)", ylabel="period (ms)", title=f"control period ({scheduling})")
+    ax_h.hist(np.abs(periods - target_s) * 1e3, bins=100, log=True)
+    ax_h.axvline(0.5, color="r", lw=0.8, ls="--", label="p99 target 0.5 ms")
+    ax_h.set(xlabel="|period error| (ms)", ylabel="cycles", title="period error")
+    ax_h.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
