@@ -280,8 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--watchdog-damp-s", type=float, default=None,
                         help="override the target age (s) after which the arm goes to damping (slow policies)")
     parser.add_argument("--rt-priority", type=int, default=REALTIME_PRIORITY,
-                        help="SCHED_FIFO priority of the control and CAN receive threads (and the virtual "
-                             "motors); 0 = normal scheduling")
+                        help="SCHED_FIFO priority of the control and CAN receive threads; 0 = normal scheduling")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -416,10 +415,11 @@ def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeRes
             channel = f"sim-{uuid.uuid4().hex[:8]}"
             # The virtual motors share this process (and its CPU) with the driver, the renderer and the
             # policy; a generous motor timeout keeps a descheduled process from looking like a dead bus.
-            # They stand in for motor firmware, so they get the driver's real-time priority.
+            # They keep normal priority, unlike the driver's threads. Under SCHED_FIFO, two runs side by
+            # side each tripped the 1 s target watchdog in their 8th episode: the policy's thread was
+            # starved, most likely by the physics thread catching up back to back after falling behind.
             sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized,
-                                              seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S,
-                                              realtime_priority=run.rt_priority))
+                                              seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S))
             sim.start()
         needs_camera = source is not None and "pixels" in run.obs_type
         if needs_camera and (run.camera is not None or sim is None):
