@@ -416,8 +416,8 @@ def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeRes
             # The virtual motors share this process (and its CPU) with the driver, the renderer and the
             # policy; a generous motor timeout keeps a descheduled process from looking like a dead bus.
             # They keep normal priority, unlike the driver's threads. Under SCHED_FIFO, two runs side by
-            # side each tripped the 1 s target watchdog in their 8th episode: the policy's thread was
-            # starved, most likely by the physics thread catching up back to back after falling behind.
+            # side each tripped the 1 s target watchdog in their 8th episode: the policy's thread sent
+            # nothing for 1 s, most likely starved by the physics thread catching up after falling behind.
             sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized,
                                               seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S))
             sim.start()
