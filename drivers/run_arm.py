@@ -291,14 +291,15 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
         raise ConfigError(f"--hz and --max-seconds must be > 0, got {ns.hz} and {ns.max_seconds}")
     if ns.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {ns.episodes}")
-    check_priority(ns.rt_priority or None, "--rt-priority (0 = normal scheduling)")
+    rt_priority = ns.rt_priority or None
+    check_priority(rt_priority, "--rt-priority (0 = normal scheduling)")
     cfg = RunConfig(
         can=ns.can, interface=ns.interface, bitrate=ns.bitrate, policy=ns.policy, trajectory=ns.trajectory,
         camera=ns.camera, task=ns.task, randomized=ns.randomized, seed=ns.seed, hz=ns.hz,
         max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
         cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
         shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s, episodes=ns.episodes,
-        results_json=ns.results_json, rt_priority=ns.rt_priority or None,
+        results_json=ns.results_json, rt_priority=rt_priority,
     )
     return cfg, ns.verbose
 
