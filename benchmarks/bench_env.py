@@ -31,7 +31,7 @@ def expert_actions(env_id: str, seed: int) -> list[np.ndarray]:
     """Actions of one expert episode, recorded without rendering."""
     env = gym.make(env_id, obs_type="state")
     actions: list[np.ndarray] = []
-    rollout_expert(env, meco_envs.make_expert(env), seed=seed, on_step=lambda o, a, i: actions.append(a))
+    rollout_expert(env, meco_envs.make_expert(env), seed=seed, on_step=lambda o, a, i, e: actions.append(a))
     env.close()
     return actions
 

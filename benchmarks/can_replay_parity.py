@@ -54,7 +54,7 @@ def expert_episodes(env_id: str, seed: int, n: int) -> list[tuple[str, int, str,
     expert, episodes = make_expert(env), []
     for s in range(seed, seed + n):
         actions: list[np.ndarray] = []
-        rollout_expert(env, expert, s, on_step=lambda _obs, action, _info: actions.append(np.asarray(action)))
+        rollout_expert(env, expert, s, on_step=lambda _obs, action, _info, _executed: actions.append(np.asarray(action)))
         episodes.append((f"expert seed {s}", s, env_id, np.stack(actions)))
     env.close()
     return episodes

@@ -105,7 +105,7 @@ def _env_and_expert(cfg: CollectConfig):
 
     key = (cfg.env_id, cfg.cameras, cfg.image_size, cfg.noise)
     if key not in _WORKER_CACHE:
-        env = gym.make(cfg.env_id, obs_type="pixels_depth_agent_pos", cameras=cfg.cameras,
+        env = gym.make(cfg.env_id, obs_type="all", cameras=cfg.cameras,
                        image_size=cfg.image_size)
         _WORKER_CACHE[key] = (env, meco_envs.make_expert(env, noise=cfg.noise))
     return _WORKER_CACHE[key]
@@ -130,7 +130,8 @@ def _run_attempt(cfg: CollectConfig, seed: int, part_dir: str) -> _Attempt:
     if result.success:
         part = os.path.join(part_dir, f".seed_{seed:08d}.h5.part")
         attrs = {"task": env.unwrapped.instruction, "episode_index": -1, "env_id": cfg.env_id,
-                 "seed": seed, "success": True, "control_hz": CONTROL_HZ}
+                 "seed": seed, "success": True, "control_hz": CONTROL_HZ, "noise": cfg.noise,
+                 "stack_order": list(env.unwrapped.stack_order)}
         buffer.write(part, attrs)
     info = result.final_info
     return _Attempt(seed, result.success, result.steps, part, time.perf_counter() - t0,

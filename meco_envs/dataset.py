@@ -5,13 +5,22 @@ Layout of ``<root>/episode_XXXXXX.h5`` (T control steps, see docs/CONTRACTS.md):
     /obs/pixels/<cam>          uint8   (T, H, W, 3)   lzf, chunks of 4 frames
     /obs/depth/<cam>           float32 (T, H, W)      metres, shuffle + lzf
     /obs/agent_pos             float32 (T, 7)         six joints (rad) + gripper width (m)
-    /action                    float32 (T, 7)         action taken after observation t
+    /obs/environment_state     float32 (T, 24)        privileged cube state (see below)
+    /action                    float32 (T, 7)         label: the clean expert action for observation t
+    /action_executed           float32 (T, 7)         the action actually executed (DART noise added)
     /camera/<cam>/intrinsics   float64 (3, 3)
     /camera/<cam>/extrinsics   float64 (T, 4, 4)      camera-to-world, OpenCV axes
     /info/progress             float32 (T,)
     /info/is_success           bool    (T,)
     /info/corrections          int32   (T,)
-    attrs: task, episode_index, env_id, seed, success, control_hz
+    attrs: task, episode_index, env_id, seed, success, control_hz, noise, stack_order
+
+``obs/environment_state`` holds, for cube 0, 1, 2 in turn, x, y, z (m, world =
+arm base frame), qw, qx, qy, qz and the edge length (m):
+`meco_envs.observations.ENV_STATE_LAYOUT`, LeRobot's ``observation.environment_state``.
+``action`` and ``action_executed`` differ only for recovery data (``noise`` > 0):
+the perturbed action was executed, the clean one is the label. Files written
+before these keys existed lack them; readers that need them raise `DatasetError`.
 
 HDF5 rather than zarr: h5py is already a dependency, one file per episode makes
 atomic writes a single `os.replace`, and lzf decompresses fast enough that a
@@ -26,7 +35,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import h5py
 import numpy as np
@@ -70,15 +79,23 @@ class EpisodeBuffer:
     def __len__(self) -> int:
         return len(self._steps)
 
-    def add(self, obs: Mapping[str, Any], action: np.ndarray, info: Mapping[str, Any]) -> None:
-        """Record observation `obs`, the `action` taken from it and the `info` it came with."""
+    def add(self, obs: Mapping[str, Any], action: np.ndarray, info: Mapping[str, Any],
+            executed: np.ndarray | None = None) -> None:
+        """Record observation `obs`, the label `action`, the `info` it came with and the `executed` action.
+
+        `executed` defaults to `action` (no recovery noise). ``environment_state`` is
+        stored when `obs` carries it.
+        """
         step = {
             "agent_pos": np.asarray(obs["agent_pos"], dtype=np.float32),
             "action": np.asarray(action, dtype=np.float32),
+            "action_executed": np.asarray(action if executed is None else executed, dtype=np.float32),
             "progress": float(info["progress"]),
             "is_success": bool(info["is_success"]),
             "corrections": int(info["corrections"]),
         }
+        if "environment_state" in obs:
+            step["environment_state"] = np.asarray(obs["environment_state"], dtype=np.float32)
         for cam in self.cameras:
             step[f"pixels/{cam}"] = np.asarray(obs["pixels"][cam], dtype=np.uint8)
             if self.with_depth:
@@ -132,10 +149,57 @@ class EpisodeBuffer:
                 f.create_dataset(f"camera/{cam}/intrinsics", data=self._steps[0][f"intr/{cam}"])
                 f.create_dataset(f"camera/{cam}/extrinsics", data=self._stack(f"extr/{cam}"))
         f.create_dataset("obs/agent_pos", data=self._stack("agent_pos"))
+        if all("environment_state" in st for st in self._steps):
+            f.create_dataset("obs/environment_state", data=self._stack("environment_state"))
         f.create_dataset("action", data=self._stack("action"))
+        f.create_dataset("action_executed", data=self._stack("action_executed"))
         f.create_dataset("info/progress", data=self._stack("progress").astype(np.float32))
         f.create_dataset("info/is_success", data=self._stack("is_success").astype(bool))
         f.create_dataset("info/corrections", data=self._stack("corrections").astype(np.int32))
+
+
+def require_environment_state(f: h5py.File, path: str | os.PathLike) -> None:
+    """Raise `DatasetError` if episode file `f` (at `path`) has no ``obs/environment_state``."""
+    if "obs/environment_state" not in f:
+        raise DatasetError(
+            f"{Path(path).name} has no obs/environment_state (recorded before the privileged state was "
+            "stored); re-collect it with `python -m meco_envs.collect`")
+
+
+class LowDimEpisode(NamedTuple):
+    """The per-step arrays of one episode, without images.
+
+    Attributes:
+        agent_pos: (T, 7) joints (rad) and gripper width (m).
+        environment_state: (T, 24) privileged cube state.
+        action: (T, 7) label actions.
+        task: The episode's instruction.
+        seed: The env reset seed it was recorded with.
+    """
+
+    agent_pos: np.ndarray
+    environment_state: np.ndarray
+    action: np.ndarray
+    task: str
+    seed: int
+
+
+def load_low_dim(root: str | os.PathLike, limit: int | None = None) -> list[LowDimEpisode]:
+    """The low-dimensional arrays of the first `limit` episodes under `root` (all by default).
+
+    Raises:
+        DatasetError: No episodes, or an episode without ``obs/environment_state``.
+    """
+    paths = list_episodes(root)[:limit]
+    if not paths:
+        raise DatasetError(f"no episodes found under {root}")
+    out = []
+    for path in paths:
+        with h5py.File(path, "r") as f:
+            require_environment_state(f, path)
+            out.append(LowDimEpisode(f["obs/agent_pos"][()], f["obs/environment_state"][()], f["action"][()],
+                                     str(f.attrs["task"]), int(f.attrs["seed"])))
+    return out
 
 
 @dataclass(frozen=True)
@@ -167,6 +231,8 @@ class EpisodeDataset:
             which images, depth and extrinsics are returned; their time axis then
             has ``len(image_offsets)`` entries instead of `window`. Reading fewer
             frames is the main lever on loader speed.
+        load_environment_state: Also return ``environment_state`` (window, 24);
+            a file recorded without it raises `DatasetError` naming the file.
 
     Items are dicts of numpy arrays: ``pixels`` (window, H, W, 3) uint8, ``depth``
     (window, H, W) float32 in m, ``intrinsics`` (3, 3), ``extrinsics`` (window, 4, 4)
@@ -184,6 +250,7 @@ class EpisodeDataset:
         episodes: Sequence[int] | None = None,
         cache_images: bool = False,
         image_offsets: Sequence[int] | None = None,
+        load_environment_state: bool = False,
     ) -> None:
         if window < 1:
             raise DatasetError(f"window must be >= 1, got {window}")
@@ -197,6 +264,7 @@ class EpisodeDataset:
         self.window = int(window)
         self.cameras = tuple(cameras)
         self.load_depth = bool(load_depth)
+        self.load_environment_state = bool(load_environment_state)
         self._episodes = self._index(list_episodes(self.root), episodes)
         if not self._episodes:
             raise DatasetError(f"no episodes found under {self.root}")
@@ -221,12 +289,16 @@ class EpisodeDataset:
                         raise DatasetError(f"{path.name} has no camera {cam!r}")
                     if self.load_depth and f"obs/depth/{cam}" not in f:
                         raise DatasetError(f"{path.name} has no depth for camera {cam!r}")
+                if self.load_environment_state:
+                    require_environment_state(f, path)
                 out.append(_EpisodeIndex(path, int(f["action"].shape[0]), str(f.attrs["task"]), idx))
         return out
 
     def _read_small(self, path: Path) -> dict[str, np.ndarray]:
         """The per-step arrays that are cheap to hold in memory for every episode."""
         keys = ["obs/agent_pos", "action", "info/progress"]
+        if self.load_environment_state:
+            keys.append("obs/environment_state")
         if self.load_depth:
             keys += [f"camera/{c}/intrinsics" for c in self.cameras]
             keys += [f"camera/{c}/extrinsics" for c in self.cameras]
@@ -286,6 +358,8 @@ class EpisodeDataset:
             "agent_pos": small["obs/agent_pos"][t0:t1][take],
             "action": small["action"][t0:t1][take],
             "progress": small["info/progress"][t0:t1][take],
+            **({"environment_state": small["obs/environment_state"][t0:t1][take]}
+               if self.load_environment_state else {}),
             "valid": np.arange(self.window) < (t1 - t0),
             "task": ep.task,
             "episode_index": ep.episode_index,

@@ -35,7 +35,16 @@ from meco_envs.scene import (  # noqa: E402
     build_scene_spec,
     randomize_scene,
 )
-from meco_envs.tasks import INSTRUCTIONS, TaskMetrics, TaskTracker, require_task  # noqa: E402
+from meco_envs.tasks import (  # noqa: E402
+    DEFAULT_STACK_ORDER,
+    INSTRUCTIONS,
+    TaskMetrics,
+    TaskTracker,
+    require_task,
+    sample_stack_order,
+    stack_instruction,
+    validate_stack_order,
+)
 from robots.arx_r5 import (  # noqa: E402
     GRIPPER_STROKE_M,
     HOME_QPOS_RAD,
@@ -117,6 +126,7 @@ class MecoCubeEnv(gym.Env):
         self.task = require_task(task)
         self.randomized = bool(randomized)
         self.instruction = INSTRUCTIONS[task]
+        self.stack_order: tuple[int, int, int] = DEFAULT_STACK_ORDER
         self.render_mode = render_mode
         self.render_size = (int(render_size[0]), int(render_size[1]))
         self.model = build_scene_spec(task, self.randomized).compile()
@@ -167,8 +177,8 @@ class MecoCubeEnv(gym.Env):
         return self.probe.agent_pos(self.data)
 
     def environment_state(self) -> np.ndarray:
-        """Privileged cube poses, float32 (21,): per cube xyz (m) + quaternion (w, x, y, z)."""
-        return self.probe.cube_poses(self.data).astype(np.float32).ravel()
+        """Privileged cube state float32 (24,), see `meco_envs.observations.ENV_STATE_LAYOUT`."""
+        return self.probe.environment_state(self.data)
 
     def evaluate_state(self) -> TaskMetrics:
         """Task metrics (SR, PR, CR, CT) of the episode up to the current physics state."""
@@ -189,12 +199,27 @@ class MecoCubeEnv(gym.Env):
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Reset to a freshly sampled start state; returns (obs, info)."""
+        """Reset to a freshly sampled start state; returns (obs, info).
+
+        `options` may fix the start instead of sampling it: ``cube_xy`` (3, 2) m
+        with ``cube_yaw`` (3,) rad, and ``stack_order`` (bottom to top).
+        """
         super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"cube_xy", "cube_yaw", "stack_order"}
+        if unknown or (("cube_xy" in options) != ("cube_yaw" in options)):
+            raise ValueError(f"options: expected cube_xy with cube_yaw, and/or stack_order; got {sorted(options)}")
         mujoco.mj_resetData(self.model, self.data)
         if self.randomized:
             randomize_scene(self.model, self.probe.handles, self._nominal, self.np_random)
-        self.probe.set_start_state(self.model, self.data, self.np_random)
+        layout = (options["cube_xy"], options["cube_yaw"]) if "cube_xy" in options else None
+        self.probe.set_start_state(self.model, self.data, self.np_random, layout)
+        if self.task == "stack":
+            # Drawn after the layout, so clean and randomized ids share layouts per seed.
+            self.stack_order = sample_stack_order(self.np_random) if self.randomized else DEFAULT_STACK_ORDER
+            if "stack_order" in options:
+                self.stack_order = validate_stack_order(options["stack_order"])
+            self.instruction = stack_instruction(self.stack_order)
         self._t0 = float(self.data.time)
         self._unstable_reason = None
         self._tracker.reset()

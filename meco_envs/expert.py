@@ -13,11 +13,18 @@ re-read from the live state every step, and a failed grasp or a misplaced
 cube repeats the move, so the expert recovers from slips (each retry costs
 one correction in the env metrics).
 
-Noise (`noise` >= 0, 0 = deterministic): Gaussian joint-target noise of std
-``0.01 * noise`` rad on the executed actions of the free-space phases
-(approach, lift, transport, retreat; the contact phases stay precise), and a
-Gaussian offset of std ``0.003 * noise`` m on every grasp and place position.
+Noise (`noise` >= 0, 0 = deterministic) is DART-style recovery data: `act`
+always returns the clean expert action (the label), and `perturb` turns it
+into the executed action by adding Gaussian joint-target noise of std
+``0.01 * noise`` rad in the free-space phases (approach, lift, transport,
+retreat; the contact phases stay precise). The expert's own command follows
+the clean trajectory, so after a perturbation its label pulls the arm back.
 Random draws come from the env's ``np_random``.
+
+Plans follow from the instruction and the image (see `meco_envs.tasks`): the
+stack expert builds the tower in the env's `stack_order`, the sort expert fills
+the fixed slots of `meco_envs.tasks.sort_slots_xy`. Grasp faces are chosen
+nearest the neutral finger yaw, which the start sampler keeps away from a tie.
 """
 
 from __future__ import annotations
@@ -30,15 +37,13 @@ import mujoco
 import numpy as np
 
 from meco_envs.errors import ExpertError
-from meco_envs.tasks import SORT_X_TOL_M, resting_on, sort_pair_ok
+from meco_envs.tasks import on_table, resting_on, sort_slots_xy
 from robots.arx_r5 import GRIPPER_STROKE_M
 from robots.arx_r5.ik import IKSolver, pose_errors
 
 JOINT_NOISE_RAD = 0.01
 """Joint-target noise std (rad) per unit of `noise`, in the free-space phases."""
 NOISY_PHASES = ("approach", "lift", "transport", "retreat")
-OFFSET_NOISE_M = 0.003
-"""Grasp / place offset noise std (m) per unit of `noise`."""
 LINEAR_SPEED_M_S = 0.4
 """Commanded tcp speed (m/s) in free space."""
 SLOW_SPEED_M_S = 0.2
@@ -55,8 +60,8 @@ OPEN_MARGIN_M = 0.035
 """Gripper opening (m) beyond the cube width when approaching or releasing."""
 PLACE_GAP_M = 0.003
 """Height (m) above its support at which a cube is let go."""
-SORT_GAP_M = 0.02
-"""Free gap (m) the sort expert leaves between neighbouring cubes."""
+SLOT_TOL_M = 0.008
+"""Distance (m) from its slot centre within which a sort cube counts as placed."""
 POS_TOL_M = 0.01
 ROT_TOL_RAD = 0.1
 PHASE_TIMEOUT_STEPS = 25
@@ -207,7 +212,7 @@ class ScriptedExpert:
         self._move_i, self._phase_i, self._phase_steps = 0, 0, 0
         self._gripper_cmd = GRIPPER_STROKE_M
         self._last_width = None
-        self._new_offsets()
+        self._noisy_step = False
         self._moves = self.plan()
         self._idle_steps = 0
 
@@ -216,20 +221,17 @@ class ScriptedExpert:
         self._moves = self.plan()
         self._move_i, self._phase_i, self._phase_steps, self._idle_steps = 0, 0, 0, 0
 
-    def _new_offsets(self) -> None:
-        self._grasp_jitter = self._rng.normal(0.0, OFFSET_NOISE_M * self.noise, 2) if self.noise else np.zeros(2)
-        self._place_jitter = self._rng.normal(0.0, OFFSET_NOISE_M * self.noise, 2) if self.noise else np.zeros(2)
-
     @property
     def done(self) -> bool:
         """Whether every move of the plan has been executed and verified."""
         return self._moves is not None and self._move_i >= len(self._moves)
 
     def act(self, obs: Any = None) -> np.ndarray:
-        """Next action float32 (7,): joint targets (rad) and gripper width (m).
+        """Next clean action float32 (7,): joint targets (rad) and gripper width (m).
 
         `obs` is accepted for interface compatibility; the expert reads the
-        privileged physics state of the env instead.
+        privileged physics state of the env instead. Execute `perturb(action)`
+        to collect DART recovery data.
         """
         if self._moves is None:
             self._start()
@@ -242,12 +244,22 @@ class ScriptedExpert:
         result = self.ik.solve(self._pose_cmd, self._q_cmd, max_iters=40, restarts=0)
         self._q_cmd = result.q
         action = np.append(self._q_cmd, self._gripper_cmd)
-        if self.noise and (self.done or PHASES[self._phase_i] in NOISY_PHASES):
-            action[:6] += self._rng.normal(0.0, JOINT_NOISE_RAD * self.noise, 6)
+        self._noisy_step = bool(self.noise) and (self.done or PHASES[self._phase_i] in NOISY_PHASES)
         self._phase_steps += 1
         self._advance(goal)
         space = self.env.action_space
         return np.clip(action, space.low, space.high).astype(np.float32)
+
+    def perturb(self, action: np.ndarray) -> np.ndarray:
+        """The action to execute for the clean `action` of the latest `act` (a copy, float32 (7,)).
+
+        Adds joint noise in the free-space phases when `noise` > 0; returns `action` unchanged otherwise.
+        """
+        out = np.array(action, dtype=np.float64)
+        if self._moves is not None and self._noisy_step:
+            out[:6] += self._rng.normal(0.0, JOINT_NOISE_RAD * self.noise, 6)
+        space = self.env.action_space
+        return np.clip(out, space.low, space.high).astype(np.float32)
 
     # --- phase machine ---------------------------------------------------------------
     def _grasp_yaw(self, i: int) -> float:
@@ -270,7 +282,7 @@ class ScriptedExpert:
         open_width = min(GRIPPER_STROKE_M, 2 * half + OPEN_MARGIN_M)
         if phase in ("approach", "descend"):
             self._gripper_cmd = open_width
-            xy = self._pos(i)[:2] + self._grasp_jitter
+            xy = self._pos(i)[:2]
             z = self._transit_z() if phase == "approach" else self._grasp_z(i)
             speed = LINEAR_SPEED_M_S if phase == "approach" else SLOW_SPEED_M_S
             return topdown_pose(np.array([*xy, z]), self._grasp_yaw(i)), speed
@@ -281,7 +293,7 @@ class ScriptedExpert:
         if phase in ("lift", "transport", "lower"):
             # Where the tcp must be so that the cube (wherever it sits in the grasp) hits the target.
             cube_to_tcp = tcp[:3, 3] - self._pos(i)
-            target_xy = move.target_xy() + self._place_jitter
+            target_xy = move.target_xy()
             if phase == "lift":
                 return topdown_pose(np.array([*tcp[:2, 3], self._carry_z(move, cube_to_tcp)]),
                                     self._yaw_of(self._pose_cmd)), SLOW_SPEED_M_S
@@ -349,7 +361,6 @@ class ScriptedExpert:
                 self._move_i += 1
             self._phase_i = 0
             self._phase_steps = 0
-            self._new_offsets()
             return
         self._phase_i += 1
         self._phase_steps = 0
@@ -364,17 +375,12 @@ class ScriptedExpert:
 
 
 class StackExpert(ScriptedExpert):
-    """Builds the tower on the cube nearest the arm base (best reach for the top cube)."""
+    """Builds the tower in the env's `stack_order` (bottom to top), as its instruction names it."""
 
     def plan(self) -> list[Move]:
-        poses = self._poses()
-        radius = np.linalg.norm(poses[:, :2], axis=1)
-        base = int(np.argmin(radius))
-        rest = sorted((k for k in range(3) if k != base),
-                      key=lambda k: np.linalg.norm(poses[k, :2] - poses[base, :2]))
-        below = [base, rest[0]]
+        base, middle, top = getattr(self.env, "stack_order", (1, 0, 2))
         moves = []
-        for cube, under in zip(rest, below):
+        for cube, under in ((middle, base), (top, middle)):
             moves.append(Move(
                 cube=cube,
                 target_xy=lambda u=base: self._pos(u)[:2],
@@ -387,79 +393,30 @@ class StackExpert(ScriptedExpert):
 
 
 class SortExpert(ScriptedExpert):
-    """Keeps one cube as the anchor and lines the other two up beside it along +y.
+    """Puts each cube into its fixed slot (assigned by size), smallest first.
 
-    The anchor and the order of the two moves are chosen so that every target
-    spot is free and reachable; among feasible plans the shortest travel wins.
+    Fingers point along world x when placing, so they never reach between
+    neighbours of the line; of the two such yaws, each slot uses the one nearer
+    its neutral finger yaw (a constant, since the slots are fixed).
     """
 
-    REACH_XY_M = ((0.17, 0.44), (-0.30, 0.30))
-    FREE_RADIUS_M = 0.035
-
-    def _line_offsets(self, anchor: int) -> dict[int, float]:
-        """Target y offset (m) of each cube from the anchor, by size order."""
-        order = [int(k) for k in np.argsort(self.env.probe.half_sizes_m)]
-        y = {order[0]: 0.0}
-        for a, b in zip(order, order[1:]):
-            y[b] = y[a] + self._half(a) + SORT_GAP_M + self._half(b)
-        return {k: v - y[anchor] for k, v in y.items()}
-
-    def _feasible(self, anchor: int, order: list[int], pos: np.ndarray) -> float | None:
-        """Travel (m) of a plan, or None if a target is blocked or out of reach."""
-        offsets = self._line_offsets(anchor)
-        travel = 0.0
-        for step, k in enumerate(order):
-            target = pos[anchor, :2] + np.array([0.0, offsets[k]])
-            (x0, x1), (y0, y1) = self.REACH_XY_M
-            if not (x0 <= target[0] <= x1 and y0 <= target[1] <= y1):
-                return None
-            for other in order[step + 1 :]:  # cubes still at their start spots
-                clear = np.linalg.norm(target - pos[other, :2]) - np.sqrt(2) * (self._half(k) + self._half(other))
-                if clear < self.FREE_RADIUS_M:
-                    return None
-            travel += float(np.linalg.norm(target - pos[k, :2]))
-        return travel
-
     def plan(self) -> list[Move]:
-        pos = self._poses()[:, :3]
-        best: tuple[float, int, list[int]] | None = None
-        for anchor in range(3):
-            others = [k for k in range(3) if k != anchor]
-            for order in (others, others[::-1]):
-                travel = self._feasible(anchor, order, pos)
-                if travel is not None and (best is None or travel < best[0]):
-                    best = (travel, anchor, order)
-        if best is None:
-            raise ExpertError("no feasible sort plan from this start state")
-        _, anchor, order = best
-        offsets = self._line_offsets(anchor)
-        sizes = np.argsort(self.env.probe.half_sizes_m)
+        slots = sort_slots_xy(self.env.probe.half_sizes_m)
+        order = [int(k) for k in np.argsort(self.env.probe.half_sizes_m)]
         return [
             Move(
                 cube=k,
-                target_xy=lambda k=k: self._pos(anchor)[:2] + np.array([0.0, offsets[k]]),
+                target_xy=lambda k=k: slots[k],
                 support_z=lambda: 0.0,
-                # Fingers along world x, so they never reach between neighbours of the line.
-                place_yaw=lambda k=k: self._line_place_yaw(k, anchor, offsets),
-                placed=lambda k=k: self._sorted_with_anchor(k, anchor, sizes),
+                place_yaw=lambda k=k: float(np.pi * np.round(neutral_finger_yaw(slots[k]) / np.pi)),
+                placed=lambda k=k: self._in_slot(k, slots[k]),
             )
             for k in order
         ]
 
-    def _line_place_yaw(self, k: int, anchor: int, offsets: dict[int, float]) -> float:
-        target = self._pos(anchor)[:2] + np.array([0.0, offsets[k]])
-        return float(np.pi * np.round(neutral_finger_yaw(target) / np.pi))
-
-    def _sorted_with_anchor(self, k: int, anchor: int, sizes: np.ndarray) -> bool:
-        """Whether cube k sits in line with the anchor (x within tolerance, right side, on table)."""
+    def _in_slot(self, k: int, slot_xy: np.ndarray) -> bool:
         state = self.env.probe.cube_state(self.env.data)
-        rank = {int(c): r for r, c in enumerate(sizes)}
-        small, large = (k, anchor) if rank[k] < rank[anchor] else (anchor, k)
-        if abs(rank[k] - rank[anchor]) == 1:
-            return sort_pair_ok(small, large, state)
-        # Not neighbours: only x alignment and order can be checked directly.
-        return (abs(state.positions_m[k, 0] - state.positions_m[anchor, 0]) <= SORT_X_TOL_M
-                and state.positions_m[small, 1] < state.positions_m[large, 1])
+        return on_table(k, state) and float(np.linalg.norm(state.positions_m[k, :2] - slot_xy)) <= SLOT_TOL_M
 
 
 EXPERTS = {"stack": StackExpert, "sort": SortExpert}

@@ -4,7 +4,9 @@
 obs_type                   keys
 =========================  ==================================================
 ``pixels_agent_pos``       ``pixels``, ``agent_pos`` (default)
+``pixels_agent_pos_state`` ``pixels``, ``agent_pos``, ``environment_state``
 ``pixels_depth_agent_pos`` ``pixels``, ``depth``, ``camera``, ``agent_pos``
+``all``                    ``pixels``, ``depth``, ``camera``, ``agent_pos``, ``environment_state``
 ``state``                  ``agent_pos``, ``environment_state`` (no rendering)
 =========================  ==================================================
 
@@ -13,7 +15,9 @@ obs_type                   keys
 * ``camera``: {cam: {"intrinsics": float32 (3, 3), "extrinsics": float32 (4, 4)}},
   extrinsics camera-to-world, OpenCV axes.
 * ``agent_pos``: float32 (7,), six joint positions (rad) + gripper width (m).
-* ``environment_state``: float32 (21,), per cube x, y, z (m), qw, qx, qy, qz.
+* ``environment_state``: float32 (24,), privileged (simulator only): for cube 0, 1, 2
+  in turn x, y, z (m, world = arm base frame), qw, qx, qy, qz, edge length (m);
+  LeRobot's ``observation.environment_state``. See `ENV_STATE_LAYOUT`.
 """
 
 from __future__ import annotations
@@ -29,9 +33,14 @@ from robots.arx_r5 import GRIPPER_STROKE_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
 
 OBS_TYPES: dict[str, tuple[str, ...]] = {
     "pixels_agent_pos": ("pixels", "agent_pos"),
+    "pixels_agent_pos_state": ("pixels", "agent_pos", "environment_state"),
     "pixels_depth_agent_pos": ("pixels", "depth", "camera", "agent_pos"),
+    "all": ("pixels", "depth", "camera", "agent_pos", "environment_state"),
     "state": ("agent_pos", "environment_state"),
 }
+ENV_STATE_LAYOUT = ("x", "y", "z", "qw", "qx", "qy", "qz", "size")
+"""Per-cube fields of ``environment_state`` (cube 0, 1, 2 in turn; ``size`` = edge length, m)."""
+ENV_STATE_DIM = 3 * len(ENV_STATE_LAYOUT)
 MAX_DEPTH_M = 100.0
 """Upper bound of the depth space (m); the far clip plane lies well inside it."""
 
@@ -110,7 +119,7 @@ def _camera_space(cfg: ObsConfig) -> spaces.Dict:
 
 
 def _env_state_space(cfg: ObsConfig) -> spaces.Box:
-    per_cube_high = np.array([MAX_SCENE_EXTENT_M] * 3 + [1.0] * 4, dtype=np.float32)
+    per_cube_high = np.array([MAX_SCENE_EXTENT_M] * 3 + [1.0] * 4 + [1.0], dtype=np.float32)
     high = np.tile(per_cube_high, 3)
     return spaces.Box(-high, high, dtype=np.float32)
 

@@ -75,15 +75,25 @@ class SceneProbe:
         for side, geoms in enumerate(self.finger_geoms):
             self._geom_to_finger[geoms] = side
 
-    def set_start_state(self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator) -> None:
+    def set_start_state(
+        self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator,
+        layout: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
         """Place freshly sampled cubes, the arm at home with the gripper open, and settle.
 
         Args:
             model: The scene model.
             data: Its data (reset beforehand, e.g. with `mujoco.mj_resetData`).
             rng: Random generator (the env's ``np_random``).
+            layout: Optional (cube xy (3, 2) in m, yaw (3,) in rad) to use instead of sampling.
         """
-        positions, yaws = sample_start_poses(self.task, rng)
+        if layout is None:
+            positions, yaws = sample_start_poses(self.task, rng)
+        else:
+            xy, yaws = np.asarray(layout[0], dtype=float), np.asarray(layout[1], dtype=float)
+            if xy.shape != (3, 2) or yaws.shape != (3,) or not (np.isfinite(xy).all() and np.isfinite(yaws).all()):
+                raise SceneError(f"layout: expected finite xy (3, 2) and yaw (3,), got {xy.shape} and {yaws.shape}")
+            positions = np.column_stack([xy, self.half_sizes_m])
         for adr, pos, yaw in zip(self.handles.cube_qpos, positions, yaws):
             data.qpos[adr : adr + 3] = pos
             data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
@@ -107,6 +117,13 @@ class SceneProbe:
         pose[:3, :3] = data.site_xmat[self.tcp_site].reshape(3, 3)
         pose[:3, 3] = data.site_xpos[self.tcp_site]
         return pose
+
+    def environment_state(self, data: mujoco.MjData) -> np.ndarray:
+        """Privileged cube state float32 (24,): per cube x, y, z (m), qw, qx, qy, qz, edge length (m)."""
+        out = np.empty((3, 8), dtype=np.float32)
+        out[:, :7] = data.qpos[self._cube_pose_idx]
+        out[:, 7] = 2.0 * self.half_sizes_m
+        return out.ravel()
 
     def cube_poses(self, data: mujoco.MjData) -> np.ndarray:
         """Cube centres and orientations, (3, 7): x, y, z (m), qw, qx, qy, qz."""

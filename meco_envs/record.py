@@ -42,7 +42,7 @@ def record_expert(
         raise MecoEnvError(f"OpenCV cannot open an mp4 writer for {out}")
     frames: list[np.ndarray] = []
 
-    def grab(obs, action, info) -> None:
+    def grab(obs, action, info, executed) -> None:
         frames.append(env.unwrapped.render_camera(camera, height, width))
 
     try:

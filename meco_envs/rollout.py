@@ -7,7 +7,8 @@ from typing import Any, Callable, NamedTuple
 import gymnasium as gym
 import numpy as np
 
-StepCallback = Callable[[dict[str, Any], np.ndarray, dict[str, Any]], None]
+StepCallback = Callable[[dict[str, Any], np.ndarray, dict[str, Any], np.ndarray], None]
+"""on_step(obs, label, info, executed): the clean expert action and the one executed."""
 
 
 class RolloutResult(NamedTuple):
@@ -32,10 +33,12 @@ def rollout_expert(
 ) -> RolloutResult:
     """Reset `env` with `seed` and let `expert` act until the episode ends.
 
-    `on_step(obs, action, info)` is called for every observation with the
-    action taken from it and the info that came with it. On success the final
-    observation is reported too, with the expert's next (holding) action, so a
-    recorded episode ends on an ``is_success`` step.
+    `on_step(obs, label, info, executed)` is called for every observation with
+    the expert's clean action (the label), the info that came with it and the
+    action executed from it (``expert.perturb(label)`` when the expert has
+    one: DART noise). On success the final observation is reported too, with
+    the expert's next (holding) action, so a recorded episode ends on an
+    ``is_success`` step.
 
     Args:
         env: A Meco env (with its TimeLimit wrapper, or pass `max_steps`).
@@ -48,13 +51,15 @@ def rollout_expert(
     expert.reset()
     steps, terminated, truncated = 0, False, False
     while not (terminated or truncated):
-        action = expert.act(obs)
+        label = expert.act(obs)
+        executed = expert.perturb(label) if hasattr(expert, "perturb") else label
         if on_step is not None:
-            on_step(obs, action, info)
-        obs, _, terminated, truncated, info = env.step(action)
+            on_step(obs, label, info, executed)
+        obs, _, terminated, truncated, info = env.step(executed)
         steps += 1
         if max_steps is not None and steps >= max_steps:
             truncated = True
     if terminated and on_step is not None:
-        on_step(obs, expert.act(obs), info)
+        label = expert.act(obs)
+        on_step(obs, label, info, label)
     return RolloutResult(bool(info["is_success"]), steps, dict(info), bool(truncated))

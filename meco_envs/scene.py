@@ -29,7 +29,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from meco_envs.errors import SceneError  # noqa: E402
-from meco_envs.tasks import CUBE_SETS, require_task  # noqa: E402
+from meco_envs.tasks import CUBE_SETS, require_task, sort_slots_xy  # noqa: E402
 from robots.arx_r5 import MJCF_PATH  # noqa: E402
 
 PHYSICS_DT_S = 0.0125
@@ -57,6 +57,11 @@ OFFSCREEN_SIZE = (640, 480)
 
 CLEAN_CUBE_RGBA = ((0.85, 0.2, 0.15, 1.0), (0.2, 0.65, 0.25, 1.0), (0.2, 0.35, 0.85, 1.0))
 CLEAN_TABLE_RGBA = (0.62, 0.5, 0.38, 1.0)
+SLOT_RGBA = (0.25, 0.22, 0.2, 1.0)
+SLOT_MARGIN_M = 0.004
+"""How much (m) a slot marker extends beyond its cube's footprint on each side."""
+CUBE_TINT_RANGE = (0.7, 1.15)
+"""Randomized cube colours scale the clean colour by this range, so each cube keeps its hue name."""
 
 
 def look_at_quat(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -125,6 +130,16 @@ def _add_cubes(spec: mujoco.MjSpec, task: str) -> None:
         )
 
 
+def _add_slot_markers(spec: mujoco.MjSpec, task: str) -> None:
+    """Flat, collision-free squares on the table marking the sort slots (visual only)."""
+    half = np.asarray(CUBE_SETS[task].half_sizes_m)
+    for k, (xy, h) in enumerate(zip(sort_slots_xy(half), half)):
+        spec.worldbody.add_geom(
+            name=f"slot_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[h + SLOT_MARGIN_M] * 2 + [0.0005],
+            pos=[xy[0], xy[1], 0.0005], rgba=SLOT_RGBA, contype=0, conaffinity=0,
+        )
+
+
 def _add_distractors(spec: mujoco.MjSpec) -> None:
     shapes = [
         (mujoco.mjtGeom.mjGEOM_CYLINDER, [0.025, 0.04, 0.0]),
@@ -186,6 +201,8 @@ def build_scene_spec(task: str, randomized: bool = False) -> mujoco.MjSpec:
                     castshadow=False, diffuse=[0.6, 0.6, 0.6], specular=[0.1, 0.1, 0.1])
     _add_cameras(spec)
     _add_cubes(spec, task)
+    if task == "sort":
+        _add_slot_markers(spec, task)
     if randomized:
         _add_distractors(spec)
     return spec
@@ -275,7 +292,7 @@ def randomize_scene(
 ) -> None:
     """Re-draw the visual randomization of a randomized scene in place.
 
-    Draws cube and table colours and textures, the key light's direction,
+    Draws table colours, cube tints (each cube keeps its hue), textures, the key light's direction,
     colour and intensity, distractor poses and colours, and a small jitter of
     the front camera pose around its nominal pose.
 
@@ -290,7 +307,11 @@ def randomize_scene(
         raise SceneError("randomize_scene needs a scene built with randomized=True")
     for g in (*handles.cube_geoms, handles.table_geom):
         model.geom_matid[g] = mats[rng.integers(len(mats))] if rng.uniform() < 0.7 else -1
-        model.geom_rgba[g] = _random_rgba(rng)
+    model.geom_rgba[handles.table_geom] = _random_rgba(rng)
+    for g, rgba in zip(handles.cube_geoms, CLEAN_CUBE_RGBA):
+        # Instructions name cubes by colour: tint the clean colour instead of drawing a new hue.
+        tint = rng.uniform(*CUBE_TINT_RANGE) * rng.uniform(0.9, 1.1, size=3)
+        model.geom_rgba[g] = np.append(np.clip(np.asarray(rgba[:3]) * tint, 0.0, 1.0), 1.0)
     model.geom_matid[handles.table_slab_geom] = model.geom_matid[handles.table_geom]
     model.geom_rgba[handles.table_slab_geom] = model.geom_rgba[handles.table_geom]
     for g in handles.distractor_geoms:

@@ -7,8 +7,8 @@ step into a `TaskTracker`, which turns it into the paper's metrics:
 * SR ``is_success``: the goal configuration held continuously for
   `SUCCESS_HOLD_S` with the gripper off every cube and all cubes still.
 * PR ``progress``: fraction of sub-goals reached (0, 0.5, 1), never decreasing.
-* CR ``corrections``: grasps beyond the minimum the task needs (two for both
-  tasks); a drop or a failed grasp always costs an extra grasp.
+* CR ``corrections``: grasps beyond the plan's (`PLAN_GRASPS`: two for stack,
+  three for sort); a drop or a failed grasp always costs an extra grasp.
 * CT ``completion_time``: sim seconds from reset to success, or None.
 
 Stack goal: one vertical tower of the three cubes, each cube resting on the
@@ -22,11 +22,24 @@ the front camera image). Neighbours count as lined up when their centres
 differ by at most `SORT_X_TOL_M` in x, they are in size order along +y, and the
 free gap between their faces lies in [`SORT_GAP_MIN_M`, `SORT_GAP_MAX_M`].
 Sub-goal 0.5: one of the two neighbour pairs lined up.
+
+Plans (what the experts do, chosen so that they follow from the instruction and
+the image and change continuously with the layout; see README "Learnable tasks"):
+
+* stack: the instruction names the roles ("Stack the red cube on the green
+  cube, then the blue cube on the red cube."). Clean ids use
+  `DEFAULT_STACK_ORDER`; randomized ids draw the order per episode. The success
+  rule accepts any tower.
+* sort: three fixed slots along +y at `SORT_SLOT_X_M`, assigned by size and
+  marked on the table; starts keep clear of them.
+* yaw: start yaws lie within `START_YAW_SPREAD_RAD` of the reach bearing, so the
+  grasp face never switches inside the start distribution.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from itertools import permutations
 from typing import NamedTuple
@@ -35,7 +48,10 @@ import numpy as np
 
 from meco_envs.errors import MecoEnvError
 
-STACK_INSTRUCTION = "Stack the three sponge cubes vertically."
+CUBE_COLOURS = ("red", "green", "blue")
+"""Colour name of cube 0, 1, 2 in the clean scene (randomized scenes keep each cube's hue)."""
+DEFAULT_STACK_ORDER = (1, 0, 2)
+"""Stack roles of the clean ids, bottom to top: green on the table, red on it, blue on top."""
 SORT_INSTRUCTION = "Sort the three cubes into a line by size."
 
 SUCCESS_HOLD_S = 0.5
@@ -54,15 +70,32 @@ STILL_SPEED_M_S = 0.03
 """Cubes moving faster than this (m/s) are not at rest."""
 REGRASP_GAP_STEPS = 3
 """A cube must be out of the fingers this many control steps before a new grasp counts."""
-MIN_GRASPS = 2
-"""Fewest grasps either task needs (the samplers guarantee it)."""
+PLAN_GRASPS = {"stack": 2, "sort": 3}
+"""Grasps of each task's plan: CR counts the grasps beyond it (corrections).
+
+Stack needs two (the bottom cube stays). Sort fills three fixed slots that every
+start keeps clear of, so its plan moves all three cubes."""
 
 WORKSPACE_X_M = (0.20, 0.38)
-"""Range (m) of cube start centres along x (forward from the arm base)."""
+"""Range (m) of stack cube start centres along x (forward from the arm base)."""
+SORT_WORKSPACE_X_M = (0.17, 0.30)
+"""Range (m) of sort cube start centres along x: the near part of the table, the slots lie beyond."""
 WORKSPACE_Y_M = (-0.16, 0.16)
 """Range (m) of cube start centres along y."""
 START_CLEARANCE_M = 0.05
 """Least free distance (m) between start cube footprints, room for a finger."""
+SLOT_CLEARANCE_M = 0.03
+"""Least free distance (m) between a sort cube's start footprint and any slot footprint."""
+START_YAW_SPREAD_RAD = 0.5
+"""Start yaw of a cube relative to its reach bearing is drawn in [-spread, spread].
+
+Grasp faces are chosen among yaw + k*pi/2; keeping the relative yaw 0.29 rad away
+from the +-pi/4 tie means the chosen face, and so the wrist target, never jumps
+as the layout changes inside the start distribution."""
+SORT_SLOT_X_M = 0.37
+"""x (m) of the sort line: three fixed slots on the far side of the workspace, marked on the table."""
+SORT_SLOT_GAP_M = 0.02
+"""Free gap (m) between neighbouring slots (inside [`SORT_GAP_MIN_M`, `SORT_GAP_MAX_M`])."""
 
 
 @dataclass(frozen=True)
@@ -129,7 +162,7 @@ class TaskMetrics(NamedTuple):
     Attributes:
         is_success: SR, latched once reached.
         progress: PR in {0, 0.5, 1}, the running maximum.
-        corrections: CR, grasps beyond `MIN_GRASPS`.
+        corrections: CR, grasps beyond the task's `PLAN_GRASPS`.
         completion_time: CT, sim seconds from reset to success, or None.
         grasps: Number of grasps so far.
     """
@@ -211,8 +244,65 @@ def check_sort(state: CubeState) -> GoalCheck:
     return GoalCheck(subgoals=2 if goal else min(n_ok, 1), goal=goal)
 
 
+def stack_instruction(order: tuple[int, int, int] | list[int]) -> str:
+    """Instruction naming the stack roles; `order` lists cube indices bottom to top.
+
+    >>> stack_instruction((1, 0, 2))
+    'Stack the red cube on the green cube, then the blue cube on the red cube.'
+    """
+    bottom, middle, top = (CUBE_COLOURS[int(k)] for k in validate_stack_order(order))
+    return f"Stack the {middle} cube on the {bottom} cube, then the {top} cube on the {middle} cube."
+
+
+def validate_stack_order(order: tuple[int, int, int] | list[int]) -> tuple[int, int, int]:
+    """`order` as a tuple if it is a permutation of (0, 1, 2), else `MecoEnvError`."""
+    out = tuple(int(k) for k in order)
+    if sorted(out) != [0, 1, 2]:
+        raise MecoEnvError(f"stack order must be a permutation of (0, 1, 2), got {order!r}")
+    return out  # type: ignore[return-value]
+
+
+_STACK_RE = re.compile(r"stack the (\w+) cube on the (\w+) cube, then the (\w+) cube on the (\w+) cube")
+
+
+def parse_stack_instruction(text: str) -> tuple[int, int, int]:
+    """Stack order (bottom to top) named by an instruction of `stack_instruction`.
+
+    Raises:
+        MecoEnvError: If `text` does not name three distinct cube colours in that form.
+    """
+    m = _STACK_RE.search(text.lower())
+    colours = {c: k for k, c in enumerate(CUBE_COLOURS)}
+    if m is None or m.group(1) != m.group(4) or not all(g in colours for g in m.groups()):
+        raise MecoEnvError(f"not a stack instruction naming cube roles: {text!r}")
+    middle, bottom, top = (colours[m.group(i)] for i in (1, 2, 3))
+    return validate_stack_order((bottom, middle, top))
+
+
+def sample_stack_order(rng: np.random.Generator) -> tuple[int, int, int]:
+    """A uniformly random stack order (bottom to top), for the randomized ids."""
+    return tuple(int(k) for k in rng.permutation(3))  # type: ignore[return-value]
+
+
+def sort_slots_xy(half_sizes_m: np.ndarray | None = None) -> np.ndarray:
+    """Centres (3, 2) in m of the sort slots, by cube index: one line along +y at `SORT_SLOT_X_M`.
+
+    Cubes are assigned by size (smallest at the most negative y), neighbours
+    `SORT_SLOT_GAP_M` apart, the line centred on y = 0.
+    """
+    half = np.asarray(SORT_CUBES.half_sizes_m if half_sizes_m is None else half_sizes_m, dtype=float)
+    order = np.argsort(half)
+    y = np.zeros(3)
+    for a, b in zip(order, order[1:]):
+        y[b] = y[a] + half[a] + SORT_SLOT_GAP_M + half[b]
+    y -= 0.5 * (y[order[0]] - half[order[0]] + y[order[-1]] + half[order[-1]])
+    return np.column_stack([np.full(3, SORT_SLOT_X_M), y])
+
+
 GOAL_CHECKS = {"stack": check_stack, "sort": check_sort}
+STACK_INSTRUCTION = stack_instruction(DEFAULT_STACK_ORDER)
 INSTRUCTIONS = {"stack": STACK_INSTRUCTION, "sort": SORT_INSTRUCTION}
+"""Instruction of the clean ids (randomized stack episodes name their own order)."""
 CUBE_SETS = {"stack": STACK_CUBES, "sort": SORT_CUBES}
 
 
@@ -237,6 +327,7 @@ class TaskTracker:
 
     def __init__(self, task: str) -> None:
         self._check = GOAL_CHECKS[require_task(task)]
+        self._plan_grasps = PLAN_GRASPS[task]
         self.reset()
 
     def reset(self) -> None:
@@ -282,7 +373,7 @@ class TaskTracker:
         return TaskMetrics(
             is_success=self._completion_s is not None,
             progress=self._progress,
-            corrections=max(0, self._grasps - MIN_GRASPS),
+            corrections=max(0, self._grasps - self._plan_grasps),
             completion_time=None if self._completion_s is None else round(self._completion_s, 6),
             grasps=self._grasps,
         )
@@ -297,15 +388,31 @@ def _footprints_clear(xy: np.ndarray, half: np.ndarray) -> bool:
     return True
 
 
-def _sort_start_ok(xy: np.ndarray) -> bool:
-    """No two cubes x-aligned, so no pair starts lined up and two grasps are needed."""
-    return all(abs(xy[i, 0] - xy[j, 0]) > 1.5 * SORT_X_TOL_M for i, j in permutations(range(3), 2))
+def _sort_start_ok(xy: np.ndarray, half: np.ndarray) -> bool:
+    """No two cubes x-aligned (two grasps needed) and every slot free of start footprints."""
+    if not all(abs(xy[i, 0] - xy[j, 0]) > 1.5 * SORT_X_TOL_M for i, j in permutations(range(3), 2)):
+        return False
+    slots, radius = sort_slots_xy(half), half * np.sqrt(2.0)
+    for i in range(3):
+        for j in range(3):
+            if np.linalg.norm(xy[i] - slots[j]) < radius[i] + radius[j] + SLOT_CLEARANCE_M:
+                return False
+    return True
+
+
+def reach_bearing(xy: np.ndarray) -> np.ndarray:
+    """Bearing (rad) of each point (..., 2) seen from the arm base, atan2(y, x)."""
+    xy = np.asarray(xy, dtype=float)
+    return np.arctan2(xy[..., 1], xy[..., 0])
 
 
 def sample_start_poses(
     task: str, rng: np.random.Generator, max_tries: int = 1000
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sample scattered cube start poses on the table.
+
+    Yaw is drawn relative to each cube's reach bearing (see `START_YAW_SPREAD_RAD`),
+    so the expert's grasp face is the same everywhere in the start distribution.
 
     Args:
         task: ``"stack"`` or ``"sort"``.
@@ -319,14 +426,15 @@ def sample_start_poses(
         MecoEnvError: If no valid arrangement is found within `max_tries`.
     """
     half = np.asarray(CUBE_SETS[require_task(task)].half_sizes_m)
-    lo = np.array([WORKSPACE_X_M[0], WORKSPACE_Y_M[0]])
-    hi = np.array([WORKSPACE_X_M[1], WORKSPACE_Y_M[1]])
+    x_range = SORT_WORKSPACE_X_M if task == "sort" else WORKSPACE_X_M
+    lo = np.array([x_range[0], WORKSPACE_Y_M[0]])
+    hi = np.array([x_range[1], WORKSPACE_Y_M[1]])
     for _ in range(max_tries):
         xy = rng.uniform(lo, hi, size=(3, 2))
         if not _footprints_clear(xy, half):
             continue
-        if task == "sort" and not _sort_start_ok(xy):
+        if task == "sort" and not _sort_start_ok(xy, half):
             continue
-        yaw = rng.uniform(-np.pi / 4, np.pi / 4, size=3)
+        yaw = reach_bearing(xy) + rng.uniform(-START_YAW_SPREAD_RAD, START_YAW_SPREAD_RAD, size=3)
         return np.column_stack([xy, half]), yaw
     raise MecoEnvError(f"no {task} start arrangement found in {max_tries} tries")

@@ -151,6 +151,14 @@ def _episode_from_info(info: dict, k: int, seed: int, steps: int) -> EpisodeResu
     )
 
 
+def _with_task(obs: dict, info: dict) -> dict:
+    """`obs` plus ``task``: each sub-env's instruction (randomized stack episodes name their own order)."""
+    if "task" in info:
+        obs = dict(obs)
+        obs["task"] = [str(t) for t in info["task"]]
+    return obs
+
+
 def _frame(obs: dict, camera: str, k: int) -> np.ndarray:
     return np.asarray(obs["pixels"][camera][k])
 
@@ -191,7 +199,8 @@ def run_rollouts(
             chunk = list(seeds[start:start + k_envs])
             # Pad the last round with fresh seeds; their episodes are run but not recorded.
             round_seeds = chunk + [seeds[-1] + 1 + i for i in range(k_envs - len(chunk))]
-            obs, _ = venv.reset(seed=round_seeds)
+            obs, info = venv.reset(seed=round_seeds)
+            obs = _with_task(obs, info)
             policy.reset()
             done = np.zeros(k_envs, dtype=bool)
             done[len(chunk):] = True
@@ -201,6 +210,7 @@ def run_rollouts(
             while not done.all():
                 action = np.asarray(policy.select_action(obs), dtype=np.float32)
                 obs, _, terminated, truncated, info = venv.step(action)
+                obs = _with_task(obs, info)
                 steps += 1
                 for k in range(len(chunk)):
                     if done[k]:
@@ -219,13 +229,13 @@ def run_rollouts(
     return results, videos
 
 
-def _make_vec_factory(env_id: str, max_steps: int | None, camera: str):
+def _make_vec_factory(env_id: str, max_steps: int | None, camera: str, **env_kwargs):
     import gymnasium as gym
 
     import meco_envs  # noqa: F401  (registers the ids)
 
     def make(num_envs: int):
-        kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
+        kwargs = dict(env_kwargs) if max_steps is None else {"max_episode_steps": max_steps, **env_kwargs}
         if num_envs == 1:
             return gym.make_vec(env_id, num_envs=1, vectorization_mode="sync", **kwargs)
         # Spawned workers: a forked one inherits no usable GL state if this process already rendered.

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from meco_envs.collect import CollectConfig, collect, parse_args
-from meco_envs.dataset import EpisodeDataset
+from meco_envs.dataset import EpisodeDataset, list_episodes
 from meco_envs.errors import CollectError
 from meco_envs.record import record_expert
 
@@ -25,7 +25,7 @@ def test_collect_writes_episodes_summary_and_reads_back(tmp_path: Path) -> None:
     assert on_disk["seeds"] == [0, 1] and on_disk["timing"]["wall_s"] > 0
     with h5py.File(out / "episode_000001.h5") as f:
         assert f.attrs["episode_index"] == 1 and f.attrs["seed"] == 1 and f.attrs["success"]
-        assert f.attrs["task"] == "Stack the three sponge cubes vertically."
+        assert f.attrs["task"] == "Stack the red cube on the green cube, then the blue cube on the red cube."
         assert f["obs/pixels/front"].shape[1:] == (32, 32, 3)
         assert f["info/is_success"][-1] and not f["info/is_success"][0]
         depth = f["obs/depth/front"][()]
@@ -90,3 +90,31 @@ def test_killed_collection_leaves_only_complete_episodes(tmp_path: Path) -> None
         with h5py.File(path) as f:  # every visible episode is complete and readable
             assert f["action"].shape[0] == f["obs/pixels/front"].shape[0] > 0
     assert len(EpisodeDataset(out, window=4)) > 0
+
+
+def test_environment_state_and_dart_labels_round_trip(tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    from meco_envs.dataset import load_low_dim
+    from meco_envs.errors import DatasetError
+
+    out = tmp_path / "stack"
+    collect(env_id="MecoStackCubesRandomized-v0", episodes=1, out=str(out), seed=5, image_size=16, noise=1.0)
+    env = gym.make("MecoStackCubesRandomized-v0", obs_type="state")
+    obs, info = env.reset(seed=5)
+    ds = EpisodeDataset(out, window=4, load_depth=False, load_environment_state=True)
+    np.testing.assert_array_equal(ds[0]["environment_state"][0], obs["environment_state"])
+    ds.close()
+    low = load_low_dim(out)[0]
+    assert low.environment_state.shape == (len(low.action), 24) and low.task == info["task"]
+    np.testing.assert_allclose(low.environment_state[0, 7::8], 0.044)  # edge lengths
+    with h5py.File(list_episodes(out)[0]) as f:
+        assert f.attrs["noise"] == 1.0 and list(f.attrs["stack_order"]) == list(env.unwrapped.stack_order)
+        executed, label = f["action_executed"][()], f["action"][()]
+        assert np.abs(executed - label).max() > 0.005  # recovery data: the label is not what was executed
+    with h5py.File(list_episodes(out)[0], "r+") as f:
+        del f["obs/environment_state"]  # an episode recorded before the state was stored
+    with pytest.raises(DatasetError, match="no obs/environment_state"):
+        EpisodeDataset(out, window=4, load_depth=False, load_environment_state=True)
+    with pytest.raises(DatasetError, match="re-collect"):
+        load_low_dim(out)

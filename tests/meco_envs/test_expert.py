@@ -19,7 +19,7 @@ def test_expert_succeeds_in_short_episodes(env_id: str, seed: int) -> None:
     env = gym.make(env_id, obs_type="state")
     actions: list[np.ndarray] = []
     result = rollout_expert(env, meco_envs.make_expert(env), seed=seed,
-                            on_step=lambda o, a, i: actions.append(a))
+                            on_step=lambda o, a, i, e: actions.append(a))
     assert result.success and result.steps <= 200
     assert result.final_info["progress"] == 1.0
     assert result.final_info["completion_time"] == pytest.approx(result.steps * 0.1, abs=1e-6)
@@ -31,7 +31,7 @@ def test_noisy_expert_is_seeded_and_differs_from_clean() -> None:
         env = gym.make("MecoStackCubes-v0", obs_type="state")
         out: list[np.ndarray] = []
         rollout_expert(env, meco_envs.make_expert(env, noise=noise), seed=seed,
-                       on_step=lambda o, a, i: out.append(a), max_steps=20)
+                       on_step=lambda o, a, i, e: out.append(e), max_steps=20)
         return np.array(out)
 
     noisy_a, noisy_b, clean = actions(1.0, 4), actions(1.0, 4), actions(0.0, 4)
@@ -58,3 +58,68 @@ def test_pose_helpers() -> None:
     assert np.arccos((np.trace(rel) - 1) / 2) == pytest.approx(0.2, abs=1e-9)
     # Cube faces repeat every 90 degrees; the chosen one is within 45 degrees of the preference.
     assert abs(nearest_face_yaw(0.1, 1.5) - 1.5) <= np.pi / 4
+
+
+def _first_actions(env: gym.Env, xy: np.ndarray, yaw: np.ndarray, steps: int = 20) -> np.ndarray:
+    """The clean expert's first `steps` actions from the layout (xy, yaw)."""
+    env.reset(seed=0, options={"cube_xy": xy, "cube_yaw": yaw})
+    expert = meco_envs.make_expert(env)
+    out = []
+    for _ in range(steps):
+        action = expert.act()
+        out.append(action)
+        env.step(action)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("env_id", ["MecoStackCubes-v0", "MecoSortCubes-v0"])
+def test_plan_is_continuous_in_the_layout(env_id: str) -> None:
+    """Nearby start layouts give nearby first actions, over sampled layouts and across old tie points."""
+    from meco_envs.tasks import reach_bearing, sample_start_poses
+
+    env = gym.make(env_id, obs_type="state")
+    task = env.unwrapped.task
+    rng = np.random.default_rng(7)
+    layouts = [sample_start_poses(task, np.random.default_rng(100 + k)) for k in range(6)]
+    if task == "stack":
+        # Two cubes at the same distance from the base: the old expert's tower-base tie.
+        xy = np.array([[0.26, -0.09], [0.26, 0.09], [0.34, 0.0]])
+        layouts.append((np.column_stack([xy, np.full(3, 0.022)]), reach_bearing(xy) + 0.1))
+    for pos, yaw in layouts:
+        base = _first_actions(env, pos[:, :2], yaw)
+        step = rng.normal(size=(3, 2))
+        near = _first_actions(env, pos[:, :2] + 0.003 * step / np.linalg.norm(step, axis=1, keepdims=True),
+                              yaw + rng.choice([-0.03, 0.03], size=3))
+        assert np.abs(near - base)[:, :6].max() < 0.08, "a 3 mm / 0.03 rad change moved a joint target far"
+
+
+def test_grasp_wrist_angle_is_continuous_across_yaw() -> None:
+    """Sweeping the first cube's yaw over the start range moves the grasp wrist target smoothly."""
+    from meco_envs.tasks import START_YAW_SPREAD_RAD, reach_bearing
+
+    env = gym.make("MecoStackCubes-v0", obs_type="state")
+    xy = np.array([[0.30, -0.10], [0.25, 0.08], [0.36, 0.10]])
+    wrist = []
+    for u in np.linspace(-START_YAW_SPREAD_RAD, START_YAW_SPREAD_RAD, 9):
+        yaw = reach_bearing(xy) + np.array([u, 0.0, 0.0])  # cube 0 is grasped first by default
+        wrist.append(_first_actions(env, xy, yaw, steps=20)[-1, 5])
+    jumps = np.abs(np.diff(wrist))
+    assert jumps.max() < 0.25 and jumps.max() < 2.5 * np.median(jumps) + 1e-3
+
+
+def test_dart_labels_are_clean_and_executed_actions_are_perturbed() -> None:
+    def run(noise: float) -> tuple[np.ndarray, np.ndarray]:
+        env = gym.make("MecoStackCubes-v0", obs_type="state")
+        labels, executed = [], []
+        rollout_expert(env, meco_envs.make_expert(env, noise=noise), seed=3,
+                       on_step=lambda o, a, i, e: (labels.append(a), executed.append(e)), max_steps=12)
+        return np.array(labels), np.array(executed)
+
+    labels, executed = run(1.0)
+    clean_labels, clean_executed = run(0.0)
+    np.testing.assert_array_equal(clean_labels, clean_executed)  # a clean expert executes its labels
+    assert np.abs(executed - labels)[:, :6].max() > 0.005  # noisy: the executed joints carry the noise ...
+    assert np.all(executed[:, 6] == labels[:, 6])  # ... the gripper does not ...
+    # ... and the labels do not: in free-space approach they equal the clean expert's labels exactly,
+    # although the arm was pushed off the clean trajectory by the executed noise.
+    np.testing.assert_allclose(labels[:8], clean_labels[:8], atol=1e-6)

@@ -7,7 +7,9 @@ import pytest
 from meco_envs.errors import MecoEnvError
 from meco_envs.tasks import (
     SORT_CUBES, SORT_GAP_MAX_M, SORT_X_TOL_M, STACK_CUBES, START_CLEARANCE_M, SUCCESS_HOLD_S,
-    CubeState, TaskTracker, check_sort, check_stack, sample_start_poses,
+    DEFAULT_STACK_ORDER, SLOT_CLEARANCE_M, START_YAW_SPREAD_RAD, STACK_INSTRUCTION, CubeState, TaskTracker,
+    check_sort, check_stack, parse_stack_instruction, reach_bearing, sample_stack_order, sample_start_poses,
+    sort_slots_xy, stack_instruction,
 )
 
 H_STACK = np.asarray(STACK_CUBES.half_sizes_m)
@@ -99,8 +101,9 @@ def test_tracker_resets_hold_when_goal_breaks() -> None:
     assert tr.update(good, 1.0).is_success
 
 
-def test_grasp_counting_and_corrections() -> None:
-    tr = TaskTracker("sort")
+@pytest.mark.parametrize("task, corrections", [("stack", 1), ("sort", 0)])
+def test_grasp_counting_and_corrections(task: str, corrections: int) -> None:
+    tr = TaskTracker(task)
     pos = line(gap=0.2)
     free = state(pos, H_SORT)
     held0 = state(pos, H_SORT, touched=(True, False, False), held=(True, False, False))
@@ -109,7 +112,8 @@ def test_grasp_counting_and_corrections() -> None:
            free, free, free, state(pos, H_SORT, held=(False, True, False), touched=(False, True, False))]
     for k, s in enumerate(seq):
         m = tr.update(s, 0.1 * k)
-    assert m.grasps == 3 and m.corrections == 1
+    # CR counts grasps beyond the plan's: two for stack, three for sort.
+    assert m.grasps == 3 and m.corrections == corrections
 
 
 def test_sampler_clearance_and_determinism() -> None:
@@ -133,3 +137,42 @@ def test_sampler_clearance_and_determinism() -> None:
 def test_unknown_task() -> None:
     with pytest.raises(MecoEnvError, match="task must be one of"):
         TaskTracker("juggle")
+
+
+def test_instruction_names_the_roles() -> None:
+    assert STACK_INSTRUCTION == "Stack the red cube on the green cube, then the blue cube on the red cube."
+    assert parse_stack_instruction(STACK_INSTRUCTION) == DEFAULT_STACK_ORDER
+    rng = np.random.default_rng(0)
+    orders = {sample_stack_order(rng) for _ in range(200)}
+    assert len(orders) == 6  # every permutation occurs
+    for order in orders:
+        text = stack_instruction(order)
+        assert parse_stack_instruction(text) == order
+        bottom, middle, top = ("red", "green", "blue")[order[0]], ("red", "green", "blue")[order[1]], \
+            ("red", "green", "blue")[order[2]]
+        assert text == f"Stack the {middle} cube on the {bottom} cube, then the {top} cube on the {middle} cube."
+    with pytest.raises(MecoEnvError, match="permutation"):
+        stack_instruction((0, 0, 1))
+    with pytest.raises(MecoEnvError, match="not a stack instruction"):
+        parse_stack_instruction("Stack the three sponge cubes vertically.")
+
+
+def test_start_yaw_stays_clear_of_the_face_tie() -> None:
+    for task in ("stack", "sort"):
+        for seed in range(50):
+            pos, yaw = sample_start_poses(task, np.random.default_rng(seed))
+            rel = yaw - reach_bearing(pos[:, :2])
+            assert np.all(np.abs(rel) <= START_YAW_SPREAD_RAD)
+            assert np.all(np.abs(rel) < np.pi / 4 - 0.25)  # margin to the grasp-face tie
+
+
+def test_sort_slots_line_up_by_size_and_starts_keep_clear() -> None:
+    slots = sort_slots_xy(H_SORT)
+    placed = np.column_stack([slots, H_SORT])
+    assert check_sort(state(placed, H_SORT)).goal  # cubes in their slots solve the task
+    for seed in range(50):
+        pos, _ = sample_start_poses("sort", np.random.default_rng(seed))
+        for i in range(3):
+            for j in range(3):
+                gap = np.linalg.norm(pos[i, :2] - slots[j]) - np.sqrt(2) * (H_SORT[i] + H_SORT[j])
+                assert gap >= SLOT_CLEARANCE_M - 1e-12

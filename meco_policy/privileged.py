@@ -1,0 +1,202 @@
+"""Privileged-state baseline: an MLP from joint state + exact cube poses to an action chunk.
+
+It bounds what the demonstrations allow. The gap between it and the pixel
+policies is the model's; a gap below it is the data's (README "Learnable
+tasks"). It reads what only the simulator knows, ``environment_state``, so it
+is a benchmark tool, never a deployable policy.
+
+Features (`privileged_features`), float32 (22,):
+
+* ``agent_pos`` (7,): six joints (rad) and the gripper width (m);
+* per cube, in role order, x, y, z (m) and sin / cos of 4 * yaw. A cube looks the
+  same every quarter turn, so 4 * yaw has no wrap-around. Role order is
+  bottom, middle, top of the instructed stack, or small to large for sort, so the
+  instruction enters as a permutation and the network needs no text.
+
+Output: `horizon` absolute actions (7 each), trained with an L1 loss on
+normalised targets. `PrivilegedPolicy.select_action` executes the first
+`n_action_steps` of each chunk.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from meco_envs.dataset import LowDimEpisode
+from meco_envs.expert import cube_yaw
+from meco_envs.tasks import parse_stack_instruction
+
+STATE_DIM = 7
+CUBE_FEATURES = 5
+FEATURE_DIM = STATE_DIM + 3 * CUBE_FEATURES
+ACTION_DIM = 7
+
+
+@dataclass(frozen=True)
+class PrivilegedConfig:
+    """Baseline hyper-parameters (defaults: about 5 min on one core for 1000 demonstrations).
+
+    Attributes:
+        horizon: Actions predicted per chunk.
+        n_action_steps: Actions executed from each chunk before predicting again.
+        hidden: Width of the hidden layers.
+        layers: Number of hidden layers.
+        lr: Peak Adam learning rate (cosine decay to 5 % of it).
+        batch_size: Samples per step.
+        steps: Optimiser steps.
+        time_budget_s: Wall-time cap (s) on training; it stops early at the cap.
+        seed: Torch and sampling seed.
+    """
+
+    horizon: int = 16
+    n_action_steps: int = 8
+    hidden: int = 256
+    layers: int = 3
+    lr: float = 1e-3
+    batch_size: int = 256
+    steps: int = 16_000
+    time_budget_s: float = 600.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "n_action_steps", "hidden", "layers", "batch_size", "steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.n_action_steps > self.horizon:
+            raise ValueError(f"n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})")
+        if not (np.isfinite(self.lr) and self.lr > 0) or not self.time_budget_s > 0:
+            raise ValueError(f"lr and time_budget_s must be finite and > 0, got {self.lr}, {self.time_budget_s}")
+
+
+def role_order(task: str, instruction: str) -> tuple[int, int, int]:
+    """Cube indices in role order: the instructed stack (bottom to top), or sizes for sort (0 < 1 < 2)."""
+    if task == "stack":
+        return parse_stack_instruction(instruction)
+    return (0, 1, 2)
+
+
+def privileged_features(agent_pos: np.ndarray, environment_state: np.ndarray, order: Sequence[int]) -> np.ndarray:
+    """Feature vectors (..., 22) from agent_pos (..., 7) and environment_state (..., 24)."""
+    cubes = np.asarray(environment_state, dtype=np.float64).reshape(*np.shape(agent_pos)[:-1], 3, 8)
+    parts = [np.asarray(agent_pos, dtype=np.float64)]
+    for k in order:
+        quat = cubes[..., k, 3:7].reshape(-1, 4)
+        yaw = np.array([cube_yaw(q) for q in quat]).reshape(cubes.shape[:-2])
+        parts += [cubes[..., k, :3], np.sin(4 * yaw)[..., None], np.cos(4 * yaw)[..., None]]
+    return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+def _chunks(actions: np.ndarray, horizon: int) -> np.ndarray:
+    """(T, horizon, 7): actions t .. t+horizon-1, the last action repeated past the end."""
+    idx = np.minimum(np.arange(len(actions))[:, None] + np.arange(horizon)[None], len(actions) - 1)
+    return actions[idx]
+
+
+class PrivilegedMLP(nn.Module):
+    """Normalised features -> normalised action chunk (horizon * 7)."""
+
+    def __init__(self, cfg: PrivilegedConfig, stats: dict[str, np.ndarray]) -> None:
+        super().__init__()
+        dims = [FEATURE_DIM] + [cfg.hidden] * cfg.layers
+        blocks: list[nn.Module] = []
+        for a, b in zip(dims, dims[1:]):
+            blocks += [nn.Linear(a, b), nn.LayerNorm(b), nn.GELU()]
+        self.net = nn.Sequential(*blocks, nn.Linear(cfg.hidden, cfg.horizon * ACTION_DIM))
+        self.horizon = cfg.horizon
+        for name, value in stats.items():
+            self.register_buffer(name, torch.as_tensor(value, dtype=torch.float32))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, 22) raw features -> (B, horizon, 7) raw actions."""
+        x = (features - self.feat_mean) / self.feat_std
+        y = self.net(x).view(-1, self.horizon, ACTION_DIM)  # (B, H, 7) normalised
+        return y * self.act_std + self.act_mean
+
+
+def build_training_set(episodes: Sequence[LowDimEpisode], task: str, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Features (N, 22) and action chunks (N, horizon, 7) over every step of `episodes`."""
+    feats, chunks = [], []
+    for ep in episodes:
+        feats.append(privileged_features(ep.agent_pos, ep.environment_state, role_order(task, ep.task)))
+        chunks.append(_chunks(ep.action, horizon))
+    return np.concatenate(feats), np.concatenate(chunks)
+
+
+def train_privileged(
+    episodes: Sequence[LowDimEpisode], task: str, cfg: PrivilegedConfig = PrivilegedConfig(), quiet: bool = False,
+) -> tuple["PrivilegedPolicy", dict[str, Any]]:
+    """Fit the baseline on `episodes`; returns the policy and a log (steps, seconds, final loss)."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    x, y = build_training_set(episodes, task, cfg.horizon)
+    stats = {"feat_mean": x.mean(0), "feat_std": x.std(0) + 1e-3,
+             "act_mean": y.reshape(-1, ACTION_DIM).mean(0), "act_std": y.reshape(-1, ACTION_DIM).std(0) + 1e-3}
+    model = PrivilegedMLP(cfg, stats)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s / cfg.steps, 1.0))))
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    scale = torch.as_tensor(stats["act_std"])
+    t0, loss_value, step = time.perf_counter(), float("nan"), 0
+    bar = tqdm(range(cfg.steps), desc=f"privileged {task}", unit="step", disable=quiet, mininterval=5)
+    for step in bar:
+        idx = torch.from_numpy(rng.integers(0, len(x), cfg.batch_size))
+        loss = ((model(xt[idx]) - yt[idx]).abs() / scale).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 200 == 0:
+            loss_value = loss.item()
+            if not np.isfinite(loss_value):
+                raise FloatingPointError(f"privileged baseline diverged at step {step}: loss {loss_value}")
+            bar.set_postfix(loss=f"{loss_value:.4f}")
+            if time.perf_counter() - t0 > cfg.time_budget_s:
+                break
+    model.eval()
+    log = {"steps": step + 1, "train_s": time.perf_counter() - t0, "loss": loss_value,
+           "samples": int(len(x)), "episodes": len(episodes), "config": asdict(cfg)}
+    return PrivilegedPolicy(model, task, cfg.n_action_steps), log
+
+
+class PrivilegedPolicy:
+    """Batched policy over observations with ``agent_pos``, ``environment_state`` and ``task``.
+
+    Args:
+        model: A trained `PrivilegedMLP`.
+        task: ``"stack"`` or ``"sort"`` (selects the role order).
+        n_action_steps: Actions executed per predicted chunk.
+    """
+
+    def __init__(self, model: PrivilegedMLP, task: str, n_action_steps: int) -> None:
+        self.model, self.task, self.n_action_steps = model, task, n_action_steps
+        self._queue: deque[np.ndarray] = deque()
+
+    def reset(self) -> None:
+        """Drop queued actions (call at every episode start)."""
+        self._queue.clear()
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict[str, Any]) -> np.ndarray:
+        """(B, horizon, 7) actions for a batch of observations (a single one gets B = 1)."""
+        pos = np.atleast_2d(np.asarray(obs["agent_pos"], dtype=np.float32))
+        state = np.atleast_2d(np.asarray(obs["environment_state"], dtype=np.float32))
+        tasks = obs["task"]
+        tasks = [tasks] * len(pos) if isinstance(tasks, str) else list(tasks)
+        feats = np.stack([privileged_features(p, s, role_order(self.task, t)) for p, s, t in zip(pos, state, tasks)])
+        return self.model(torch.from_numpy(feats)).numpy()
+
+    def select_action(self, obs: dict[str, Any]) -> np.ndarray:
+        """Next action (B, 7) from the queue, refilled from a new chunk when empty."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(obs)  # (B, H, 7)
+            self._queue.extend(chunk[:, t] for t in range(self.n_action_steps))
+        return self._queue.popleft()
