@@ -674,11 +674,11 @@ class VirtualArm:
         return intrinsics(self.model, cam, height, width), extrinsics(self._snapshot_for_render(), cam)
 
     def environment_state(self) -> np.ndarray:
-        """Privileged cube poses float32 (21,) as the env reports them (task scenes only)."""
+        """Privileged cube state float32 (24,) as the env reports it (task scenes only)."""
         if self._probe is None:
             raise ConfigError("environment_state needs a task scene (VirtualArmConfig.task)")
         with self._lock:
-            return self._probe.cube_poses(self.data).astype(np.float32).ravel()
+            return self._probe.environment_state(self.data)
 
     # -- fault injection -------------------------------------------------------------
     def _select(self, motor_ids: Iterable[int] | None) -> list[_Motor]:
