@@ -39,7 +39,7 @@ from drivers.damiao import (
     encode_special,
     quantum,
 )
-from drivers.errors import BusError, ConfigError, DriverError, NotConnected, SafetyViolation, StartupError, TargetError
+from drivers.errors import BusError, ConfigError, NotConnected, SafetyViolation, StartupError, TargetError
 from drivers.motors import MitRanges, ranges_for_motors
 from drivers.realtime import promote_current_thread
 from drivers import safety
@@ -180,6 +180,15 @@ class ArxR5:
         self._stale = safety.StaleFeedbackDetector(
             cfg.feedback_timeout_s, max(1, int(np.ceil(cfg.feedback_timeout_s * cfg.control_hz)))
         )
+        self._invalid_targets = safety.InvalidTargetCounter(cfg.max_rejected_targets)
+        self._jumps = safety.PositionJumpDetector(
+            {m: self.ranges[m].v_max_rad_s for m in ALL_MOTOR_IDS}, cfg.period_s, cfg.position_jump_margin
+        )
+        self._temperature = safety.TemperatureMonitor(cfg.temp_warn_c, cfg.temp_damp_c)
+        # Set by request_stop (a signal handler): a plain attribute, so the handler takes no lock.
+        self._stop_reason: str | None = None
+        # True from the first clear-error/enable frame until the motors were sent disable.
+        self._torque_may_be_on = False
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -256,47 +265,64 @@ class ArxR5:
     def start(self) -> None:
         """Bring the arm up: handshake, checks, damping, gain ramp.
 
+        Any exception (a refusal, a stop request, KeyboardInterrupt) leaves the motors damped for
+        ``shutdown_damping_s``, then disabled, and the bus closed.
+
         Raises:
             NotConnected: The interface cannot be opened or motors do not answer.
-            StartupError: Feedback is implausible, a motor reports a fault, or
-                a joint drifted more than ``max_start_error_rad`` during the ramp.
+            StartupError: Feedback is implausible, a motor reports a fault, a joint drifted
+                more than ``max_start_error_rad`` during the ramp, or `request_stop` was called.
         """
         if self._thread is not None:
             return
+        self._check_stop_requested()
         self._bus.open()
+        started = False
         try:
-            self._send_errors_at_start = self._bus.stats().send_errors
-            feedback = self._handshake()
-            self._check_start_feedback(feedback)
-            q = np.array([feedback[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
-            self._command_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
-            self._command_gripper_rad = float(
-                np.clip(feedback[GRIPPER_MOTOR_ID].feedback.position_rad, 0.0, _GRIPPER_MAX_RAD)
-            )
-            with self._lock:
-                self._target_q = self._command_q.copy()
-                self._target_gripper_rad = self._command_gripper_rad
-                self._mode = ControlMode.DAMPING if self.config.send_torque else ControlMode.MONITOR
-            self._segment = (self._command_q.copy(), self._command_q.copy(), time.monotonic(), 1.0)
-            self._stop.clear()
-            self._thread = threading.Thread(target=self._run, name="arx-r5-control", daemon=True)
-            self._thread.start()
-            if self.config.send_torque:
-                self._ramp_gains()
-        except DriverError:
-            self._stop_and_disable()
-            raise
+            self._start_on_open_bus()
+            started = True
+        finally:
+            if not started:
+                self._damp_then_disable("start-up failed")
+
+    def _start_on_open_bus(self) -> None:
+        """Handshake, start-up checks, control thread, gain ramp (the bus is open)."""
+        self._send_errors_at_start = self._bus.stats().send_errors
+        feedback = self._handshake()
+        self._check_start_feedback(feedback)
+        q = np.array([feedback[m].feedback.position_rad for m in JOINT_MOTOR_IDS])
+        self._command_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        self._command_gripper_rad = float(
+            np.clip(feedback[GRIPPER_MOTOR_ID].feedback.position_rad, 0.0, _GRIPPER_MAX_RAD)
+        )
+        with self._lock:
+            self._target_q = self._command_q.copy()
+            self._target_gripper_rad = self._command_gripper_rad
+            self._mode = ControlMode.DAMPING if self.config.send_torque else ControlMode.MONITOR
+        self._segment = (self._command_q.copy(), self._command_q.copy(), time.monotonic(), 1.0)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="arx-r5-control", daemon=True)
+        self._thread.start()
+        if self.config.send_torque:
+            self._ramp_gains()
+
+    def _check_stop_requested(self) -> None:
+        reason = self._stop_reason
+        if reason is not None:
+            raise StartupError(f"start-up aborted: {reason}")
 
     def _handshake(self) -> dict[int, TimedFeedback]:
         """Clear errors and enable (or, in a dry run, refresh); wait for every motor."""
         torque = self.config.send_torque
         if torque:
+            self._torque_may_be_on = True
             for motor_id in ALL_MOTOR_IDS:
                 self._bus.send(motor_id, encode_special(SpecialCommand.CLEAR_ERROR))
         sent_s = time.monotonic()
         deadline_s = sent_s + self.config.startup_timeout_s
         next_send_s = sent_s
         while True:
+            self._check_stop_requested()
             now_s = time.monotonic()
             if now_s >= next_send_s:
                 for motor_id in ALL_MOTOR_IDS:
@@ -360,13 +386,16 @@ class ArxR5:
         far = safety.joints_far_from_command(q, self._command_q, self.config.max_start_error_rad)
         if far:
             raise StartupError(self._far_message(q, self._command_q, far))
+        self._check_stop_requested()
         with self._lock:
             if self._fault is not None:
                 raise StartupError(f"start-up aborted: {self._fault.message}")
             self._ramp_start_s = time.monotonic()
             self._mode = ControlMode.RAMPING
         deadline_s = time.monotonic() + self.config.gain_ramp_s + 1.0
+        LOG.info("gain ramp: %.2f s from damping to running gains", self.config.gain_ramp_s)
         while time.monotonic() < deadline_s:
+            self._check_stop_requested()
             with self._lock:
                 if self._fault is not None:
                     raise StartupError(f"gain ramp aborted, arm left damping: {self._fault.message}")
@@ -385,6 +414,7 @@ class ArxR5:
         self._stop_thread()
         if self.config.send_torque and self._bus.is_open:
             self._disable_all()
+            self._torque_may_be_on = False
         self._bus.close()
         with self._lock:
             self._mode = ControlMode.STOPPED
@@ -399,7 +429,8 @@ class ArxR5:
                 None keeps the previous gripper target.
 
         Returns:
-            True if accepted; False if rejected as non-finite (the arm holds).
+            True if accepted; False if rejected as non-finite (the arm holds). A rejected target
+            before the first valid one, or ``max_rejected_targets`` in a row, latches damping.
 
         Raises:
             TargetError: Wrong shape.
@@ -413,21 +444,32 @@ class ArxR5:
         with self._lock:
             self._check_accepting_targets()
             gripper = self._target_gripper_rad if gripper_width_m is None else gripper_width_m
-            if not safety.is_finite_target(np.append(q, gripper)):
+            accepted = safety.is_finite_target(np.append(q, gripper))
+            if accepted:
+                self._accept_target(q, gripper_width_m, now_s)
+                reason = None
+            else:
                 self._rejected_targets += 1
                 self._target_q = self._command_q.copy()
                 self._target_seq += 1
-                LOG.warning("rejected non-finite target %s (gripper %s); holding position", q, gripper_width_m)
-                return False
-            self._target_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
-            self._log_clamping(q, self._target_q)
-            if gripper_width_m is not None:
-                width = float(np.clip(gripper_width_m, 0.0, GRIPPER_STROKE_M))
-                self._target_gripper_rad = gripper_width_to_motor_rad(width)
-            self._target_seq += 1
-            self._target_times_s = (self._target_times_s + [now_s])[-2:]
-            self._watchdog.feed(now_s)
-        return True
+                reason = self._invalid_targets.reject()
+        if not accepted:
+            LOG.warning("rejected non-finite target %s (gripper %s); holding position", q, gripper_width_m)
+        if reason is not None:
+            self._latch(Fault(FaultRule.INVALID_TARGET, f"{reason}: q {q}, gripper {gripper_width_m}", (), now_s))
+        return accepted
+
+    def _accept_target(self, q: np.ndarray, gripper_width_m: float | None, now_s: float) -> None:
+        """Store a finite target and feed the watchdog (called with the lock held)."""
+        self._invalid_targets.accept()
+        self._target_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        self._log_clamping(q, self._target_q)
+        if gripper_width_m is not None:
+            width = float(np.clip(gripper_width_m, 0.0, GRIPPER_STROKE_M))
+            self._target_gripper_rad = gripper_width_to_motor_rad(width)
+        self._target_seq += 1
+        self._target_times_s = (self._target_times_s + [now_s])[-2:]
+        self._watchdog.feed(now_s)
 
     def _log_clamping(self, requested: np.ndarray, clamped: np.ndarray) -> None:
         """Warn when the set of joints whose target is clamped to a limit changes."""
@@ -446,8 +488,23 @@ class ArxR5:
             raise SafetyViolation(f"arm is damping after a fault and accepts no targets: {self._fault.message}")
 
     def request_damping(self, reason: str, rule: FaultRule = FaultRule.REQUESTED) -> None:
-        """Latch the safe state (damping) now, e.g. from a signal handler."""
+        """Latch the safe state (damping) now (not from a signal handler: it takes the driver's lock)."""
         self._latch(Fault(rule, reason, (), time.monotonic()))
+
+    def request_stop(self, reason: str) -> None:
+        """Stop from any state; safe to call from a signal handler (it only sets an attribute).
+
+        A start-up in progress (or not yet begun) raises `StartupError` and ends damped, then
+        disabled; a running arm latches damping (rule SIGNAL) within one control period. The
+        request is final for this driver object.
+        """
+        if self._stop_reason is None:
+            self._stop_reason = reason
+
+    @property
+    def stop_requested(self) -> str | None:
+        """The reason given to `request_stop`, or None."""
+        return self._stop_reason
 
     def set_speed_limit(self, speed_rad_s: float | None) -> None:
         """Cap every joint's command speed below its vmax (rad/s); None removes the cap."""
@@ -565,26 +622,40 @@ class ArxR5:
         next_s = time.monotonic()
         previous_s: float | None = None
         try:
-            while not self._stop.is_set():
-                now_s = time.monotonic()
-                with self._lock:
-                    if previous_s is not None:
-                        self._periods_s[(self._cycles - 1) % _PERIOD_HISTORY] = now_s - previous_s
-                    self._cycles += 1
-                previous_s = now_s
-                self._cycle(now_s)
-                with self._lock:
-                    self._busy_s[(self._cycles - 1) % _PERIOD_HISTORY] = time.monotonic() - now_s
-                next_s += period_s
-                late_s = time.monotonic() - next_s
-                if late_s > period_s:
-                    with self._lock:
-                        self._overruns += 1
-                    next_s = time.monotonic()
-                _sleep_until(next_s)
+            self._control_loop(period_s, next_s, previous_s)
+        except BaseException as exc:  # re-raised: the thread's last act is to leave the motors damping
+            self._control_thread_died(exc)
+            raise
         finally:
             if not self._stop.is_set():
-                LOG.critical("control thread stopped unexpectedly; motors fall back to their own timeout")
+                LOG.critical("control thread stopped unexpectedly; the motors were sent damping")
+
+    def _control_loop(self, period_s: float, next_s: float, previous_s: float | None) -> None:
+        """Run cycles at ``period_s`` until stopped."""
+        while not self._stop.is_set():
+            now_s = time.monotonic()
+            with self._lock:
+                if previous_s is not None:
+                    self._periods_s[(self._cycles - 1) % _PERIOD_HISTORY] = now_s - previous_s
+                self._cycles += 1
+            previous_s = now_s
+            self._cycle(now_s)
+            with self._lock:
+                self._busy_s[(self._cycles - 1) % _PERIOD_HISTORY] = time.monotonic() - now_s
+            next_s += period_s
+            late_s = time.monotonic() - next_s
+            if late_s > period_s:
+                with self._lock:
+                    self._overruns += 1
+                next_s = time.monotonic()
+            _sleep_until(next_s)
+
+    def _control_thread_died(self, exc: BaseException) -> None:
+        """Latch a fault and send one set of kd-only damping frames: a motor keeps its last MIT command."""
+        now_s = time.monotonic()
+        self._latch(Fault(FaultRule.CONTROL_THREAD, f"control thread died: {type(exc).__name__}: {exc}", (), now_s))
+        if self.config.send_torque:
+            self._send_open_loop_damping()
 
     def _cycle(self, now_s: float) -> None:
         snap = self._bus.snapshot()
@@ -594,6 +665,8 @@ class ArxR5:
         if mode is ControlMode.MONITOR:
             frames = [(REGISTER_ARBITRATION_ID, encode_refresh(m)) for m in ALL_MOTOR_IDS]
         else:
+            if self._stop_reason is not None:
+                self._latch(Fault(FaultRule.SIGNAL, self._stop_reason, (), now_s))
             fault = self._evaluate_rules(now_s, snap)
             if fault is not None:
                 self._latch(fault)
@@ -618,6 +691,8 @@ class ArxR5:
             self._check_stale(now_s, snap)
             or self._check_motor_codes(now_s, snap)
             or self._check_position_readings(now_s, snap)
+            or self._check_position_jumps(now_s, snap)
+            or self._check_temperatures(now_s, snap)
             or self._check_over_current(now_s, snap)
         )
 
@@ -649,6 +724,31 @@ class ArxR5:
         text = ", ".join(f"{JOINT_NAMES[i]} at {q[i]:.3f} rad" for i in outside)
         motors = tuple(JOINT_MOTOR_IDS[i] for i in outside)
         return Fault(FaultRule.POSITION_LIMIT, f"reading far outside joint limits: {text}", motors, now_s)
+
+    def _check_position_jumps(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
+        readings = {m: (snap[m].count, snap[m].feedback.position_rad, snap[m].stamp_s) for m in ALL_MOTOR_IDS}
+        jumped = self._jumps.update(readings)
+        if not jumped:
+            return None
+        text = ", ".join(
+            f"{m} ({MOTOR_NAMES[m]}): {step:.3f} rad > {allowed:.3f} rad" for m, (step, allowed) in jumped.items()
+        )
+        message = f"position reading jumped farther than the motor can move between two readings: {text}"
+        return Fault(FaultRule.POSITION_JUMP, message, tuple(jumped), now_s)
+
+    def _check_temperatures(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
+        temps = {m: (snap[m].feedback.temp_mos_c, snap[m].feedback.temp_rotor_c) for m in ALL_MOTOR_IDS}
+        warm, hot = self._temperature.update(temps)
+        for m, t in warm.items():
+            LOG.warning(
+                "motor %d (%s) at %.0f deg C (MOS %d, rotor %d): above the warning line %.0f deg C, damping at %.0f",
+                m, MOTOR_NAMES[m], t, *temps[m], self.config.temp_warn_c, self.config.temp_damp_c,
+            )
+        if not hot:
+            return None
+        text = ", ".join(f"{m} ({MOTOR_NAMES[m]}): MOS {temps[m][0]} / rotor {temps[m][1]} deg C" for m in hot)
+        message = f"motor temperature at or above {self.config.temp_damp_c:.0f} deg C: {text}"
+        return Fault(FaultRule.TEMPERATURE, message, tuple(hot), now_s)
 
     def _check_over_current(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         tripped = self._overcurrent.update({m: snap[m].feedback.torque_nm for m in ALL_MOTOR_IDS})
@@ -804,14 +904,43 @@ class ArxR5:
 
     # -- shutdown --------------------------------------------------------------------
     def close(self) -> None:
-        """Damping for ``shutdown_damping_s``, then disable every motor and close the bus (idempotent)."""
-        running = self._thread is not None and self._thread.is_alive()
-        if running and self.config.send_torque:
+        """Damping for ``shutdown_damping_s``, then disable every motor and close the bus (idempotent).
+
+        The disable is sent even when the damping wait is interrupted (KeyboardInterrupt).
+        """
+        self._damp_then_disable("shutdown")
+
+    def _damp_then_disable(self, why: str) -> None:
+        try:
+            if self.config.send_torque and self._torque_may_be_on:
+                LOG.info("%s: damping for %.1f s, then disable", why, self.config.shutdown_damping_s)
+                self._damp_for(self.config.shutdown_damping_s)
+        finally:
+            self._stop_and_disable()
+
+    def _damp_for(self, duration_s: float) -> None:
+        """Damping for ``duration_s``: by the control thread when it runs, else open loop from here."""
+        if self._thread is not None and self._thread.is_alive():
             with self._lock:
                 self._mode = ControlMode.DAMPING
-            LOG.info("shutdown: damping for %.1f s, then disable", self.config.shutdown_damping_s)
-            time.sleep(self.config.shutdown_damping_s)
-        self._stop_and_disable()
+            time.sleep(duration_s)
+            return
+        end_s = time.monotonic() + duration_s
+        while True:
+            self._send_open_loop_damping()
+            if time.monotonic() >= end_s:
+                return
+            _sleep_until(min(end_s, time.monotonic() + self.config.period_s))
+
+    def _send_open_loop_damping(self) -> None:
+        """kd-only damping (kp 0, no feed-forward) to every motor: safe whatever the readings say."""
+        kd = dict(zip(JOINT_MOTOR_IDS, self._kd_damp))
+        kd[GRIPPER_MOTOR_ID] = self.config.gripper_damping_kd
+        for motor_id in ALL_MOTOR_IDS:
+            try:
+                self._bus.send(motor_id, encode_mit(0.0, 0.0, 0.0, float(kd[motor_id]), 0.0, self.ranges[motor_id]))
+            except (BusError, NotConnected) as exc:
+                LOG.error("could not send damping to motor %d (%s): %s", motor_id, MOTOR_NAMES[motor_id], exc)
 
     def _stop_thread(self) -> None:
         self._stop.set()

@@ -27,6 +27,11 @@ from robots.arx_r5 import (
     NUM_ARM_JOINTS,
 )
 
+DAMIAO_OT_VALUE_MIN_C: float = 80.0
+"""Lowest over-temperature line a Damiao motor accepts (register 2, OT_Value, range [80, 200) deg C in the
+maker's register table, as the `damiao-motor` package reproduces it). The driver's own temperature lines stay
+below it, so the driver damps before the motor's firmware cuts its output with a MOS/rotor over-temperature code."""
+
 REALTIME_PRIORITY: int = 50
 """Default SCHED_FIFO priority of the control and receive threads: above every normal process,
 below the kernel's own real-time threads (ros2_control's default too)."""
@@ -100,6 +105,13 @@ class ArmConfig:
         overcurrent_fraction: |torque| above this fraction of the joint's torque max counts as over-current.
         overcurrent_cycles: Consecutive over-current cycles that trigger damping.
         position_limit_margin_rad: A reading this far outside the limits triggers damping (rad).
+        max_rejected_targets: Consecutive non-finite targets that trigger damping (any one before the
+            first valid target does).
+        position_jump_margin: A reading that moved more than this factor times the motor's VMAX range
+            times (the time since its previous reading + one period) triggers damping.
+        temp_warn_c: MOS or rotor temperature that logs a warning, once per motor (deg C).
+        temp_damp_c: MOS or rotor temperature that triggers damping (deg C); below
+            `DAMIAO_OT_VALUE_MIN_C`, the lowest line the motor's own protection can be set to.
         gravity_ff: Add gravity feed-forward torque (Pinocchio RNEA) while running and damping.
         send_torque: False for a dry run: motors stay disabled and are polled with refresh frames.
         motor_models: Motor id -> Damiao model name (arm joints plus gripper).
@@ -127,6 +139,10 @@ class ArmConfig:
     overcurrent_fraction: float = 0.95
     overcurrent_cycles: int = 20
     position_limit_margin_rad: float = 0.1
+    max_rejected_targets: int = 3
+    position_jump_margin: float = 2.0
+    temp_warn_c: float = 65.0
+    temp_damp_c: float = 75.0
     gravity_ff: bool = True
     send_torque: bool = True
     motor_models: Mapping[int, str] = field(default_factory=_default_motor_models)
@@ -156,6 +172,15 @@ class ArmConfig:
                 "ArmConfig.shutdown_damping_s and position_limit_margin_rad must be >= 0, got "
                 f"{self.shutdown_damping_s} and {self.position_limit_margin_rad}"
             )
+        if self.max_rejected_targets < 1:
+            raise ConfigError(f"ArmConfig.max_rejected_targets must be >= 1, got {self.max_rejected_targets}")
+        if not self.position_jump_margin >= 1.0:
+            raise ConfigError(f"ArmConfig.position_jump_margin must be >= 1, got {self.position_jump_margin}")
+        if not 0.0 < self.temp_warn_c <= self.temp_damp_c < DAMIAO_OT_VALUE_MIN_C:
+            raise ConfigError(
+                f"ArmConfig needs 0 < temp_warn_c <= temp_damp_c < {DAMIAO_OT_VALUE_MIN_C} deg C (the lowest "
+                f"over-temperature line of the motors' own protection), got {self.temp_warn_c} and {self.temp_damp_c}"
+            )
         if self.overcurrent_cycles < 1:
             raise ConfigError(f"ArmConfig.overcurrent_cycles must be >= 1, got {self.overcurrent_cycles}")
         if not 0 < self.watchdog_hold_s <= self.watchdog_damp_s:
@@ -175,4 +200,4 @@ class ArmConfig:
         return 1.0 / self.control_hz
 
 
-__all__ = ["ArmConfig", "BusConfig", "REALTIME_PRIORITY"]
+__all__ = ["ArmConfig", "BusConfig", "DAMIAO_OT_VALUE_MIN_C", "REALTIME_PRIORITY"]

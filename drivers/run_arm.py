@@ -40,7 +40,7 @@ from drivers.arm import ArxR5  # noqa: E402
 from drivers.config import REALTIME_PRIORITY, ArmConfig, BusConfig  # noqa: E402
 from drivers.realtime import check_priority  # noqa: E402
 from drivers.errors import ConfigError, DriverError, SafetyViolation, SourceError  # noqa: E402
-from drivers.safety import FaultRule, SignalStop  # noqa: E402
+from drivers.safety import SignalStop  # noqa: E402
 from robots.arx_r5 import GRIPPER_STROKE_M, HOME_QPOS_RAD, JOINT_NAMES  # noqa: E402
 
 LOG = logging.getLogger("drivers.run_arm")
@@ -324,13 +324,13 @@ def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeResult:
     """Print the measured state at 2 Hz without sending torque (to ``out``, default stdout)."""
     out = sys.stdout if out is None else out
     end_s = time.monotonic() + seconds
-    while time.monotonic() < end_s:
+    while time.monotonic() < end_s and arm.stop_requested is None:
         s = arm.state()
         joints = " ".join(f"{n}={q:+.3f}" for n, q in zip(JOINT_NAMES, s.q_rad))
         errors = ",".join(sorted({c.name for c in s.motor_errors.values()}))
         print(f"{joints} gripper={s.gripper_width_m:.4f}m motors={errors}", file=out, flush=True)
-        time.sleep(0.5)
-    return EpisodeResult(mode="dry-run", bus=arm.bus.stats())
+        time.sleep(max(0.0, min(0.5, end_s - time.monotonic())))
+    return EpisodeResult(mode="dry-run", bus=arm.bus.stats(), stopped_by=arm.stop_requested)
 
 
 def run_episode(
@@ -347,8 +347,9 @@ def run_episode(
     t0 = time.monotonic()
     next_s = t0
     while time.monotonic() - t0 < run.max_seconds:
-        if arm.fault is not None:
-            reason = f"safety stop: {arm.fault.message}"
+        if arm.fault is not None or arm.stop_requested is not None:
+            fault = arm.fault
+            reason = f"safety stop: {fault.message if fault is not None else arm.stop_requested}"
             break
         obs = format_observation(obs_source, obs_config)
         if run.task is not None:
@@ -431,28 +432,49 @@ def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeRes
             camera.close()
         if sim is not None:
             sim.stop()
+            enabled = sorted(m for m, on in sim.motor_enabled().items() if on)
+            if enabled:
+                LOG.error("virtual motors still enabled at exit: %s", enabled)
+            else:
+                LOG.info("virtual motors at exit: all disabled")
 
 
 def _drive(run: RunConfig, config: ArmConfig, source: ActionSource | None, sim: Any, camera: Any, out) -> EpisodeResult:
-    with ArxR5(config) as arm:
-        with SignalStop(lambda name: arm.request_damping(f"{name} received", FaultRule.SIGNAL)):
-            if run.dry_run:
-                return dry_run(arm, run.max_seconds, out)
-            check_start_pose(arm, run.home)
-            if source is None:
-                return EpisodeResult(mode="home", q_rad=np.round(arm.state().q_rad, 3).tolist())
-            result = run_episode(run, arm, source, ArmObservationSource(arm, sim, camera), sim)
-            stats = arm.loop_stats()
-            periods = stats.periods_s if stats.periods_s.size else np.array([np.nan])
-            result.update(
-                loop_hz=round(1.0 / float(periods.mean()), 1),
-                loop_p99_period_error_ms=round(float(np.percentile(np.abs(periods - config.period_s), 99)) * 1e3, 3),
-                loop_cycles=stats.cycles,
-                missed_feedback_cycles=stats.missed_feedback_cycles,
-                fault=None if arm.fault is None else f"{arm.fault.rule.value}: {arm.fault.message}",
-                final_mode=arm.mode.value,
-            )
-            return result
+    """Start the arm, run, and close it, all under the signal handler.
+
+    SIGINT / SIGTERM are caught from before the first enable until after the final disable: during
+    start-up they abort it (damped, then disabled), while running they latch damping, and during the
+    shutdown damping they are ignored, so a second Ctrl-C cannot cut the shutdown short.
+    """
+    arm = ArxR5(config)
+    with SignalStop(lambda name: arm.request_stop(f"{name} received")):
+        try:
+            arm.start()
+            return _drive_started(run, config, arm, source, sim, camera, out)
+        finally:
+            arm.close()
+
+
+def _drive_started(
+    run: RunConfig, config: ArmConfig, arm: ArxR5, source: ActionSource | None, sim: Any, camera: Any, out
+) -> EpisodeResult:
+    if run.dry_run:
+        return dry_run(arm, run.max_seconds, out)
+    check_start_pose(arm, run.home)
+    if source is None:
+        return EpisodeResult(mode="home", q_rad=np.round(arm.state().q_rad, 3).tolist())
+    result = run_episode(run, arm, source, ArmObservationSource(arm, sim, camera), sim)
+    stats = arm.loop_stats()
+    periods = stats.periods_s if stats.periods_s.size else np.array([np.nan])
+    result.update(
+        loop_hz=round(1.0 / float(periods.mean()), 1),
+        loop_p99_period_error_ms=round(float(np.percentile(np.abs(periods - config.period_s), 99)) * 1e3, 3),
+        loop_cycles=stats.cycles,
+        missed_feedback_cycles=stats.missed_feedback_cycles,
+        fault=None if arm.fault is None else f"{arm.fault.rule.value}: {arm.fault.message}",
+        final_mode=arm.mode.value,
+    )
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,6 +40,10 @@ class FaultRule(enum.Enum):
     POSITION_LIMIT = "position_limit"
     COMMAND_ERROR = "command_error"
     REQUESTED = "requested"
+    INVALID_TARGET = "invalid_target"
+    POSITION_JUMP = "position_jump"
+    TEMPERATURE = "temperature"
+    CONTROL_THREAD = "control_thread"
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,38 @@ def limit_step(previous_rad: np.ndarray, target_rad: np.ndarray, max_step_rad: n
 def is_finite_target(target: np.ndarray) -> bool:
     """True when every element of a target is a finite number."""
     return bool(np.all(np.isfinite(np.asarray(target, dtype=float))))
+
+
+class InvalidTargetCounter:
+    """Decides when rejected (non-finite) targets become a fault.
+
+    A rejected target before the first valid one is a fault at once (the policy never produced a
+    usable action); after that, ``max_in_a_row`` consecutive rejections are.
+
+    Args:
+        max_in_a_row: Consecutive rejected targets that make a fault (>= 1).
+    """
+
+    def __init__(self, max_in_a_row: int) -> None:
+        if max_in_a_row < 1:
+            raise ConfigError(f"max rejected targets in a row must be >= 1, got {max_in_a_row}")
+        self.max_in_a_row = max_in_a_row
+        self.in_a_row = 0
+        self.seen_valid = False
+
+    def accept(self) -> None:
+        """Record a valid target."""
+        self.in_a_row = 0
+        self.seen_valid = True
+
+    def reject(self) -> str | None:
+        """Record a rejected target; return the fault's reason, or None while it is tolerated."""
+        self.in_a_row += 1
+        if not self.seen_valid:
+            return "non-finite target before the first valid one"
+        if self.in_a_row >= self.max_in_a_row:
+            return f"{self.in_a_row} non-finite targets in a row (limit {self.max_in_a_row})"
+        return None
 
 
 # -- watchdog ------------------------------------------------------------------------
@@ -211,6 +247,90 @@ class OverCurrentCounter:
         self._count = {motor_id: 0 for motor_id in self.limits_nm}
 
 
+class PositionJumpDetector:
+    """Flags a position reading that moved farther since the motor's previous reading than it can.
+
+    The allowed step between two readings ``dt`` apart is ``margin * v_max * (dt + period)``: the
+    extra period covers readings that arrive back to back after a delay in the receive path (each
+    reply still follows one command, one control period after the previous one).
+
+    Args:
+        v_max_rad_s: Motor id -> fastest plausible speed (rad/s), e.g. the motor's VMAX range.
+        period_s: Control period (s).
+        margin: Factor over v_max (> 1 leaves room for timing jitter).
+    """
+
+    def __init__(self, v_max_rad_s: Mapping[int, float], period_s: float, margin: float) -> None:
+        if not (period_s > 0 and margin >= 1.0):
+            raise ConfigError(f"position jump check needs period_s > 0 and margin >= 1, got {period_s}, {margin}")
+        self.v_max_rad_s = dict(v_max_rad_s)
+        self.period_s = period_s
+        self.margin = margin
+        self._last: dict[int, tuple[int, float, float]] = {}
+
+    def allowed_step_rad(self, motor_id: int, dt_s: float) -> float:
+        """Largest plausible change of ``motor_id``'s reading over ``dt_s`` (rad)."""
+        return self.margin * self.v_max_rad_s[motor_id] * (max(dt_s, 0.0) + self.period_s)
+
+    def update(self, readings: Mapping[int, tuple[int, float, float]]) -> dict[int, tuple[float, float]]:
+        """Add the newest readings; return the motors that jumped.
+
+        Args:
+            readings: Motor id -> (frame count, position (rad), arrival time (s)).
+
+        Returns:
+            Motor id -> (step (rad), allowed step (rad)) of each implausible new reading.
+        """
+        jumped = {}
+        for motor_id, (count, position, stamp) in readings.items():
+            previous = self._last.get(motor_id)
+            if previous is not None and previous[0] == count:
+                continue  # no new frame since the last cycle
+            self._last[motor_id] = (count, position, stamp)
+            if previous is None or motor_id not in self.v_max_rad_s:
+                continue
+            step = abs(position - previous[1])
+            allowed = self.allowed_step_rad(motor_id, stamp - previous[2])
+            if not step <= allowed:
+                jumped[motor_id] = (step, allowed)
+        return jumped
+
+
+class TemperatureMonitor:
+    """Warn, then damp, on the hotter of each motor's MOS and rotor temperatures.
+
+    Args:
+        warn_c: Temperature that logs a warning (deg C).
+        damp_c: Temperature that is a fault (deg C); must lie below the motor's own over-temperature line.
+    """
+
+    def __init__(self, warn_c: float, damp_c: float) -> None:
+        if not 0.0 < warn_c <= damp_c:
+            raise ConfigError(f"temperature lines need 0 < warn <= damp, got warn {warn_c} and damp {damp_c} deg C")
+        self.warn_c = warn_c
+        self.damp_c = damp_c
+        self._warned: set[int] = set()
+
+    def update(self, temps_c: Mapping[int, tuple[float, float]]) -> tuple[dict[int, float], dict[int, float]]:
+        """Add one set of (MOS, rotor) readings (deg C).
+
+        Returns:
+            (motors newly over the warning line, motors over the damping line), each motor id -> deg C.
+            A motor is reported as newly warm once, until it cools below the warning line.
+        """
+        new_warm, hot = {}, {}
+        for motor_id, (mos_c, rotor_c) in temps_c.items():
+            t = max(mos_c, rotor_c)
+            if t >= self.damp_c:
+                hot[motor_id] = t
+            if t >= self.warn_c and motor_id not in self._warned:
+                self._warned.add(motor_id)
+                new_warm[motor_id] = t
+            elif t < self.warn_c:
+                self._warned.discard(motor_id)
+        return new_warm, hot
+
+
 def joints_outside_limits(
     q_rad: np.ndarray, lower_rad: np.ndarray, upper_rad: np.ndarray, margin_rad: float
 ) -> list[int]:
@@ -280,7 +400,10 @@ class SignalStop:
 __all__ = [
     "Fault",
     "FaultRule",
+    "InvalidTargetCounter",
     "OverCurrentCounter",
+    "PositionJumpDetector",
+    "TemperatureMonitor",
     "SignalStop",
     "StaleFeedbackDetector",
     "Watchdog",

@@ -205,6 +205,8 @@ class _Motor:
     zero_offset_rad: float = 0.0
     torque_override_nm: float | None = None
     position_override_rad: float | None = None
+    temp_mos_c: int = 35
+    temp_rotor_c: int = 30
     feedback_drop_p: float = 0.0
     command_drop_p: float = 0.0
     history: _CommandHistory = field(default_factory=lambda: _CommandHistory(_HISTORY))
@@ -257,7 +259,10 @@ class VirtualArm:
         cfg = self.config
         ranges = ranges_for_motors(cfg.motor_models, cfg.model_ranges, cfg.range_overrides_by_id)
         actuators = self._setup_motor_actuators(ranges)
-        self._motors = {m: _Motor(m, ranges[m], actuators[m]) for m in ranges}
+        self._motors = {
+            m: _Motor(m, ranges[m], actuators[m], temp_mos_c=cfg.temp_mos_c, temp_rotor_c=cfg.temp_rotor_c)
+            for m in ranges
+        }
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -373,12 +378,13 @@ class VirtualArm:
         return self._thread
 
     def stop(self) -> None:
-        """Stop the thread and leave the bus (idempotent)."""
+        """Stop the thread, answer the frames already queued (a driver's last disable), leave the bus (idempotent)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
         if self._bus is not None:
+            self._drain()
             self._bus.shutdown()
             self._bus = None
         if self._renderers is not None:
@@ -435,6 +441,18 @@ class VirtualArm:
                 self._handle(message, time.monotonic())
             if time.monotonic() >= due_s + _MAX_DRAIN_S:
                 return
+
+    def _drain(self) -> None:
+        """Handle every frame still queued on the bus, without stepping the physics."""
+        while True:
+            try:
+                message = self._bus.recv(timeout=0.0)
+            except can.CanError:
+                return
+            if message is None:
+                return
+            with self._lock:
+                self._handle(message, time.monotonic())
 
     def _physics_step(self) -> None:
         now_s = time.monotonic()
@@ -547,8 +565,8 @@ class VirtualArm:
             position_rad=_clamp(position, r.p_max_rad),
             velocity_rad_s=_clamp(velocity, r.v_max_rad_s),
             torque_nm=_clamp(torque, r.t_max_nm),
-            temp_mos_c=self.config.temp_mos_c,
-            temp_rotor_c=self.config.temp_rotor_c,
+            temp_mos_c=motor.temp_mos_c,
+            temp_rotor_c=motor.temp_rotor_c,
         )
 
     def _reply(self, motor: _Motor) -> None:
@@ -724,6 +742,12 @@ class VirtualArm:
         with self._lock:
             for motor in self._select(motor_ids):
                 motor.position_override_rad = position_rad
+
+    def set_temperature(self, motor_ids: Iterable[int] | None, mos_c: int, rotor_c: int) -> None:
+        """Report these MOS and rotor temperatures (deg C, 0..255) for the given motors (all if None)."""
+        with self._lock:
+            for motor in self._select(motor_ids):
+                motor.temp_mos_c, motor.temp_rotor_c = int(mos_c), int(rotor_c)
 
     def inject_bus_off(self) -> None:
         """Put a bus-off error frame (SocketCAN error class) on the bus."""

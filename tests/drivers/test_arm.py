@@ -35,7 +35,9 @@ def test_start_refuses_when_every_position_reads_zero(channel, gravity_model):
         with pytest.raises(StartupError, match="every motor position reads 0"):
             arm.start()
         assert wait_for(lambda: not any(sim.motor_enabled().values()))  # left disabled
-        assert sim.stats().mit_frames == 0  # never commanded torque
+        # Damped before the disable, without stiffness or feed-forward computed from readings it refused.
+        commands = [c for m in ALL_MOTOR_IDS for _, c in sim.command_history(m)]
+        assert commands and all(c.kp == 0.0 and c.torque_nm == pytest.approx(0.0, abs=0.01) for c in commands)
 
 
 def test_start_refuses_a_motor_in_fault(channel, gravity_model):
@@ -216,7 +218,12 @@ def test_gripper_squeeze_on_an_object_is_capped_at_the_hold_torque(arm, sim):
         return abs(gripper_command() - open_rad) <= 1e-3
 
     assert drive_until_open()
-    sim.override_position_reading([8], 2.0)  # the fingers stop on an object at 2.0 rad
+    # The fingers stop on an object at 2.0 rad. The reading slides there (0.04 rad per step): a jump in one
+    # reading would be implausible (faster than the motor's VMAX) and trip the position-jump rule.
+    for position_rad in np.linspace(open_rad, 2.0, 60):
+        sim.override_position_reading([8], float(position_rad))
+        arm.set_target(HOME_QPOS_RAD, gripper_width_m=0.08)
+        time.sleep(0.004)
     drive(0.0, 0.5)
     hold_rad = 2.0 - 0.5 * 1.5 / arm.config.gripper_kp  # kp * (command - angle) = -0.75 N m
     assert gripper_command() == pytest.approx(hold_rad, abs=1e-3)

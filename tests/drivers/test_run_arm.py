@@ -150,6 +150,7 @@ def test_a_fault_latched_between_check_and_target_ends_the_episode_as_a_safety_s
         """Accepts two targets, then latches a fault inside set_target (the control thread's race)."""
 
         fault = None
+        stop_requested = None
         targets = 0
 
         def agent_pos(self):

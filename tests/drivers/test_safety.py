@@ -179,14 +179,35 @@ def test_non_finite_target_is_rejected_and_held(arm, sim, limits, caplog):
     assert "rejected non-finite target" in caplog.text
     time.sleep(0.05)
     np.testing.assert_allclose(sim.joint_positions(), before, atol=0.02)  # held
-    # Rejected targets do not feed the watchdog: a stream of NaNs ends in damping.
-    end = time.monotonic() + 0.6
-    while time.monotonic() < end and arm.fault is None:
-        arm.set_target(bad)
-        time.sleep(0.02)
-    assert arm.rejected_targets >= 3
-    assert_safe_state(arm, sim, FaultRule.WATCHDOG, caplog)
+    assert arm.fault is None  # two in a row are tolerated (max_rejected_targets = 3) ...
+    assert arm.set_target(HOME_QPOS_RAD) is True  # ... and a valid target resets the count
+    assert arm.set_target(bad) is False and arm.set_target(bad) is False
+    assert arm.fault is None
+    assert arm.set_target(bad) is False  # the third in a row is a fault
+    assert_safe_state(arm, sim, FaultRule.INVALID_TARGET, caplog)
+    assert "3 non-finite targets in a row (limit 3)" in arm.fault.message
+    assert arm.rejected_targets == 5
     finish(arm, sim, limits)
+
+
+def test_a_non_finite_target_before_the_first_valid_one_is_a_fault(arm, sim, limits, caplog):
+    assert arm.set_target(np.full(6, np.nan)) is False
+    assert_safe_state(arm, sim, FaultRule.INVALID_TARGET, caplog)
+    assert "before the first valid one" in arm.fault.message
+    finish(arm, sim, limits)
+
+
+def test_invalid_target_counter_rule():
+    counter = safety.InvalidTargetCounter(max_in_a_row=2)
+    assert counter.reject() == "non-finite target before the first valid one"
+    counter = safety.InvalidTargetCounter(max_in_a_row=2)
+    counter.accept()
+    assert counter.reject() is None
+    counter.accept()
+    assert counter.reject() is None
+    assert counter.reject() == "2 non-finite targets in a row (limit 2)"
+    with pytest.raises(ConfigError):
+        safety.InvalidTargetCounter(0)
 
 
 def test_watchdog_holds_then_damps(arm, sim, limits, caplog):
@@ -276,7 +297,7 @@ def test_bus_off_leads_to_damping(arm, sim, limits, caplog):
 def test_signal_leads_to_damping_then_disable(arm, sim, limits, caplog, sig):
     caplog.set_level(logging.INFO, logger="drivers.arm")
     stream(arm, HOME_QPOS_RAD, 0.1)
-    with safety.SignalStop(lambda name: arm.request_damping(f"{name} received", FaultRule.SIGNAL)):
+    with safety.SignalStop(lambda name: arm.request_stop(f"{name} received")):
         os.kill(os.getpid(), sig)
         assert_safe_state(arm, sim, FaultRule.SIGNAL, caplog)
     assert signal.Signals(sig).name in arm.fault.message
@@ -313,3 +334,58 @@ def test_fault_logging_goes_through_the_driver_logger(arm, sim, caplog):
     caplog.set_level(logging.ERROR, logger="drivers.arm")
     arm.request_damping("operator pressed stop")
     assert_safe_state(arm, sim, FaultRule.REQUESTED, caplog)
+
+
+# -- feedback plausibility -----------------------------------------------------------
+
+
+def test_position_jump_rule_allows_vmax_dt_with_margin():
+    detector = safety.PositionJumpDetector({2: 8.0}, period_s=0.002, margin=2.0)
+    assert detector.allowed_step_rad(2, 0.002) == pytest.approx(2.0 * 8.0 * 0.004)
+    assert detector.update({2: (1, 0.0, 10.000)}) == {}  # first reading: nothing to compare
+    assert detector.update({2: (2, 0.06, 10.002)}) == {}  # 0.06 rad <= 0.064 rad
+    assert detector.update({2: (2, 5.0, 10.002)}) == {}  # same frame (count) again: not a new reading
+    jumped = detector.update({2: (3, 0.2, 10.004)})  # 0.14 rad in 2 ms: 35 rad/s against VMAX 8
+    assert set(jumped) == {2} and jumped[2][0] == pytest.approx(0.14)
+    assert detector.update({2: (4, 0.7, 10.054)}) == {}  # 0.5 rad over 50 ms (10 rad/s) is within 2 x VMAX
+    with pytest.raises(ConfigError):
+        safety.PositionJumpDetector({2: 8.0}, period_s=0.002, margin=0.5)
+
+
+def test_temperature_rule_warns_once_then_damps():
+    monitor = safety.TemperatureMonitor(warn_c=65.0, damp_c=75.0)
+    assert monitor.update({1: (40, 35)}) == ({}, {})
+    assert monitor.update({1: (40, 66)}) == ({1: 66}, {})  # rotor over the warning line: reported once
+    assert monitor.update({1: (41, 67)}) == ({}, {})
+    assert monitor.update({1: (75, 60)}) == ({}, {1: 75})  # MOS at the damping line
+    monitor.update({1: (40, 40)})  # cooled down: warns again next time
+    assert monitor.update({1: (70, 40)})[0] == {1: 70}
+    with pytest.raises(ConfigError):
+        safety.TemperatureMonitor(warn_c=80.0, damp_c=70.0)
+
+
+def test_temperature_damping_line_must_stay_below_the_motors_own_protection():
+    with pytest.raises(ConfigError, match="temp_damp_c < 80.0"):
+        arm_config("x", temp_damp_c=85.0)
+
+
+def test_a_position_reading_that_jumps_inside_the_limits_leads_to_damping(arm, sim, limits, caplog):
+    stream(arm, HOME_QPOS_RAD, 0.1)
+    sim.override_position_reading([1], 2.5)  # joint1 "moves" 2.5 rad in one reading, still inside its limits
+    assert_safe_state(arm, sim, FaultRule.POSITION_JUMP, caplog, skip_motors=(1,))
+    assert arm.fault.motor_ids == (1,) and "1 (joint1): 2.50" in arm.fault.message
+    assert abs(sim.joint_positions()[0]) < 0.05  # the joint itself never moved
+    sim.override_position_reading([1], None)
+    finish(arm, sim, limits)
+
+
+def test_a_hot_motor_is_warned_about_then_damped(arm, sim, limits, caplog):
+    stream(arm, HOME_QPOS_RAD, 0.1)
+    sim.set_temperature([4], mos_c=50, rotor_c=68)  # over the 65 deg C warning line
+    stream(arm, HOME_QPOS_RAD, 0.1)
+    assert "motor 4 (joint3) at 68 deg C (MOS 50, rotor 68): above the warning line 65" in caplog.text
+    assert arm.fault is None
+    sim.set_temperature([4], mos_c=150, rotor_c=70)  # 150 deg C without an error code
+    assert_safe_state(arm, sim, FaultRule.TEMPERATURE, caplog)
+    assert arm.fault.motor_ids == (4,) and "4 (joint3): MOS 150 / rotor 70 deg C" in arm.fault.message
+    finish(arm, sim, limits)
