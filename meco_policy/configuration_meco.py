@@ -12,7 +12,8 @@ The tree::
     ├── flow         FlowMatchingConfig   y_r = (1-r) y + r eps, 1000 train timesteps, shift 5.0, Euler steps
     ├── read         ReadScheduleConfig   decayed g0 read edge, p(s) linear from p_start to p_end over S_decay
     ├── distill      DistillConfig        P_align, relations, action-aware weights (tau, eta), selected keyframes
-    └── loss         LossWeights          lambda_video, lambda_action, lambda_4d, alpha_geo, alpha_tem
+    ├── state_head   StateHeadConfig      training-only f0 -> cube poses head (simulator supervision, pruned)
+    └── loss         LossWeights          lambda_video, lambda_action, lambda_4d, alpha_geo, alpha_tem, lambda_state
 
 ``MecoConfig.create(preset, variant, **overrides)`` builds a preset (``tiny``, ``base``, ``paper``) with the flags
 of an ablation variant. ``to_dict``/``from_dict`` round-trip through JSON (checkpoints store ``config.json``).
@@ -330,6 +331,8 @@ class LossWeights:
         geo_denoise: Weight of the 4D expert's own flow-matching loss on g1, g2, gh, inside L_4d. The paper's
             total loss does not list it, but its "+4D expert" ablation row trains the 4D expert with no relation
             loss, which needs a denoising objective; 0 disables it.
+        state: lambda_state on the training-only state head's L1 loss (cube poses from the f0 tokens; not in
+            the paper: dense localisation supervision the simulator gives for free). 0 builds no head.
     """
 
     video: float = 1.0
@@ -338,11 +341,30 @@ class LossWeights:
     geo: float = 1.0
     tem: float = 1.0
     geo_denoise: float = 1.0
+    state: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             _check(value >= 0 and math.isfinite(value), f"loss.{f.name}: expected finite >= 0, got {value}")
+
+
+@dataclass
+class StateHeadConfig:
+    """Training-only head that reads the final-layer f0 video tokens and predicts the cube poses.
+
+    Like the 4D expert it exists only in training and is pruned at deployment; it is built when
+    ``loss.state`` > 0. Targets: `meco_policy.state_targets.state_head_targets` of the frame's
+    ``environment_state``.
+
+    Attributes:
+        hidden: Hidden width of its MLP.
+    """
+
+    hidden: int = 256
+
+    def __post_init__(self) -> None:
+        _check(self.hidden >= 1, f"state_head.hidden: expected >= 1, got {self.hidden}")
 
 
 @dataclass
@@ -359,6 +381,7 @@ class MecoConfig:
     flow: FlowMatchingConfig = field(default_factory=FlowMatchingConfig)
     read: ReadScheduleConfig = field(default_factory=ReadScheduleConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
+    state_head: StateHeadConfig = field(default_factory=StateHeadConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:

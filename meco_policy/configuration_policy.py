@@ -62,6 +62,8 @@ class TrainConfig:
         weight_decay: AdamW weight decay (the paper's 0.01).
         warmup_steps: linear warm-up before the cosine decay.
         grad_clip: max global gradient norm (the paper's 1.0).
+        ema_decay: decay of an exponential moving average of the weights, which checkpoints deploy and
+            evaluation uses (the raw weights travel in training_state.pt for --resume); 0 turns EMA off.
         seed: seeds data order, noise and parameter init.
         out: run folder; default `runs/<env>-<variant>-<preset>-s<seed>`.
         resume: continue the run in `out` from its latest checkpoint.
@@ -78,6 +80,8 @@ class TrainConfig:
         tokenizer_batch_size: frames per tokenizer step.
         device: "auto" (CUDA if available), "cpu" or "cuda".
         num_threads: torch CPU threads per process; 0 means cores / processes.
+        eval_episodes: closed-loop episodes the command line evaluates after training (seeds from
+            `EvalConfig.seed`, disjoint from the collection seeds); 0 skips it.
     """
 
     env: str = "MecoStackCubes-v0"
@@ -92,6 +96,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 100
     grad_clip: float = 1.0
+    ema_decay: float = 0.0
     seed: int = 0
     out: str | None = None
     resume: bool = False
@@ -104,6 +109,7 @@ class TrainConfig:
     tokenizer_batch_size: int = 16
     device: str = "auto"
     num_threads: int = 0
+    eval_episodes: int = 50
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes"):
@@ -111,6 +117,10 @@ class TrainConfig:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or self.grad_clip <= 0:
             raise ValueError(f"lr and grad_clip must be > 0, got lr={self.lr}, grad_clip={self.grad_clip}")
+        if self.eval_episodes < 0:
+            raise ValueError(f"eval_episodes: expected >= 0, got {self.eval_episodes}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay: expected in [0, 1), got {self.ema_decay}")
         if not 0.0 <= self.holdout_episodes < 1.0:
             raise ValueError(f"holdout_episodes: expected in [0, 1), got {self.holdout_episodes}")
         if self.time_budget_min is not None and self.time_budget_min <= 0:

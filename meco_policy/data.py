@@ -92,7 +92,9 @@ def window_tensors(
     key_idx = frames(np.asarray(keyframe_offsets, dtype=np.int64))  # (B, 4)
     act_idx = frames(np.arange(horizon, dtype=np.int64))  # (B, H)
     now = torch.from_numpy(first + t)  # (B,)
+    extra = {"cube_targets": cache.cube_targets[now]} if cache.cube_targets.shape[1] else {}  # (B, 15)
     return {
+        **extra,
         "video_latents": cache.latents[key_idx],  # (B, 4, N_patch, D_lat)
         "geometry_tokens": cache.geometry[key_idx],  # (B, 4, N_patch, D_geo)
         "geometry_valid": cache.geometry_valid[key_idx],  # (B, 4, N_patch)

@@ -31,6 +31,7 @@ from meco_policy.mask import token_mask
 from meco_policy.mot import MixtureOfTransformers, TimestepEmbedder
 from meco_policy.read_schedule import read_prob, sample_read_edge
 from meco_policy.slots import SlotLayout, action_segment_bounds, build_layout
+from meco_policy.state_targets import CUBE_FEATURE_DIM
 from meco_policy.tokenizer import patchify
 
 
@@ -46,6 +47,8 @@ class TrainBatch:
         state: (B, state_dim) normalised proprioception at step 0 (agent_pos).
         actions: (B, H, action_dim) normalised actions of steps 1..H.
         instruction_ids: (B, L) int64 word ids (``language.WordHashTokenizer``).
+        cube_targets: (B, 15) privileged cube features of frame f0 (`state_targets.state_head_targets`),
+            the state head's targets; None when the head is off.
     """
 
     video_latents: torch.Tensor
@@ -54,6 +57,7 @@ class TrainBatch:
     state: torch.Tensor
     actions: torch.Tensor
     instruction_ids: torch.Tensor
+    cube_targets: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:
@@ -74,6 +78,10 @@ def validate_batch(batch: TrainBatch, config: MecoConfig) -> None:
     expect_shape("state", tuple(batch.state.shape), (b, config.slots.state_dim))
     expect_shape("actions", tuple(batch.actions.shape), (b, config.slots.horizon, config.slots.action_dim))
     expect_shape("instruction_ids", tuple(batch.instruction_ids.shape), (b, None))
+    if config.loss.state > 0:
+        if batch.cube_targets is None:
+            raise ShapeError("cube_targets: required when loss.state > 0 (the state head is on)")
+        expect_shape("cube_targets", tuple(batch.cube_targets.shape), (b, CUBE_FEATURE_DIM))
     if config.variant.geo_expert:
         if batch.geometry_tokens is None or batch.geometry_valid is None:
             raise ShapeError(f"geometry_tokens/geometry_valid: required by variant {config.variant.name!r}")
@@ -160,6 +168,18 @@ class OutputHead(nn.Module):
         (B, 1, 2, width) modulation -> (B, T, out_dim)."""
         mod = self.head_modulation(cond.unsqueeze(1)) if mod is None else mod
         return self.proj(torch.addcmul(mod[:, :, 0], self.norm(x), mod[:, :, 1]))
+
+
+class StateHead(nn.Module):
+    """Training-only read-out: final-layer f0 video tokens (B, N, d_v) -> cube features (B, 15)."""
+
+    def __init__(self, n_patch: int, width: int, hidden: int, eps: float) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(width, eps=eps)
+        self.mlp = nn.Sequential(nn.Linear(n_patch * width, hidden), nn.GELU(), nn.Linear(hidden, CUBE_FEATURE_DIM))
+
+    def forward(self, f0_tokens: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.norm(f0_tokens).flatten(1))  # (B, N * d_v) -> (B, 15)
 
 
 def _param(*shape: int) -> nn.Parameter:
@@ -294,6 +314,9 @@ class MecoWAM(nn.Module):
         if v.geo_expert and (v.geo_loss or v.tem_loss):
             self.distill = RelationalDistillation(config.distill, t.geo_width, t.video_width, t.action_width,
                                                   v.action_aware, config.eta_effective)
+        self.state_head = None
+        if config.loss.state > 0:
+            self.state_head = StateHead(config.tokens_per_frame, t.video_width, config.state_head.hidden, t.norm_eps)
 
     @property
     def layout(self) -> SlotLayout:
@@ -340,6 +363,10 @@ class MecoWAM(nn.Module):
         l_action = flow_matching_loss(out.action_velocity, self.flow.target(clean_actions, eps_actions))
         parts = self._four_d_terms(batch, out, eps_geo)
         loss = total_loss(l_video, l_action, parts["loss_4d"], self.config.loss)
+        if self.state_head is not None:
+            pred = self.state_head(out.tokens["video"][:, :self.config.tokens_per_frame])
+            parts["loss_state"] = (pred - batch.cube_targets).abs().mean()
+            loss = loss + self.config.loss.state * parts["loss_state"]
         p = read_prob(step, self.config.read) if self.config.variant.read_edge else 0.0
         components = {"loss_video": l_video, "loss_action": l_action, **parts,
                       "read_edge": torch.tensor(float(gamma)), "read_prob": torch.tensor(p), "flow_time_mean": r.mean()}

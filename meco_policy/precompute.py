@@ -26,6 +26,7 @@ from safetensors.torch import load_file, save_file
 
 from meco_policy.checkpoint import atomic_write_json
 from meco_policy.errors import MecoPolicyError
+from meco_policy.state_targets import state_head_targets
 
 CACHE_DIR = ".cache"
 ENCODE_CHUNK = 64  # frames per encoder call; bounds peak memory on CPU
@@ -51,6 +52,8 @@ class FrameCache:
         geometry_valid: (F, N_patch) bool, False where the teacher has no valid geometry.
         agent_pos: (F, 7) float32 raw state (rad, m).
         action: (F, 7) float32 raw action (rad, m).
+        cube_targets: (F, 15) float32 privileged cube features (`state_targets.state_head_targets`), or
+            (F, 0) when an episode was recorded without ``obs/environment_state``.
         instruction_ids: (E, L) int64 tokenised instruction per episode.
         episode_start: (E,) int64 global frame index of each episode's step 0.
         episode_length: (E,) int64 steps per episode.
@@ -64,6 +67,7 @@ class FrameCache:
     geometry_valid: torch.Tensor
     agent_pos: torch.Tensor
     action: torch.Tensor
+    cube_targets: torch.Tensor
     instruction_ids: torch.Tensor
     episode_start: np.ndarray
     episode_length: np.ndarray
@@ -109,6 +113,8 @@ def _encode_episode(path: Path, camera: str, encode: EncodeFn, teacher: TeacherF
             "action": torch.from_numpy(f["action"][()].astype(np.float32)),
             "task": str(f.attrs["task"]),
             "episode_index": int(f.attrs["episode_index"]),
+            "cube_targets": (state_head_targets(f["obs/environment_state"][()])
+                             if "obs/environment_state" in f else None),
         }
         if teacher is not None:
             if f"obs/depth/{camera}" not in f:
@@ -139,7 +145,10 @@ def build_cache(
     """Encode every frame of the given episode files."""
     if not episode_files:
         raise CacheError("episode_files: expected at least one episode file")
-    eps = [_encode_episode(Path(p), camera, encode, teacher) for p in episode_files]
+    from tqdm import tqdm
+
+    eps = [_encode_episode(Path(p), camera, encode, teacher)
+           for p in tqdm(episode_files, desc="encode frames", unit="ep", mininterval=5)]
     lengths = np.array([e["latents"].shape[0] for e in eps], dtype=np.int64)
     ids = [torch.as_tensor(tokenize(e["task"]), dtype=torch.long).reshape(-1) for e in eps]
     width = max(len(i) for i in ids)
@@ -151,6 +160,8 @@ def build_cache(
         geometry_valid=torch.cat([e["geometry_valid"] for e in eps]),
         agent_pos=torch.cat([e["agent_pos"] for e in eps]),
         action=torch.cat([e["action"] for e in eps]),
+        cube_targets=(torch.zeros(int(lengths.sum()), 0) if any(e["cube_targets"] is None for e in eps)
+                      else torch.cat([e["cube_targets"] for e in eps])),
         instruction_ids=torch.stack(ids),
         episode_start=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
         episode_length=lengths,
@@ -160,7 +171,7 @@ def build_cache(
     )
 
 
-_TENSORS = ("latents", "geometry", "geometry_valid", "agent_pos", "action", "instruction_ids")
+_TENSORS = ("latents", "geometry", "geometry_valid", "agent_pos", "action", "cube_targets", "instruction_ids")
 
 
 def save_cache(cache: FrameCache, folder: Path) -> Path:
@@ -206,7 +217,7 @@ def get_or_build_cache(
     files = list_episodes(dataset_dir)
     if not files:
         raise CacheError(f"{dataset_dir}: no episode_*.h5 files")
-    key = cache_key(files, {**key_parts, "camera": camera, "teacher_on": teacher is not None})
+    key = cache_key(files, {**key_parts, "camera": camera, "teacher_on": teacher is not None, "cube_targets": 1})
     folder = Path(dataset_dir) / CACHE_DIR
     cache = load_cache(folder, key)
     if cache is None:

@@ -31,12 +31,11 @@ from torch import nn
 from tqdm import tqdm
 
 from meco_envs.dataset import LowDimEpisode
-from meco_envs.expert import cube_yaw
 from meco_envs.tasks import parse_stack_instruction
+from meco_policy.state_targets import CUBE_FEATURE_DIM, cube_features
 
 STATE_DIM = 7
-CUBE_FEATURES = 5
-FEATURE_DIM = STATE_DIM + 3 * CUBE_FEATURES
+FEATURE_DIM = STATE_DIM + CUBE_FEATURE_DIM
 ACTION_DIM = 7
 
 
@@ -85,13 +84,7 @@ def role_order(task: str, instruction: str) -> tuple[int, int, int]:
 
 def privileged_features(agent_pos: np.ndarray, environment_state: np.ndarray, order: Sequence[int]) -> np.ndarray:
     """Feature vectors (..., 22) from agent_pos (..., 7) and environment_state (..., 24)."""
-    cubes = np.asarray(environment_state, dtype=np.float64).reshape(*np.shape(agent_pos)[:-1], 3, 8)
-    parts = [np.asarray(agent_pos, dtype=np.float64)]
-    for k in order:
-        quat = cubes[..., k, 3:7].reshape(-1, 4)
-        yaw = np.array([cube_yaw(q) for q in quat]).reshape(cubes.shape[:-2])
-        parts += [cubes[..., k, :3], np.sin(4 * yaw)[..., None], np.cos(4 * yaw)[..., None]]
-    return np.concatenate(parts, axis=-1).astype(np.float32)
+    return np.concatenate([np.asarray(agent_pos, dtype=np.float32), cube_features(environment_state, order)], axis=-1)
 
 
 def _chunks(actions: np.ndarray, horizon: int) -> np.ndarray:

@@ -22,6 +22,7 @@ from typing import Iterable, Sequence
 
 START_MARK = "<!-- meco-results:start -->"
 END_MARK = "<!-- meco-results:end -->"
+LEARNABILITY_MARKS = ("<!-- meco-learnability:start -->", "<!-- meco-learnability:end -->")
 
 
 def read_metrics(path: Path) -> list[dict]:
@@ -210,32 +211,67 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
     return "\n".join(parts)
 
 
-def replace_block(text: str, block: str) -> str:
-    """Replace the marked results block in `text` (append it when the markers are absent)."""
-    body = f"{START_MARK}\n{block.rstrip()}\n{END_MARK}"
-    if START_MARK in text and END_MARK in text:
-        head, rest = text.split(START_MARK, 1)
-        _, tail = rest.split(END_MARK, 1)
+def learnability_table(docs: Sequence[dict]) -> str:
+    """The ladder of `benchmarks/learnability.py`: expert and privileged baseline per env id and data size."""
+    lines = ["| env id | policy | demos | data noise | SR % | PR % | CR | train steps | train min |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for doc in docs:
+        for name, row in doc["rows"].items():
+            policy = "expert" if name == "expert" else "privileged MLP"
+            steps = "--" if row.get("train_steps") is None else str(row["train_steps"])
+            minutes = "--" if row.get("train_s") is None else f"{row['train_s'] / 60:.1f}"
+            demos = "--" if row.get("demos") is None else str(row["demos"])
+            noise = "--" if name == "expert" else f"{row.get('noise', 0.0):g}"
+            lines.append(f"| {doc['env_id']} | {policy} | {demos} | {noise} | {row['success_rate']:.0f} | "
+                         f"{row['progress_rate']:.0f} | {row['corrections']:.2f} | {steps} | {minutes} |")
+    n = sorted({doc["episodes"] for doc in docs})
+    seeds = sorted({tuple(doc["eval_seeds"]) for doc in docs})
+    lines += ["", f"{'/'.join(map(str, n))} held-out episodes per row, seeds {seeds[0][0]}..{seeds[0][1]} "
+              "(the data's seeds start at 0)."]
+    return "\n".join(lines)
+
+
+def replace_block(text: str, block: str, marks: tuple[str, str] = (START_MARK, END_MARK)) -> str:
+    """Replace the block between `marks` in `text` (append it when the markers are absent)."""
+    start, end = marks
+    body = f"{start}\n{block.rstrip()}\n{end}"
+    if start in text and end in text:
+        head, rest = text.split(start, 1)
+        _, tail = rest.split(end, 1)
         return head + body + tail
     return text.rstrip() + "\n\n" + body + "\n"
 
 
 def main(argv: Sequence[str] | None = None) -> str:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.report", description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", nargs="+", required=True, help="run folders with eval/<env>/results.json")
+    parser.add_argument("--runs", nargs="*", default=(), help="run folders with eval/<env>/results.json")
+    parser.add_argument("--learnability", nargs="*", default=(),
+                        help="JSON files of benchmarks/learnability.py (their table goes in its own README block)")
     parser.add_argument("--ablation", default=None, help="ablation results.json from meco_policy.ablate")
     parser.add_argument("--depth-probe", default=None, help="results.json from meco_policy.depth_probe")
     parser.add_argument("--can-replay", nargs="*", default=(), help="JSON files from benchmarks/can_replay_parity.py")
     parser.add_argument("--readme", default=None, help="markdown file whose marked block is replaced")
     parser.add_argument("--out", default=None, help="also write the report to this markdown file")
     args = parser.parse_args(argv)
-    report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe, args.can_replay)
-    print(report)
-    if args.out:
-        Path(args.out).write_text(report + "\n")
+    if not args.runs and not args.learnability:
+        parser.error("give --runs and/or --learnability")
+    report = ""
+    if args.runs:
+        report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe, args.can_replay)
+        print(report)
+        if args.out:
+            Path(args.out).write_text(report + "\n")
+    if args.learnability:
+        ladder = learnability_table([json.loads(Path(p).read_text()) for p in args.learnability])
+        print(ladder)
     if args.readme:
         path = Path(args.readme)
-        path.write_text(replace_block(path.read_text() if path.is_file() else "", report))
+        text = path.read_text() if path.is_file() else ""
+        if args.runs:
+            text = replace_block(text, report)
+        if args.learnability:
+            text = replace_block(text, ladder, LEARNABILITY_MARKS)
+        path.write_text(text)
     return report
 
 

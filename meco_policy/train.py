@@ -38,7 +38,7 @@ import torch
 import torch.distributed as dist
 
 from meco_policy import checkpoint as ckpt_io
-from meco_policy.configuration_policy import PolicyConfig, TrainConfig, add_dataclass_args, from_namespace
+from meco_policy.configuration_policy import EvalConfig, PolicyConfig, TrainConfig, add_dataclass_args, from_namespace
 from meco_policy.data import ShardedSampler, WindowIndex, make_batch, split_episodes, window_index
 from meco_policy.normalization import Normalizer
 from meco_policy.precompute import FrameCache
@@ -190,6 +190,8 @@ class TrainResult:
     stopped_early: bool
     elapsed_s: float
     model: torch.nn.Module = dataclasses.field(repr=False, compare=False, default=None)
+    interrupted: bool = False
+    """Stopped by SIGINT/SIGTERM (not by the step count or the time budget)."""
 
 
 class _StopFlag:
@@ -258,6 +260,12 @@ class _Session:
     train_index: WindowIndex
     start_step: int
     elapsed_s: float
+    ema: torch.nn.Module | None = None
+
+
+def _deployable_weights(s: "_Session") -> dict[str, torch.Tensor]:
+    """The weights a checkpoint deploys: the EMA copy when EMA is on, else the raw model's."""
+    return (s.ema.module if s.ema is not None else s.model).state_dict()
 
 
 def _save(s: _Session, step: int, elapsed_s: float) -> Path:
@@ -270,7 +278,10 @@ def _save(s: _Session, step: int, elapsed_s: float) -> Path:
             "optimizer": s.optimizer.state_dict(), "scheduler": s.scheduler.state_dict(),
             "sampler": s.sampler.state_dict(),
         }
-        ckpt_io.save_checkpoint(path, s.model.state_dict(), checkpoint_config(s.assets, s.cfg, step),
+        if s.ema is not None:  # model.safetensors holds the EMA weights; resume needs the raw ones too
+            state["raw_model"] = {k: v.detach().cpu() for k, v in s.model.state_dict().items()}
+            state["ema_updates"] = int(s.ema.n_averaged)
+        ckpt_io.save_checkpoint(path, _deployable_weights(s), checkpoint_config(s.assets, s.cfg, step),
                                 s.assets.normalizer.to_dict(), training_state=state,
                                 extra_files=s.assets.extra_files())
         ckpt_io.set_latest(s.run_dir, path)
@@ -286,7 +297,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     metrics = MetricsLog(s.run_dir / METRICS_FILE, s.start_step if cfg.resume else None) if info.is_main else None
     bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True)
     t_start, window_t, window_logs = time.monotonic(), time.monotonic(), []
-    step, loss_value, stopped, path = s.start_step, float("nan"), False, None
+    step, loss_value, stopped, path, interrupted = s.start_step, float("nan"), False, None, False
     budget_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
     with _StopFlag() as flag:
         while step < cfg.steps:
@@ -299,6 +310,8 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
             grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
             s.optimizer.step()
             s.scheduler.step()
+            if s.ema is not None:
+                s.ema.update_parameters(s.model)
             step += 1
             loss_value = float(loss.detach())
             window_logs.append({**logs, "loss": loss_value, "grad_norm": float(grad_norm)})
@@ -317,7 +330,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
             if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
                 path = _save(s, step, elapsed)
             if stop:
-                stopped = True
+                stopped, interrupted = True, flag.set
                 break
     bar.close()
     if path is None:  # nothing left to train (resumed a finished run): point at the latest checkpoint
@@ -327,7 +340,8 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
         from meco_policy.report import plot_loss_curve
 
         plot_loss_curve(s.run_dir / METRICS_FILE, s.run_dir / CURVE_FILE)
-    return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed, s.model)
+    return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed,
+                       s.ema.module if s.ema is not None else s.model, interrupted)
 
 
 # ------------------------------------------------------------------------------------------ setup
@@ -384,6 +398,10 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     _barrier(info)
     tok_dir = precompute.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
     cache = precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
+    if model_cfg.loss.state > 0 and cache.cube_targets.shape[1] == 0:
+        raise precompute.CacheError(
+            f"{dataset}: the state head (loss.state > 0) needs obs/environment_state, which some episodes lack; "
+            "re-collect with `python -m meco_envs.collect` or set loss.state to 0")
     train_eps, held_eps = split_episodes(cache.num_episodes, cfg.holdout_episodes, cfg.seed)
     rows = np.concatenate([np.arange(cache.episode_start[e], cache.episode_start[e] + cache.episode_length[e])
                            for e in train_eps])
@@ -413,7 +431,7 @@ def model_step(model: torch.nn.Module, batch, step: int) -> tuple[torch.Tensor, 
 
 
 def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
-    fixed = ("preset", "variant", "model_overrides", "batch_size", "seed", "dataset", "env", "lr",
+    fixed = ("preset", "variant", "model_overrides", "batch_size", "seed", "dataset", "env", "lr", "ema_decay",
              "weight_decay", "warmup_steps", "holdout_episodes")
     changed = [f"{k}: checkpoint {saved.get(k)!r} vs now {getattr(cfg, k)!r}" for k in fixed
                if saved.get(k) != getattr(cfg, k)]
@@ -438,9 +456,20 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
     sampler = ShardedSampler(len(train_index), cfg.batch_size, cfg.seed, info.rank, info.world_size)
     seed_process(cfg.seed, info.rank)
     start_step, elapsed = 0, 0.0
+    ema = None
+    if cfg.ema_decay > 0:
+        ema = torch.optim.swa_utils.AveragedModel(
+            model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
     if resume is not None:
         ts = resume.training_state
-        ckpt_io.load_weights_strict(model, resume.state_dict, str(resume.path))
+        if ema is not None:
+            if "raw_model" not in ts:
+                raise ckpt_io.CheckpointMismatch(f"{resume.path}: saved without EMA; resume with --ema-decay 0")
+            ckpt_io.load_weights_strict(ema.module, resume.state_dict, str(resume.path))
+            ema.n_averaged.fill_(int(ts["ema_updates"]))
+            ckpt_io.load_weights_strict(model, ts["raw_model"], f"{resume.path} (raw weights)")
+        else:
+            ckpt_io.load_weights_strict(model, resume.state_dict, str(resume.path))
         optimizer.load_state_dict(ts["optimizer"])
         scheduler.load_state_dict(ts["scheduler"])
         sampler.load_state_dict(ts["sampler"])
@@ -458,7 +487,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
         run_dir.mkdir(parents=True, exist_ok=True)
         ckpt_io.atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
     return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, sampler, train_index,
-                    start_step, elapsed)
+                    start_step, elapsed, ema)
 
 
 def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
@@ -479,10 +508,16 @@ def main(argv: Sequence[str] | None = None) -> TrainResult:
     add_dataclass_args(parser, TrainConfig)
     cfg = from_namespace(TrainConfig, parser.parse_args(argv))
     try:
-        return train(cfg)
+        result = train(cfg)
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
+    if cfg.eval_episodes > 0 and not result.interrupted and int(os.environ.get("RANK", "0")) == 0:
+        from meco_policy.evaluate import evaluate
+
+        evaluate(EvalConfig(ckpt=str(result.run_dir), env=cfg.env, episodes=cfg.eval_episodes,
+                            workers=max(1, min(2, os.cpu_count() or 1))))
+    return result
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ def test_lr_schedule_warms_up_then_decays_to_zero():
 
 def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
     result = main(["--dataset", str(dataset), "--out", str(tmp_path / "run"), "--steps", "12", "--batch-size", "4",
-                   "--log-every", "3", "--ckpt-every", "6", "--tokenizer-steps", "4", "--num-threads", "1",
+                   "--log-every", "3", "--ckpt-every", "6", "--eval-episodes", "0", "--tokenizer-steps", "4", "--num-threads", "1",
                    "--model-overrides", small_train_config(dataset, tmp_path).model_overrides])
     run = tmp_path / "run"
     assert result.steps_done == 12 and result.checkpoint.name == "step_000012"
