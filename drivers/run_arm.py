@@ -27,6 +27,7 @@ os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")  # one clear error line inste
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import uuid  # noqa: E402
@@ -51,6 +52,11 @@ EXIT_SAFETY_STOP = 3
 SCRIPTED_PREFIX = "scripted:"
 HOME_SPEED_RAD_S = 0.3
 MAX_START_DISTANCE_FROM_HOME_RAD = 0.3
+HZ_RANGE = (2.0, 100.0)
+"""--hz bounds: at 1 Hz the 1 s target watchdog damps between two targets; above 100 Hz the loop (render,
+observation, policy) cannot keep up (``--hz 1e6`` ran at about 145 Hz with a scripted policy)."""
+MAX_SECONDS_RANGE = (0.1, 3600.0)
+"""--max-seconds bounds (s): one episode; longer runs are several --episodes."""
 SIM_MOTOR_TIMEOUT_S = 1.0
 SIM_FEEDBACK_TIMEOUT_S = 0.25
 """Under ``--can sim`` the motors are threads of this process: when the shared CPU starves them, their
@@ -255,8 +261,32 @@ class EpisodeResult(dict):
     """Summary of one episode (printed as ``key: value`` lines)."""
 
 
+def bounded_float(lo: float, hi: float, why: str):
+    """An argparse type: a finite float > 0 in [lo, hi]; errors name the value, the range and ``why``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number in [{lo:g}, {hi:g}], got {text!r}") from None
+        if not math.isfinite(value) or value <= 0:
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0 in [{lo:g}, {hi:g}], got {text}")
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value:g} is outside [{lo:g}, {hi:g}]: {why}")
+        return value
+
+    return parse
+
+
+class _OneLineErrorParser(argparse.ArgumentParser):
+    """Usage errors are one line on stderr (no usage block), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_ERROR, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m drivers.run_arm", description=__doc__.split("\n\n")[0])
+    parser = _OneLineErrorParser(prog="python -m drivers.run_arm", description=__doc__.split("\n\n")[0])
     parser.add_argument("--can", default="can0", help="CAN channel (e.g. can0), or 'sim' for the virtual arm")
     parser.add_argument("--interface", default="socketcan", help="python-can interface for a real bus")
     parser.add_argument("--bitrate", type=int, default=1_000_000)
@@ -269,8 +299,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--episodes", type=int, default=1, help="sim: episodes with seeds seed, seed+1, ...")
     parser.add_argument("--results-json", type=Path, default=None,
                         help="also write the episodes' summaries and success rate to this JSON file")
-    parser.add_argument("--hz", type=float, default=10.0, help="policy rate (Hz); the envs run at 10 Hz")
-    parser.add_argument("--max-seconds", type=float, default=30.0)
+    parser.add_argument(
+        "--hz", default=10.0, help="policy rate (Hz); the envs run at 10 Hz",
+        type=bounded_float(*HZ_RANGE, "at 1 Hz the 1 s target watchdog damps between targets, above 100 Hz "
+                                      "the render-and-infer loop cannot keep up"),
+    )
+    parser.add_argument(
+        "--max-seconds", default=30.0, help="length of one episode (s)",
+        type=bounded_float(*MAX_SECONDS_RANGE, "one episode is at most an hour; use --episodes for longer runs"),
+    )
     parser.add_argument("--dry-run", action="store_true", help="read and print state; motors stay disabled")
     parser.add_argument("--home", action="store_true", help="move slowly to the home pose first")
     parser.add_argument("--obs-type", default="pixels_agent_pos")
@@ -286,9 +323,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
-    ns = build_parser().parse_args(argv)
-    if not ns.hz > 0 or not ns.max_seconds > 0:
-        raise ConfigError(f"--hz and --max-seconds must be > 0, got {ns.hz} and {ns.max_seconds}")
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    watchdog_damp_s = ns.watchdog_damp_s if ns.watchdog_damp_s is not None else ArmConfig.watchdog_damp_s
+    if 1.0 / ns.hz >= watchdog_damp_s:
+        parser.error(
+            f"argument --hz: a period of {1.0 / ns.hz:g} s is not below the target watchdog's {watchdog_damp_s:g} s "
+            "(the arm would damp between two targets); raise --hz or --watchdog-damp-s"
+        )
     if ns.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {ns.episodes}")
     rt_priority = ns.rt_priority or None
@@ -345,8 +387,9 @@ def run_episode(
     source.reset()
     steps, reason = 0, "max-seconds"
     t0 = time.monotonic()
+    end_s = t0 + run.max_seconds
     next_s = t0
-    while time.monotonic() - t0 < run.max_seconds:
+    while time.monotonic() < end_s:
         if arm.fault is not None or arm.stop_requested is not None:
             fault = arm.fault
             reason = f"safety stop: {fault.message if fault is not None else arm.stop_requested}"
@@ -372,13 +415,47 @@ def run_episode(
             reason = "task success"
             break
         next_s += period_s
-        time.sleep(max(0.0, next_s - time.monotonic()))
+        time.sleep(max(0.0, min(next_s, end_s) - time.monotonic()))  # never sleep past --max-seconds
     metrics = sim.task_metrics() if sim is not None else None
     return EpisodeResult(
         mode="policy", steps=steps, seconds=round(time.monotonic() - t0, 2), end=reason,
         success=None if metrics is None else metrics.is_success,
         progress=None if metrics is None else metrics.progress,
     )
+
+
+def dummy_observation(run: RunConfig) -> dict[str, Any]:
+    """An observation of the run's type, with zero images and the home pose: for the policy's warm-up."""
+    from gymnasium import spaces
+    from meco_envs.observations import ObsConfig, observation_space
+    from meco_envs.tasks import INSTRUCTIONS
+
+    def zeros(space: spaces.Space) -> Any:
+        if isinstance(space, spaces.Dict):
+            return {key: zeros(sub) for key, sub in space.spaces.items()}
+        return np.clip(np.zeros(space.shape), space.low, space.high).astype(space.dtype)
+
+    obs = zeros(observation_space(ObsConfig(run.obs_type, run.cameras, run.image_size, run.image_size)))
+    obs["agent_pos"] = np.append(HOME_QPOS_RAD, 0.5 * GRIPPER_STROKE_M).astype(np.float32)
+    if run.task is not None:
+        obs["task"] = INSTRUCTIONS[run.task]
+    return obs
+
+
+def warm_up(source: ActionSource, run: RunConfig) -> float:
+    """One full inference on a dummy observation before any motor is enabled (tracing, caches).
+
+    Returns:
+        Wall time of that call (s).
+    """
+    obs = dummy_observation(run)
+    source.reset()
+    t0 = time.monotonic()
+    source.select_action(obs)
+    seconds = time.monotonic() - t0
+    source.reset()
+    LOG.info("policy warm-up: %.2f s (before the motors are enabled)", seconds)
+    return seconds
 
 
 def check_start_pose(arm: ArxR5, home_first: bool) -> None:
@@ -422,7 +499,6 @@ def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeRes
             # nothing for 1 s, most likely starved by the physics thread catching up after falling behind.
             sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized,
                                               seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S))
-            sim.start()
         needs_camera = source is not None and "pixels" in run.obs_type
         if needs_camera and (run.camera is not None or sim is None):
             camera = OpenCvCamera(0 if run.camera is None else run.camera)
@@ -447,6 +523,13 @@ def _drive(run: RunConfig, config: ArmConfig, source: ActionSource | None, sim: 
     shutdown damping they are ignored, so a second Ctrl-C cannot cut the shutdown short.
     """
     arm = ArxR5(config)
+    if sim is not None and source is not None and "pixels" in run.obs_type:
+        for name in run.cameras:  # the first render creates the GL context: not inside the first policy period
+            sim.render(name, run.image_size, run.image_size)
+    if sim is not None:
+        # Started only now: the unpowered virtual arm slumps under gravity (as a real one would), and a start
+        # caught mid-fall can trip the ramp's 0.2 rad guard; loading the gravity model above takes a while.
+        sim.start()
     with SignalStop(lambda name: arm.request_stop(f"{name} received")):
         try:
             arm.start()
@@ -506,6 +589,9 @@ def main(argv: list[str] | None = None) -> int:
 def run_episodes(run: RunConfig) -> list[EpisodeResult]:
     """Run ``run.episodes`` episodes (seeds seed, seed+1, ...) and print each summary."""
     source = prepare_source(run)
+    warmup_s = None if source is None else round(warm_up(source, run), 3)
+    if warmup_s is not None:
+        print(f"policy_warmup_s: {warmup_s}")
     results = []
     for i in range(run.episodes):
         result = execute(replace(run, seed=run.seed + i), source)
@@ -516,18 +602,32 @@ def run_episodes(run: RunConfig) -> list[EpisodeResult]:
             print(f"{key}: {value}")
     successes = sum(bool(r.get("success")) for r in results)
     if run.episodes > 1:
-        print(f"success_rate: {successes / run.episodes:.3f} ({successes}/{run.episodes})")
+        if _has_task_metric(results):
+            print(f"success_rate: {successes / run.episodes:.3f} ({successes}/{run.episodes})")
+        else:
+            print("success_rate: None (no task metric: run with --task under --can sim)")
     if run.results_json is not None:
-        write_results_json(run, results, successes)
+        write_results_json(run, results, successes, warmup_s)
     return results
 
 
-def write_results_json(run: RunConfig, results: list[EpisodeResult], successes: int) -> None:
-    """Episode summaries and success rate (percent, like meco_policy.evaluate), written atomically."""
+def _has_task_metric(results: list[EpisodeResult]) -> bool:
+    return any(r.get("success") is not None for r in results)
+
+
+def write_results_json(
+    run: RunConfig, results: list[EpisodeResult], successes: int, warmup_s: float | None = None
+) -> None:
+    """Episode summaries and success rate (percent, like meco_policy.evaluate), written atomically.
+
+    Fields that do not apply to the run are null: ``success_rate`` when no episode has a task metric
+    (no ``--task``, or hardware), ``policy_warmup_s`` without a policy.
+    """
     doc = {
         "path": "can_sim" if run.can == "sim" else f"can:{run.can}", "policy": run.policy, "task": run.task,
         "randomized": run.randomized, "seed": run.seed, "hz": run.hz, "max_seconds": run.max_seconds,
-        "success_rate": 100.0 * successes / len(results), "episodes": [dict(r) for r in results],
+        "success_rate": 100.0 * successes / len(results) if _has_task_metric(results) else None,
+        "policy_warmup_s": warmup_s, "episodes": [dict(r) for r in results],
     }
     path = run.results_json
     path.parent.mkdir(parents=True, exist_ok=True)

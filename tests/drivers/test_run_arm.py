@@ -63,9 +63,9 @@ def test_run_dir_goes_through_load_policy_with_env_observations(tmp_path, monkey
     policy = RecordingPolicy()
     seen = []
     monkeypatch.setattr(meco_policy, "load_policy", lambda path: seen.append(path) or policy)
-    code = run_arm.main(["--can", "sim", "--policy", str(tmp_path), "--task", "sort", "--max-seconds", "1.0", *FAST])
+    code = run_arm.main(["--can", "sim", "--policy", str(tmp_path), "--task", "sort", "--max-seconds", "1.5", *FAST])
     assert code == 0, capsys.readouterr().err
-    assert seen == [tmp_path] and policy.resets == 1 and len(policy.observations) >= 5
+    assert seen == [tmp_path] and policy.resets == 3 and len(policy.observations) >= 5  # warm-up: 2 resets
     obs = policy.observations[-1]
     from meco_envs.tasks import INSTRUCTIONS
 
@@ -90,7 +90,6 @@ def test_dry_run_prints_state(capsys):
         (["--can", "can9", "--dry-run"], "cannot open CAN interface 'socketcan' channel 'can9'"),
         (["--can", "sim", "--policy", "scripted:home-wave", "--camera", "9"], "cannot open camera 9"),
         (["--can", "sim"], "nothing to do: give --policy"),
-        (["--can", "sim", "--policy", "scripted:home-wave", "--hz", "0"], "--hz and --max-seconds must be > 0"),
     ],
 )
 def test_expected_failures_give_one_clear_line_and_exit_2(argv, message, capsys):
@@ -192,3 +191,129 @@ def test_rt_priority_flag_reaches_the_driver_threads_and_is_checked():
     assert config.control_priority is None and config.bus.receive_priority is None
     with pytest.raises(ConfigError, match="--rt-priority"):
         parse_args(["--can", "sim", "--rt-priority", "120"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--hz", "inf"], "argument --hz: must be a finite number > 0 in [2, 100], got inf"),
+        (["--hz", "nan"], "argument --hz: must be a finite number > 0 in [2, 100], got nan"),
+        (["--hz", "0"], "argument --hz: must be a finite number > 0"),
+        (["--hz", "-3"], "argument --hz: must be a finite number > 0"),
+        (["--hz", "0.01"], "argument --hz: 0.01 is outside [2, 100]: at 1 Hz the 1 s target watchdog"),
+        (["--hz", "1e6"], "argument --hz: 1e+06 is outside [2, 100]"),
+        (["--hz", "ten"], "argument --hz: expected a number in [2, 100], got 'ten'"),
+        (["--max-seconds", "inf"], "argument --max-seconds: must be a finite number > 0 in [0.1, 3600]"),
+        (["--max-seconds", "0"], "argument --max-seconds: must be a finite number > 0"),
+        (["--max-seconds", "1e9"], "argument --max-seconds: 1e+09 is outside [0.1, 3600]: one episode"),
+        (["--hz", "4", "--watchdog-damp-s", "0.2"], "a period of 0.25 s is not below the target watchdog's 0.2 s"),
+    ],
+)
+def test_hz_and_max_seconds_are_validated_with_one_line_errors(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        run_arm.main(["--can", "sim", "--policy", "scripted:home-wave", *argv])
+    assert exit_info.value.code == run_arm.EXIT_ERROR
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "usage" not in err, err
+
+
+def test_max_seconds_is_honoured_within_one_policy_period(tmp_path, capsys):
+    path = tmp_path / "hold.npy"
+    np.save(path, np.tile(np.append(HOME_QPOS_RAD, 0.05), (40, 1)).astype(np.float32))  # 20 s at 2 Hz
+    assert run_arm.main(["--can", "sim", "--trajectory", str(path), "--hz", "2", "--max-seconds", "0.7", *FAST]) == 0
+    out = dict(line.split(": ", 1) for line in capsys.readouterr().out.strip().splitlines())
+    # Targets at 0 s and 0.5 s (one, when the first render is slow), then the episode ends at 0.7 s, not at 1.0 s:
+    # the last sleep stops at --max-seconds.
+    assert out["end"] == "max-seconds" and out["steps"] in ("1", "2")
+    assert 0.7 <= float(out["seconds"]) < 0.95
+
+
+class NanPolicy(RecordingPolicy):
+    """A diverged checkpoint: every action is NaN."""
+
+    def select_action(self, obs):
+        super().select_action(obs)
+        return np.full(7, np.nan, dtype=np.float32)
+
+
+def test_a_policy_that_returns_nan_is_a_safety_stop(tmp_path, monkeypatch, capsys):
+    import meco_policy
+
+    policy = NanPolicy()
+    monkeypatch.setattr(meco_policy, "load_policy", lambda path: policy)
+    results = tmp_path / "nan.json"
+    argv = ["--can", "sim", "--policy", str(tmp_path), "--max-seconds", "5", "--results-json", str(results), *FAST]
+    assert run_arm.main(argv) == run_arm.EXIT_SAFETY_STOP
+    episode = json.loads(results.read_text())["episodes"][0]
+    assert episode["fault"].startswith("invalid_target: non-finite target before the first valid one")
+    assert episode["end"].startswith("safety stop: non-finite target") and episode["final_mode"] == "damping"
+    assert episode["steps"] <= 1  # stopped at the first NaN, not after the 1 s watchdog
+
+
+class ExplodingPolicy(RecordingPolicy):
+    """Raises from inside the control loop on its fourth call (warm-up is the first)."""
+
+    def select_action(self, obs):
+        if len(self.observations) == 3:
+            raise RuntimeError("CUDA error: an illegal memory access")
+        return super().select_action(obs)
+
+
+def test_a_policy_exception_ends_damped_then_disabled(tmp_path, monkeypatch):
+    import meco_policy
+    from drivers import virtual_arm
+
+    sims = []
+
+    class RecordedArm(virtual_arm.VirtualArm):
+        def __init__(self, config):
+            super().__init__(config)
+            sims.append(self)
+
+    monkeypatch.setattr(meco_policy, "load_policy", lambda path: ExplodingPolicy())
+    monkeypatch.setattr(virtual_arm, "VirtualArm", RecordedArm)
+    with pytest.raises(RuntimeError, match="illegal memory access"):
+        run_arm.main(["--can", "sim", "--policy", str(tmp_path), "--max-seconds", "5", "--shutdown-damping-s", "0.2"])
+    (sim,) = sims
+    assert not any(sim.motor_enabled().values())
+    from drivers.arm import ALL_MOTOR_IDS
+
+    for motor_id in ALL_MOTOR_IDS:
+        kps = [c.kp for _, c in sim.command_history(motor_id)]
+        assert kps[-1] == 0.0  # the last command before the disable was damping ...
+        trailing = len(kps) - max(i for i, kp in enumerate(kps) if kp > 0) - 1
+        assert trailing >= 5, trailing  # ... for more than a cycle or two (fewer than 100 on a loaded machine)
+
+
+def test_the_policy_is_warmed_up_before_the_motors_are_enabled(tmp_path, monkeypatch, capsys, caplog):
+    import logging
+
+    import meco_policy
+    from meco_envs.observations import ObsConfig, observation_space
+
+    caplog.set_level(logging.INFO)
+    policy = RecordingPolicy()
+    monkeypatch.setattr(meco_policy, "load_policy", lambda path: policy)
+    results = tmp_path / "warm.json"
+    argv = ["--can", "sim", "--policy", str(tmp_path), "--task", "stack", "--max-seconds", "0.5",
+            "--results-json", str(results), *FAST]
+    assert run_arm.main(argv) == 0
+    warm = policy.observations[0]  # the first call is the dummy observation, before any enable
+    assert not warm["pixels"]["front"].any() and warm["task"]
+    space = observation_space(ObsConfig("pixels_agent_pos", ("front",), 96, 96))
+    assert space.contains({k: v for k, v in warm.items() if k != "task"})
+    log = caplog.text
+    assert log.index("policy warm-up:") < log.index("gain ramp:")
+    assert "policy_warmup_s: " in capsys.readouterr().out
+    assert json.loads(results.read_text())["policy_warmup_s"] >= 0.0
+    assert policy.resets >= 2  # reset after the warm-up, and at the episode start
+
+
+def test_fields_that_do_not_apply_are_null(tmp_path, capsys):
+    results = tmp_path / "wave.json"
+    argv = ["--can", "sim", "--policy", "scripted:home-wave", "--max-seconds", "0.5", "--results-json", str(results),
+            *FAST]
+    assert run_arm.main(argv) == 0  # a bare scene: no task, so no success metric
+    doc = json.loads(results.read_text())
+    assert doc["success_rate"] is None and doc["task"] is None
+    assert doc["episodes"][0]["success"] is None and doc["episodes"][0]["progress"] is None
