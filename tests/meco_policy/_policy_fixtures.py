@@ -42,8 +42,10 @@ def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 40, see
             img[cy:cy + 16, cx:cx + 16] = (230, 60 + 30 * e, 40)
             depth = np.full((HW, HW), 1.0, dtype=np.float32)
             depth[cy:cy + 16, cx:cx + 16] = 0.8
+            cube = np.r_[0.2 + 0.2 * (pos[0] + 0.5), 0.3 * pos[1], 0.022, 1.0, 0.0, 0.0, 0.0, 0.044]
             obs = {"agent_pos": pos, "pixels": {"front": img}, "depth": {"front": depth},
-                   "camera": {"front": {"intrinsics": _intrinsics(), "extrinsics": extr}}}
+                   "camera": {"front": {"intrinsics": _intrinsics(), "extrinsics": extr}},
+                   "environment_state": np.tile(cube, 3).astype(np.float32)}
             info = {"progress": 0.5 * (t > length // 2), "is_success": t == length - 1, "corrections": 0}
             buf.add(obs, action, info)
         buf.write(root / episode_filename(e), {

@@ -25,7 +25,8 @@ def test_lr_schedule_warms_up_then_decays_to_zero():
 
 def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
     result = main(["--dataset", str(dataset), "--out", str(tmp_path / "run"), "--steps", "12", "--batch-size", "4",
-                   "--log-every", "3", "--ckpt-every", "6", "--eval-episodes", "0", "--tokenizer-steps", "4", "--num-threads", "1",
+                   "--log-every", "3", "--ckpt-every", "6", "--eval-episodes", "0", "--tokenizer-steps", "4",
+                   "--num-threads", "1",
                    "--model-overrides", small_train_config(dataset, tmp_path).model_overrides])
     run = tmp_path / "run"
     assert result.steps_done == 12 and result.checkpoint.name == "step_000012"
@@ -65,6 +66,33 @@ def test_resume_after_kill_equals_straight_run(dataset, tmp_path):
     assert steps_a == steps_b == [2, 4, 6, 8]
     with pytest.raises(CheckpointMismatch, match="batch_size"):
         train(small_train_config(dataset, killed, resume=True, batch_size=2), quiet=True)
+
+
+def test_ema_checkpoints_deploy_the_average_and_resume_exactly(dataset, tmp_path):
+    overrides = json.dumps({**json.loads(small_train_config(dataset, tmp_path).model_overrides), "loss.state": 1.0})
+    cfg = lambda out, **kw: small_train_config(dataset, out, ema_decay=0.9, model_overrides=overrides, **kw)  # noqa: E731
+    straight = train(cfg(tmp_path / "a"), quiet=True)
+    ckpt = load_checkpoint(straight.checkpoint, load_training_state=True)
+    raw = ckpt.training_state["raw_model"]
+    assert ckpt.training_state["ema_updates"] == 8
+    assert any(not torch.equal(raw[k], ckpt.state_dict[k]) for k in raw)  # model.safetensors is the average
+    assert any("state_head" in k for k in raw)  # the state head trains (and is pruned only at deploy)
+    logs = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["loss_state"] > 0 for r in logs)
+    killed = tmp_path / "b"
+    shutil.copytree(tmp_path / "a", killed)
+    shutil.rmtree(killed / "checkpoints" / "step_000008")
+    set_latest(killed, killed / "checkpoints" / "step_000004")
+    resumed = load_checkpoint(train(cfg(killed, resume=True), quiet=True).checkpoint, load_training_state=True)
+    for k in ckpt.state_dict:
+        assert torch.equal(ckpt.state_dict[k], resumed.state_dict[k]), k
+        assert torch.equal(raw[k], resumed.training_state["raw_model"][k]), k
+    with pytest.raises(CheckpointMismatch, match="ema_decay"):
+        train(small_train_config(dataset, killed, resume=True, model_overrides=overrides), quiet=True)
+
+    from meco_policy import load_policy
+
+    assert load_policy(tmp_path / "a") is not None  # the deployed graph loads from the averaged weights
 
 
 def test_time_budget_stops_with_a_checkpoint_and_refuses_overwrite(dataset, tmp_path):
