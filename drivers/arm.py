@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import threading
 import time
+from types import MappingProxyType
 from typing import Callable, Mapping, NamedTuple
 
 import can
@@ -32,14 +34,25 @@ from drivers.bus import CanBus, TimedFeedback
 from drivers.config import ArmConfig
 from drivers.damiao import (
     REGISTER_ARBITRATION_ID,
+    TIMEOUT_UNIT_S,
+    CtrlMode,
     MotorError,
+    Register,
     SpecialCommand,
     encode_mit,
     encode_refresh,
     encode_special,
     quantum,
 )
-from drivers.errors import BusError, ConfigError, NotConnected, SafetyViolation, StartupError, TargetError
+from drivers.errors import (
+    BusError,
+    ConfigError,
+    NotConnected,
+    RegisterError,
+    SafetyViolation,
+    StartupError,
+    TargetError,
+)
 from drivers.motors import MitRanges, ranges_for_motors
 from drivers.realtime import promote_current_thread
 from drivers import safety
@@ -170,20 +183,12 @@ class ArxR5:
         self._kp = np.array(cfg.kp)
         self._kd = np.array(cfg.kd)
         self._kd_damp = np.array(cfg.damping_kd)
-        frame_t_max = np.array([self.ranges[m].t_max_nm for m in JOINT_MOTOR_IDS])
-        self._tau_limit = np.minimum(JOINT_TORQUE_MAX_NM, frame_t_max)
-        self._check_gains_fit_frames()
-        limits = {m: cfg.overcurrent_fraction * t for m, t in zip(JOINT_MOTOR_IDS, self._tau_limit)}
-        limits[GRIPPER_MOTOR_ID] = cfg.overcurrent_fraction * GRIPPER_TORQUE_MAX_NM
-        self._overcurrent = safety.OverCurrentCounter(limits, cfg.overcurrent_cycles)
+        self._derive_from_ranges()
         self._watchdog = safety.Watchdog(cfg.watchdog_hold_s, cfg.watchdog_damp_s)
         self._stale = safety.StaleFeedbackDetector(
             cfg.feedback_timeout_s, max(1, int(np.ceil(cfg.feedback_timeout_s * cfg.control_hz)))
         )
         self._invalid_targets = safety.InvalidTargetCounter(cfg.max_rejected_targets)
-        self._jumps = safety.PositionJumpDetector(
-            {m: self.ranges[m].v_max_rad_s for m in ALL_MOTOR_IDS}, cfg.period_s, cfg.position_jump_margin
-        )
         self._temperature = safety.TemperatureMonitor(cfg.temp_warn_c, cfg.temp_damp_c)
         # Set by request_stop (a signal handler): a plain attribute, so the handler takes no lock.
         self._stop_reason: str | None = None
@@ -215,6 +220,19 @@ class ArxR5:
         self._cycles = self._overruns = self._missed_cycles = self._missed_frames = 0
         self._periods_s = np.zeros(_PERIOD_HISTORY)
         self._busy_s = np.zeros(_PERIOD_HISTORY)
+
+    def _derive_from_ranges(self) -> None:
+        """Torque limits, over-current lines and the position-jump speeds follow the MIT ranges."""
+        cfg = self.config
+        frame_t_max = np.array([self.ranges[m].t_max_nm for m in JOINT_MOTOR_IDS])
+        self._tau_limit = np.minimum(JOINT_TORQUE_MAX_NM, frame_t_max)
+        self._check_gains_fit_frames()
+        limits = {m: cfg.overcurrent_fraction * t for m, t in zip(JOINT_MOTOR_IDS, self._tau_limit)}
+        limits[GRIPPER_MOTOR_ID] = cfg.overcurrent_fraction * GRIPPER_TORQUE_MAX_NM
+        self._overcurrent = safety.OverCurrentCounter(limits, cfg.overcurrent_cycles)
+        self._jumps = safety.PositionJumpDetector(
+            {m: self.ranges[m].v_max_rad_s for m in ALL_MOTOR_IDS}, cfg.period_s, cfg.position_jump_margin
+        )
 
     def _check_gains_fit_frames(self) -> None:
         for i, motor_id in enumerate(JOINT_MOTOR_IDS):
@@ -286,7 +304,9 @@ class ArxR5:
                 self._damp_then_disable("start-up failed")
 
     def _start_on_open_bus(self) -> None:
-        """Handshake, start-up checks, control thread, gain ramp (the bus is open)."""
+        """Register checks, handshake, start-up checks, control thread, gain ramp (the bus is open)."""
+        if self.config.verify_registers:
+            self._verify_registers()
         self._send_errors_at_start = self._bus.stats().send_errors
         feedback = self._handshake()
         self._check_start_feedback(feedback)
@@ -310,6 +330,75 @@ class ArxR5:
         reason = self._stop_reason
         if reason is not None:
             raise StartupError(f"start-up aborted: {reason}")
+
+    def _read_register(self, motor_id: int, rid: Register) -> float | int:
+        self._check_stop_requested()
+        try:
+            return self._bus.read_register(motor_id, rid, self.config.startup_timeout_s)
+        except RegisterError as exc:
+            raise NotConnected(
+                f"motor {motor_id} ({MOTOR_NAMES[motor_id]}) did not answer a read of register {rid.name} ({int(rid)}) "
+                f"within {self.config.startup_timeout_s:.2f} s; check power, wiring and motor ids"
+            ) from exc
+
+    def _verify_registers(self) -> None:
+        """Every motor in MIT mode with the configured PMAX/VMAX/TMAX; write and read back TIMEOUT."""
+        cfg = self.config
+        adopted = {}
+        for m in ALL_MOTOR_IDS:
+            who = f"motor {m} ({MOTOR_NAMES[m]})"
+            mode = self._read_register(m, Register.CTRL_MODE)
+            if mode != CtrlMode.MIT:
+                name = CtrlMode(mode).name if mode in tuple(CtrlMode) else "unknown"
+                raise StartupError(
+                    f"{who}: register CTRL_MODE (10) reads {mode} ({name}), expected {int(CtrlMode.MIT)} (MIT); "
+                    "set it with the maker's tool (write register 10, then save)"
+                )
+            configured = self.ranges[m]
+            expected = {Register.PMAX: configured.p_max_rad, Register.VMAX: configured.v_max_rad_s,
+                        Register.TMAX: configured.t_max_nm}
+            read = {rid: float(self._read_register(m, rid)) for rid in expected}
+            wrong = [rid for rid in expected if not math.isclose(read[rid], expected[rid], rel_tol=1e-6)]
+            if wrong and not cfg.adopt_register_ranges:
+                rid = wrong[0]
+                raise StartupError(
+                    f"{who}: register {rid.name} ({int(rid)}) reads {read[rid]:g}, expected {expected[rid]:g} "
+                    f"(the range the driver encodes with); fix the configured ranges, or pass "
+                    "ArmConfig(adopt_register_ranges=True) to use the motor's"
+                )
+            if wrong:
+                adopted[m] = MitRanges(read[Register.PMAX], read[Register.VMAX], read[Register.TMAX],
+                                       configured.kp_max, configured.kd_max)
+                LOG.warning("%s: adopting the motor's ranges %s (configured %s)", who, adopted[m], configured)
+            self._check_ot_value(m, who)
+            if cfg.send_torque and cfg.motor_comm_timeout_s is not None:
+                self._write_comm_timeout(m, who)
+        if adopted:
+            self.ranges = MappingProxyType({**self.ranges, **adopted})
+            for m, ranges in adopted.items():
+                self._bus.set_ranges(m, ranges)
+            self._derive_from_ranges()
+
+    def _check_ot_value(self, motor_id: int, who: str) -> None:
+        ot_c = float(self._read_register(motor_id, Register.OT_VALUE))
+        if not self.config.temp_damp_c < ot_c:
+            raise StartupError(
+                f"{who}: register OT_VALUE (2) reads {ot_c:g} deg C, not above the driver's damping line "
+                f"temp_damp_c {self.config.temp_damp_c:g} deg C: the motor would cut out before the driver damps"
+            )
+
+    def _write_comm_timeout(self, motor_id: int, who: str) -> None:
+        units = round(self.config.motor_comm_timeout_s / TIMEOUT_UNIT_S)
+        try:
+            self._bus.write_register(motor_id, Register.TIMEOUT, units, self.config.startup_timeout_s)
+        except RegisterError as exc:
+            raise StartupError(f"{who}: writing register TIMEOUT (9) = {units} failed: {exc}") from exc
+        read = self._read_register(motor_id, Register.TIMEOUT)
+        if read != units:
+            raise StartupError(
+                f"{who}: register TIMEOUT (9) reads {read} after a write of {units} "
+                f"({self.config.motor_comm_timeout_s:g} s in 50 us units)"
+            )
 
     def _handshake(self) -> dict[int, TimedFeedback]:
         """Clear errors and enable (or, in a dry run, refresh); wait for every motor."""

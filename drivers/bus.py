@@ -19,8 +19,17 @@ from typing import Callable, Iterable, Mapping, NamedTuple
 import can
 
 from drivers.config import BusConfig
-from drivers.damiao import MotorFeedback, decode_feedback
-from drivers.errors import BusError, CodecError, ConfigError, NotConnected, StaleFeedback
+from drivers.damiao import (
+    REGISTER_ARBITRATION_ID,
+    MotorFeedback,
+    RegisterOp,
+    RegisterReply,
+    decode_feedback,
+    encode_register_request,
+    register_bytes,
+    register_reply_of,
+)
+from drivers.errors import BusError, CodecError, ConfigError, NotConnected, RegisterError, StaleFeedback
 from drivers.motors import MitRanges
 from drivers.realtime import promote_current_thread
 
@@ -107,6 +116,7 @@ class CanBus:
         self._stop = threading.Event()
         self._cond = threading.Condition()
         self._latest: dict[int, TimedFeedback] = {}
+        self._replies: dict[tuple[int, RegisterOp, int], tuple[RegisterReply, float]] = {}
         self._rx = _RateMeter()
         self._tx = _RateMeter()
         self._send_lock = threading.Lock()
@@ -232,6 +242,54 @@ class CanBus:
                 self._cond.wait(remaining)
             return {m: self._latest[m] for m in wanted}
 
+    def read_register(self, motor_id: int, rid: int, timeout_s: float) -> float | int:
+        """Read one register of a motor (op 0x33) and wait for its answer.
+
+        Raises:
+            RegisterError: No answer within ``timeout_s`` (s).
+            NotConnected, BusError: As `send`.
+        """
+        return self._register_request(motor_id, RegisterOp.READ, rid, None, timeout_s).value
+
+    def write_register(self, motor_id: int, rid: int, value: float | int, timeout_s: float) -> None:
+        """Write one register (op 0x55, RAM only) and check the motor's echo.
+
+        Raises:
+            RegisterError: No echo within ``timeout_s`` (s), or an echo of other bytes.
+            CodecError: The register cannot hold ``value``.
+        """
+        reply = self._register_request(motor_id, RegisterOp.WRITE, rid, value, timeout_s)
+        if reply.raw != register_bytes(rid, value):
+            raise RegisterError(
+                f"motor {motor_id} echoed register {rid} as {reply.value!r} after a write of {value!r}"
+            )
+
+    def _register_request(
+        self, motor_id: int, op: RegisterOp, rid: int, value: float | int | None, timeout_s: float
+    ) -> RegisterReply:
+        data = encode_register_request(motor_id, op, rid, value)
+        sent_s = time.monotonic()
+        self.send(REGISTER_ARBITRATION_ID, data)
+        key = (motor_id, op, rid)
+        deadline_s = sent_s + timeout_s
+        with self._cond:
+            while key not in self._replies or self._replies[key][1] < sent_s:
+                remaining_s = deadline_s - time.monotonic()
+                if remaining_s <= 0:
+                    raise RegisterError(
+                        f"motor {motor_id} did not answer a register {op.name.lower()} of rid {rid} within "
+                        f"{timeout_s:.3f} s"
+                    )
+                self._cond.wait(remaining_s)
+            return self._replies[key][0]
+
+    def set_ranges(self, motor_id: int, ranges: MitRanges) -> None:
+        """Decode ``motor_id``'s feedback with new ranges (after adopting its PMAX/VMAX/TMAX registers)."""
+        with self._cond:
+            if motor_id not in self._ranges:
+                raise ConfigError(f"motor id {motor_id} is not on this bus; motors are {sorted(self._ranges)}")
+            self._ranges[motor_id] = ranges
+
     def stats(self) -> BusStats:
         """Current health counters."""
         with self._cond:
@@ -283,6 +341,10 @@ class CanBus:
         motor_id = self._feedback_ids.get(message.arbitration_id)
         if motor_id is None or message.is_extended_id or message.is_remote_frame:
             self._foreign_frames += 1
+            return
+        reply = register_reply_of(bytes(message.data), motor_id)
+        if reply is not None:
+            self._replies[(motor_id, reply.op, reply.rid)] = (reply, now_s)
             return
         try:
             feedback = decode_feedback(

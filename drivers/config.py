@@ -117,6 +117,12 @@ class ArmConfig:
         motor_models: Motor id -> Damiao model name (arm joints plus gripper).
         model_ranges: Model name -> MIT field ranges (must match the motors' PMAX/VMAX/TMAX).
         range_overrides_by_id: Motor id -> ranges replacing the model's for that motor.
+        verify_registers: At start-up, before any enable, read every motor's CTRL_MODE (must be MIT),
+            PMAX/VMAX/TMAX (must equal the ranges above) and OT_Value (must lie above temp_damp_c).
+        adopt_register_ranges: Use the motors' PMAX/VMAX/TMAX registers instead of refusing a mismatch.
+        motor_comm_timeout_s: Written to every motor's TIMEOUT register at start-up and read back (s,
+            in 50 us units): a motor that hears no command for this long cuts its output. None leaves
+            the register alone. Not written in a dry run.
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
@@ -148,6 +154,9 @@ class ArmConfig:
     motor_models: Mapping[int, str] = field(default_factory=_default_motor_models)
     model_ranges: Mapping[str, MitRanges] = field(default_factory=lambda: DAMIAO_FACTORY_RANGES)
     range_overrides_by_id: Mapping[int, MitRanges] | None = None
+    verify_registers: bool = True
+    adopt_register_ranges: bool = False
+    motor_comm_timeout_s: float | None = 0.2
 
     def __post_init__(self) -> None:
         check_priority(self.control_priority, "ArmConfig.control_priority")
@@ -171,6 +180,11 @@ class ArmConfig:
             raise ConfigError(
                 "ArmConfig.shutdown_damping_s and position_limit_margin_rad must be >= 0, got "
                 f"{self.shutdown_damping_s} and {self.position_limit_margin_rad}"
+            )
+        if self.motor_comm_timeout_s is not None and not 0 < self.motor_comm_timeout_s <= 200_000.0:
+            raise ConfigError(
+                f"ArmConfig.motor_comm_timeout_s must be in (0, 200000] s (uint32 of 50 us) or None, "
+                f"got {self.motor_comm_timeout_s!r}"
             )
         if self.max_rejected_targets < 1:
             raise ConfigError(f"ArmConfig.max_rejected_targets must be >= 1, got {self.max_rejected_targets}")

@@ -14,8 +14,14 @@ Feedback, arbitration id = motor id + master id offset::
 
 Special commands: ``FF FF FF FF FF FF FF xx`` on the motor id (xx = FC enable,
 FD disable, FE set zero, FB clear error). Register requests go to id 0x7FF as
-``[id_lo, id_hi, op, rid, value (4 bytes LE)]``; only "refresh" (op 0xCC, which
-makes a motor send one feedback frame without being enabled) is used here.
+``[id_lo, id_hi, op, rid, value (4 bytes LE)]``: op 0x33 read, 0x55 write,
+0xAA save (rid byte 0x01), 0xCC refresh (one feedback frame, no enable needed).
+A read is answered, and a write echoed, on the motor's feedback id as
+``[id_lo, id_hi, op, rid, value]``; the value is float32 or uint32 by register
+(`REGISTER_IS_UINT32`). A reply shares the feedback id with the feedback
+frames; it is told apart by bytes 0-2 (`register_reply_of`). A feedback frame
+of a disabled motor reading p = -PMAX + 51 counts would look the same; the
+joints never get there (-12.48 rad).
 
 Fixed point: ``u = int((x - lo) * (2**bits - 1) / (hi - lo))`` (truncation),
 ``x = u * (hi - lo) / (2**bits - 1) + lo``. Field ranges come from
@@ -25,6 +31,7 @@ Fixed point: ``u = int((x - lo) * (2**bits - 1) / (hi - lo))`` (truncation),
 from __future__ import annotations
 
 import math
+import struct
 from enum import IntEnum
 from typing import Mapping, NamedTuple
 
@@ -58,6 +65,44 @@ class RegisterOp(IntEnum):
     WRITE = 0x55
     SAVE = 0xAA
     REFRESH = 0xCC
+
+
+class Register(IntEnum):
+    """Register ids (rid) the driver and the virtual motors use, from the maker's register table."""
+
+    OT_VALUE = 2
+    """Over-temperature protection line (float32, deg C, [80, 200))."""
+    MST_ID = 7
+    """Feedback (master) id (uint32)."""
+    ESC_ID = 8
+    """Receive (motor) id (uint32)."""
+    TIMEOUT = 9
+    """Communication timeout (uint32, units of `TIMEOUT_UNIT_S`; 0 = off)."""
+    CTRL_MODE = 10
+    """Control mode (uint32, `CtrlMode`)."""
+    PMAX = 21
+    """Position range of the MIT frames (float32, rad)."""
+    VMAX = 22
+    """Velocity range of the MIT frames (float32, rad/s)."""
+    TMAX = 23
+    """Torque range of the MIT frames (float32, N m)."""
+
+
+class CtrlMode(IntEnum):
+    """Values of register CTRL_MODE."""
+
+    MIT = 1
+    POS_VEL = 2
+    VEL = 3
+    FORCE_POS = 4
+
+
+TIMEOUT_UNIT_S: float = 50e-6
+"""One count of register TIMEOUT (s)."""
+REGISTER_IS_UINT32: frozenset[int] = frozenset({7, 8, 9, 10, 13, 14, 15, 16, 35, 36})
+"""Registers holding a uint32 (ids, timeout, mode, versions, baud code); every other register is a float32."""
+SAVE_RID: int = 0x01
+"""The rid byte of a save request."""
 
 
 class MotorError(IntEnum):
@@ -108,6 +153,22 @@ class RegisterRequest(NamedTuple):
     op: RegisterOp
     rid: int
     value: int
+    """The 4 value bytes as a little-endian uint32 (see `register_value` for the typed value)."""
+
+
+class RegisterReply(NamedTuple):
+    """A motor's answer to a register read or write, on its feedback id."""
+
+    motor_id: int
+    op: RegisterOp
+    rid: int
+    raw: bytes
+    """The 4 value bytes, little endian."""
+
+    @property
+    def value(self) -> float | int:
+        """The typed value (float32 or uint32 by register)."""
+        return register_value(self.rid, self.raw)
 
 
 def float_to_uint(x: float, lo: float, hi: float, bits: int) -> int:
@@ -218,6 +279,63 @@ def encode_refresh(motor_id: int) -> bytes:
     """Register request (send on id 0x7FF) asking ``motor_id`` for one feedback frame."""
     _check_motor_id(motor_id)
     return bytes((motor_id & 0xFF, motor_id >> 8, RegisterOp.REFRESH, 0, 0, 0, 0, 0))
+
+
+def register_bytes(rid: int, value: float | int) -> bytes:
+    """The 4 little-endian value bytes of register ``rid`` (uint32 or float32 by register).
+
+    Raises:
+        CodecError: A uint32 register given a non-integer or a value outside 0..2**32-1, or a
+            float register given a non-finite value.
+    """
+    if rid in REGISTER_IS_UINT32:
+        if isinstance(value, bool) or int(value) != value or not 0 <= int(value) <= 0xFFFFFFFF:
+            raise CodecError(f"register {rid} holds a uint32 (0..{0xFFFFFFFF}), got {value!r}")
+        return struct.pack("<I", int(value))
+    if not math.isfinite(float(value)):
+        raise CodecError(f"register {rid} holds a finite float32, got {value!r}")
+    return struct.pack("<f", float(value))
+
+
+def register_value(rid: int, raw: bytes) -> float | int:
+    """Decode 4 little-endian value bytes of register ``rid``."""
+    if len(raw) != 4:
+        raise CodecError(f"a register value is 4 bytes, got {len(raw)}")
+    return struct.unpack("<I" if rid in REGISTER_IS_UINT32 else "<f", bytes(raw))[0]
+
+
+def encode_register_request(motor_id: int, op: RegisterOp, rid: int, value: float | int | None = None) -> bytes:
+    """A register request (send on id 0x7FF): read, write (with ``value``), save or refresh.
+
+    Raises:
+        CodecError: Bad motor id or rid, a write without a value, or a value the register cannot hold.
+    """
+    _check_motor_id(motor_id)
+    if not 0 <= rid <= 0xFF:
+        raise CodecError(f"register id must be in 0..255, got {rid!r}")
+    op = RegisterOp(op)
+    if op is RegisterOp.WRITE:
+        if value is None:
+            raise CodecError(f"a write of register {rid} needs a value")
+        raw = register_bytes(rid, value)
+    else:
+        raw = bytes(4)
+    return bytes((motor_id & 0xFF, motor_id >> 8, op, rid)) + raw
+
+
+def encode_register_reply(motor_id: int, op: RegisterOp, rid: int, raw: bytes) -> bytes:
+    """A motor's answer to a read or write (the motor side; used by the virtual arm)."""
+    return bytes((motor_id & 0xFF, motor_id >> 8, RegisterOp(op), rid)) + bytes(raw)
+
+
+def register_reply_of(data: bytes, motor_id: int) -> RegisterReply | None:
+    """The register reply a frame on ``motor_id``'s feedback id carries, or None for a feedback frame."""
+    data = bytes(data)
+    if len(data) != FRAME_LENGTH or data[0] | (data[1] << 8) != motor_id:
+        return None
+    if data[2] not in (RegisterOp.READ, RegisterOp.WRITE, RegisterOp.SAVE):
+        return None
+    return RegisterReply(motor_id, RegisterOp(data[2]), data[3], data[4:8])
 
 
 def decode_register_request(data: bytes) -> RegisterRequest:
@@ -345,8 +463,19 @@ __all__ = [
     "MotorError",
     "MotorFeedback",
     "REGISTER_ARBITRATION_ID",
+    "REGISTER_IS_UINT32",
+    "Register",
     "RegisterOp",
+    "RegisterReply",
     "RegisterRequest",
+    "SAVE_RID",
+    "TIMEOUT_UNIT_S",
+    "CtrlMode",
+    "encode_register_reply",
+    "encode_register_request",
+    "register_bytes",
+    "register_reply_of",
+    "register_value",
     "SpecialCommand",
     "decode_feedback",
     "decode_mit",

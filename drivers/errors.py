@@ -28,6 +28,10 @@ class NotConnected(DriverError):
     """The CAN interface cannot be opened, or motors do not answer."""
 
 
+class RegisterError(DriverError):
+    """A motor register read or write got no answer, or an answer that disagrees with the request."""
+
+
 class StaleFeedback(DriverError):
     """Motor feedback is older than the allowed age."""
 
@@ -54,6 +58,7 @@ __all__ = [
     "ConfigError",
     "DriverError",
     "NotConnected",
+    "RegisterError",
     "SafetyViolation",
     "SourceError",
     "StaleFeedback",

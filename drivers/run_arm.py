@@ -354,7 +354,7 @@ def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
         bus=bus, send_torque=not run.dry_run, first_segment_s=1.0 / run.hz, control_priority=run.rt_priority
     )
     if run.can == "sim":
-        cfg = replace(cfg, feedback_timeout_s=SIM_FEEDBACK_TIMEOUT_S)
+        cfg = replace(cfg, feedback_timeout_s=SIM_FEEDBACK_TIMEOUT_S, motor_comm_timeout_s=SIM_MOTOR_TIMEOUT_S)
     if run.shutdown_damping_s is not None:
         cfg = replace(cfg, shutdown_damping_s=run.shutdown_damping_s)
     if run.watchdog_damp_s is not None:

@@ -46,14 +46,19 @@ import numpy as np  # noqa: E402
 from drivers.bus import CAN_ERR_BUSOFF  # noqa: E402
 from drivers.damiao import (  # noqa: E402
     REGISTER_ARBITRATION_ID,
+    TIMEOUT_UNIT_S,
+    CtrlMode,
     MitCommand,
     MotorError,
     MotorFeedback,
+    Register,
     RegisterOp,
     SpecialCommand,
     decode_mit,
     decode_register_request,
     encode_feedback,
+    register_bytes,
+    register_value,
     special_command_of,
 )
 from drivers.errors import CodecError, ConfigError, NotConnected  # noqa: E402
@@ -108,7 +113,8 @@ class VirtualArmConfig:
         physics_dt_s: Physics step (s); None keeps the scene's own. The default 2 ms is the
             driver's control period and small enough for the stiff reflected gripper law
             (the env's task scenes use a coarser step, on which the motor-law gripper is unstable).
-        comm_timeout_s: Motor communication timeout (s); 0 disables it.
+        comm_timeout_s: Power-on value of each motor's TIMEOUT register (s, rounded to 50 us); 0 disables
+            it. A driver that writes the register changes it (`drivers.arm` does at start-up).
         gripper_rotor_inertia_kg_m2: Output-side inertia of the gripper motor (kg m^2), added to the
             fingers as armature through the transmission. A geared motor's rotor dominates what the
             fingers weigh. Without it, the motor's kd (0.2 N m s/rad, about 650 N s/m at the width)
@@ -120,6 +126,10 @@ class VirtualArmConfig:
         motor_models: Motor id -> model; its ranges encode the frames.
         model_ranges: Model -> MIT ranges (must match the driver's).
         range_overrides_by_id: Motor id -> ranges replacing the model's.
+        ctrl_mode_by_id: Motor id -> power-on CTRL_MODE register (`drivers.damiao.CtrlMode`); MIT otherwise.
+            A motor outside MIT mode ignores MIT frames (it neither applies nor answers them).
+        ot_value_c: Power-on OT_Value register (deg C). An emulation value: the factory default of a real
+            unit was not checked; the maker's table allows [80, 200).
         realtime_priority: SCHED_FIFO priority of the motor/physics thread (1..99), None for normal
             scheduling. Real motors answer from their own firmware; a benchmark that stands the
             virtual arm in for them gives it the driver's priority so that it answers as promptly.
@@ -140,6 +150,8 @@ class VirtualArmConfig:
     motor_models: Mapping[int, str] = field(default_factory=_default_motor_models)
     model_ranges: Mapping[str, MitRanges] = field(default_factory=lambda: DAMIAO_FACTORY_RANGES)
     range_overrides_by_id: Mapping[int, MitRanges] | None = None
+    ctrl_mode_by_id: Mapping[int, int] | None = None
+    ot_value_c: float = 120.0
     realtime_priority: int | None = None
 
     def __post_init__(self) -> None:
@@ -207,6 +219,10 @@ class _Motor:
     position_override_rad: float | None = None
     temp_mos_c: int = 35
     temp_rotor_c: int = 30
+    registers: dict[int, float | int] = field(default_factory=dict)
+    """RAM register values (what reads answer, what the motor runs with)."""
+    flash: dict[int, float | int] = field(default_factory=dict)
+    """Saved register values (restored by `VirtualArm.power_cycle`)."""
     feedback_drop_p: float = 0.0
     command_drop_p: float = 0.0
     history: _CommandHistory = field(default_factory=lambda: _CommandHistory(_HISTORY))
@@ -214,6 +230,22 @@ class _Motor:
     @property
     def outputs_torque(self) -> bool:
         return self.enabled and not self.error.is_fault
+
+    @property
+    def comm_timeout_s(self) -> float:
+        return float(self.registers[Register.TIMEOUT]) * TIMEOUT_UNIT_S
+
+    @property
+    def in_mit_mode(self) -> bool:
+        return self.registers[Register.CTRL_MODE] == CtrlMode.MIT
+
+    def load_registers(self, values: Mapping[int, float | int]) -> None:
+        """Take register values (power-on, or a power cycle): the MIT ranges follow PMAX/VMAX/TMAX."""
+        self.registers = dict(values)
+        self.ranges = MitRanges(
+            float(values[Register.PMAX]), float(values[Register.VMAX]), float(values[Register.TMAX]),
+            self.ranges.kp_max, self.ranges.kd_max,
+        )
 
 
 class SendFailingBus(can.BusABC):
@@ -263,6 +295,11 @@ class VirtualArm:
             m: _Motor(m, ranges[m], actuators[m], temp_mos_c=cfg.temp_mos_c, temp_rotor_c=cfg.temp_rotor_c)
             for m in ranges
         }
+        modes = dict(cfg.ctrl_mode_by_id or {})
+        for m, motor in self._motors.items():
+            motor.load_registers(_power_on_registers(m, ranges[m], modes.get(m, CtrlMode.MIT), cfg))
+            motor.flash = dict(motor.registers)
+        self._by_esc_id = {m: motor for m, motor in self._motors.items()}
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -456,8 +493,8 @@ class VirtualArm:
 
     def _physics_step(self) -> None:
         now_s = time.monotonic()
-        timeout_s = self.config.comm_timeout_s
         for motor in self._motors.values():
+            timeout_s = motor.comm_timeout_s
             if motor.enabled and timeout_s > 0 and now_s - motor.last_command_s > timeout_s:
                 motor.enabled = False
                 motor.error = MotorError.LOST_COMMUNICATION
@@ -497,7 +534,7 @@ class VirtualArm:
         if message.arbitration_id == REGISTER_ARBITRATION_ID:
             self._handle_register(data)
             return
-        motor = self._motors.get(message.arbitration_id)
+        motor = self._by_esc_id.get(message.arbitration_id)
         if motor is None:
             return
         if motor.command_drop_p and self._rng.random() < motor.command_drop_p:
@@ -505,6 +542,8 @@ class VirtualArm:
         special = special_command_of(data)
         if special is not None:
             self._apply_special(motor, special, now_s)
+        elif not motor.in_mit_mode:
+            return  # a motor in another control mode ignores MIT frames
         else:
             try:
                 command = decode_mit(data, motor.ranges)
@@ -524,9 +563,41 @@ class VirtualArm:
         except CodecError:
             self._counts["undecodable"] += 1
             return
-        motor = self._motors.get(request.motor_id)
-        if motor is not None and request.op is RegisterOp.REFRESH:
+        motor = self._by_esc_id.get(request.motor_id)
+        if motor is None:
+            return
+        if request.op is RegisterOp.REFRESH:
             self._reply(motor)
+        elif request.op is RegisterOp.READ and request.rid in motor.registers:
+            raw = register_bytes(request.rid, motor.registers[request.rid])
+            self._send(int(motor.registers[Register.MST_ID]), data[:4] + raw)
+        elif request.op is RegisterOp.WRITE and self._write_register(motor, request.rid, data[4:8]):
+            self._send(int(motor.registers[Register.MST_ID]), data)  # the echo, on the (new) feedback id
+        elif request.op is RegisterOp.SAVE and not motor.enabled:
+            motor.flash = dict(motor.registers)  # the firmware stores only while the motor is disabled
+        # Anything else (an unknown rid, a save while enabled, an invalid value) is ignored without an answer.
+
+    def _write_register(self, motor: _Motor, rid: int, raw: bytes) -> bool:
+        """Apply a register write; False (not applied, no echo) for an unknown rid or an invalid value."""
+        if rid not in motor.registers:
+            return False
+        value = register_value(rid, raw)
+        valid = {
+            Register.CTRL_MODE: value in tuple(CtrlMode),
+            Register.MST_ID: 0 < value <= 0x7FF,
+            Register.ESC_ID: 0 < value <= 0xF,  # the feedback frame carries the id in one nibble
+            Register.PMAX: 0 < value < float("inf"),
+            Register.VMAX: 0 < value < float("inf"),
+            Register.TMAX: 0 < value < float("inf"),
+            Register.OT_VALUE: 80.0 <= value < 200.0,
+        }.get(rid, True)
+        if not valid:
+            return False
+        values = dict(motor.registers)
+        values[rid] = value
+        motor.load_registers(values)
+        self._by_esc_id = {int(m.registers[Register.ESC_ID]): m for m in self._motors.values()}
+        return True
 
     def _apply_special(self, motor: _Motor, special: SpecialCommand, now_s: float) -> None:
         if special is SpecialCommand.ENABLE and not motor.error.is_fault:
@@ -572,7 +643,9 @@ class VirtualArm:
     def _reply(self, motor: _Motor) -> None:
         if motor.feedback_drop_p and self._rng.random() < motor.feedback_drop_p:
             return
-        arbitration_id, data = encode_feedback(self._motor_feedback(motor), motor.ranges, MASTER_ID_OFFSET)
+        esc_id, mst_id = int(motor.registers[Register.ESC_ID]), int(motor.registers[Register.MST_ID])
+        feedback = self._motor_feedback(motor)._replace(motor_id=esc_id)
+        arbitration_id, data = encode_feedback(feedback, motor.ranges, mst_id - esc_id)
         if self._delay_s > 0:
             self._pending.append((time.monotonic() + self._delay_s, arbitration_id, data))
         else:
@@ -743,6 +816,19 @@ class VirtualArm:
             for motor in self._select(motor_ids):
                 motor.position_override_rad = position_rad
 
+    def registers(self, motor_id: int) -> dict[int, float | int]:
+        """RAM register values of a motor (rid -> value)."""
+        with self._lock:
+            return dict(self._select([motor_id])[0].registers)
+
+    def power_cycle(self) -> None:
+        """Power the motors off and on: disabled, errors cleared, registers back to their saved values."""
+        with self._lock:
+            for motor in self._motors.values():
+                motor.enabled, motor.error, motor.persistent_error = False, MotorError.DISABLED, False
+                motor.load_registers(motor.flash)
+            self._by_esc_id = {int(m.registers[Register.ESC_ID]): m for m in self._motors.values()}
+
     def set_temperature(self, motor_ids: Iterable[int] | None, mos_c: int, rotor_c: int) -> None:
         """Report these MOS and rotor temperatures (deg C, 0..255) for the given motors (all if None)."""
         with self._lock:
@@ -763,6 +849,21 @@ class VirtualArm:
                 arbitration_id = int(rng.choice(feedback_ids)) if rng.random() < 0.8 else int(rng.integers(0, 0x7FF))
                 length = 8 if rng.random() < 0.7 else int(rng.integers(0, 9))
                 self._send(arbitration_id, rng.integers(0, 256, size=length, dtype=np.uint8).tobytes())
+
+
+def _power_on_registers(motor_id: int, ranges: MitRanges, ctrl_mode: int, cfg: VirtualArmConfig) -> dict:
+    """A motor's register values at power-on (floats rounded to float32, as the motor stores them)."""
+    values = {
+        Register.OT_VALUE: cfg.ot_value_c,
+        Register.MST_ID: motor_id + MASTER_ID_OFFSET,
+        Register.ESC_ID: motor_id,
+        Register.TIMEOUT: round(cfg.comm_timeout_s / TIMEOUT_UNIT_S),
+        Register.CTRL_MODE: int(ctrl_mode),
+        Register.PMAX: ranges.p_max_rad,
+        Register.VMAX: ranges.v_max_rad_s,
+        Register.TMAX: ranges.t_max_nm,
+    }
+    return {int(rid): register_value(rid, register_bytes(rid, v)) for rid, v in values.items()}
 
 
 def _clamp(x: float, limit: float) -> float:

@@ -46,8 +46,8 @@ def channel() -> str:
 
 
 def arm_config(channel: str, **overrides) -> ArmConfig:
-    """Driver config on the virtual bus with test-speed timings."""
-    values = {**FAST_TIMINGS, **overrides}
+    """Driver config on the virtual bus with test-speed timings (the motors' timeout, written at start-up, too)."""
+    values = {**FAST_TIMINGS, "motor_comm_timeout_s": SIM_COMM_TIMEOUT_S, **overrides}
     return ArmConfig(bus=BusConfig(interface="virtual", channel=channel), **values)
 
 

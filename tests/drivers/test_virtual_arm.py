@@ -122,7 +122,7 @@ def test_task_scene_is_the_envs_scene_with_real_gravity(channel):
         assert sim.model.nbody == reference.nbody and sim.model.ngeom == reference.ngeom
         assert float(reference.body_gravcomp.max()) == 1.0 and float(sim.model.body_gravcomp.max()) == 0.0
         state = sim.environment_state()
-        assert state.shape == (21,) and np.all(state[2::7] > 0)  # cubes rest on the table (z > 0)
+        assert state.shape == (24,) and np.all(state[2::8] > 0)  # per cube x y z qw qx qy qz edge: on the table
         assert sim.render("front", 32, 32).shape == (32, 32, 3)
         assert sim.task_metrics().is_success is False
 
