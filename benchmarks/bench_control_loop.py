@@ -45,8 +45,10 @@ def main() -> None:
         bus=BusConfig(interface="virtual", channel=channel, receive_priority=priority),
         control_hz=args.hz, control_priority=priority, gain_ramp_s=0.5, shutdown_damping_s=0.2,
     )
+    start_called_s = time.monotonic()  # includes the scene build, the register checks, the handshake and the ramp
     sim_config = VirtualArmConfig(channel=channel, task=args.task, realtime_priority=priority)
     with VirtualArm(sim_config) as sim, ArxR5(config) as arm:
+        startup_s = time.monotonic() - start_called_s
         policies = {
             "control": thread_policy(arm.control_thread), "receive": thread_policy(arm.bus.receive_thread),
             "virtual arm": thread_policy(sim.motor_thread),
@@ -73,6 +75,7 @@ def main() -> None:
     print(f"  machine                   {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} (1 / 5 min); "
           "driver, virtual arm physics and bus share one Python process")
     print("  thread scheduling         " + ", ".join(f"{k} {v}" for k, v in policies.items()))
+    print(f"  start-up                  {startup_s:.3f} s (scene, register checks, handshake, {config.gain_ramp_s} s ramp)")
     print(f"  cycles                    {n}  (expected {int(args.seconds * args.hz)}), achieved {n / args.seconds:.1f} Hz")
     print(f"  period mean / std         {periods.mean() * 1e3:.3f} / {periods.std() * 1e3:.3f} ms")
     print(f"  period min / max          {periods.min() * 1e3:.3f} / {periods.max() * 1e3:.3f} ms")
