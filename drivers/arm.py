@@ -4,11 +4,16 @@ Layering: `drivers.damiao` encodes frames, `drivers.bus.CanBus` moves them and
 keeps the motors' latest feedback, `drivers.safety` detects faults, and this
 module owns the arm's state machine::
 
-    start():  open bus -> clear errors -> enable -> wait for every motor
+    start():  open bus -> registers (CTRL_MODE MIT, PMAX/VMAX/TMAX, OT_Value; write TIMEOUT)
+              -> clear errors -> enable -> wait for every motor
               -> refuse on bad feedback -> DAMPING (command = measured)
               -> RAMPING (gains 0 -> running, refused if a joint is > 0.2 rad off) -> ACTIVE
+              any exception or `request_stop` on the way -> damping, disable, close bus
     any fault -> DAMPING, latched until the driver is restarted
     close():  DAMPING for `shutdown_damping_s` -> disable -> close bus
+
+Damping comes from the control thread while it runs; without it (a start-up
+refusal, a dead control thread) the calling thread sends kd-only frames.
 
 Each control cycle interpolates from the previous command toward the latest
 target over the measured target interval, limits the step to vmax * dt,

@@ -211,3 +211,29 @@ def test_a_signalled_run_arm_process_exits_3_with_every_motor_disabled(line_part
     assert "virtual motors at exit: all disabled" in err
     assert "shutdown: damping" in err or "start-up failed: damping" in err
     assert "Traceback" not in err
+
+
+def test_a_lost_bus_ends_with_the_motors_cutting_out_on_the_written_timeout(channel, gravity_model, caplog):
+    """The driver can no longer send anything (not even the disable): each motor's TIMEOUT register, written at
+    start-up, switches its output off."""
+    from drivers.damiao import MotorError
+    from drivers.virtual_arm import SendFailingBus
+
+    holder = {}
+
+    def factory() -> can.BusABC:
+        holder["bus"] = SendFailingBus(channel)
+        return holder["bus"]
+
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=0.0)) as sim:  # power-on: no timeout
+        config = arm_config(channel, motor_comm_timeout_s=0.3, shutdown_damping_s=0.05)
+        arm = ArxR5(config, gravity_model=gravity_model, bus_factory=factory)
+        arm.start()
+        arm.set_target(HOME_QPOS_RAD)
+        holder["bus"].fail_sends.set()  # the adapter is unplugged
+        assert wait_for(lambda: arm.fault is not None) and arm.fault.rule is FaultRule.BUS
+        lost_s = time.monotonic()
+        arm.close()
+        assert "could not disable motor" in caplog.text
+        assert wait_for(lambda: set(sim.motor_errors().values()) == {MotorError.LOST_COMMUNICATION}, timeout_s=2.0)
+        assert not any(sim.motor_enabled().values()) and time.monotonic() - lost_s >= 0.3 - 0.05
