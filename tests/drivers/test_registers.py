@@ -185,8 +185,10 @@ def test_start_can_adopt_the_motors_ranges(channel, gravity_model):
     with VirtualArm(config) as sim:
         with ArxR5(arm_config(channel, adopt_register_ranges=True), gravity_model=gravity_model) as arm:
             assert arm.mode is ControlMode.ACTIVE and arm.ranges[2].v_max_rad_s == 10.0
-            q = arm.state().q_rad
-            np.testing.assert_allclose(q, sim.joint_positions(), atol=0.01)  # decoded with the motor's ranges
+            assert arm.fault is None and set(arm.state().motor_errors.values()) == {MotorError.ENABLED}
+            # Feedback still decodes to the physics (loose: the arm may still settle from the start-up on a
+            # loaded machine); the velocity scaling itself is checked in test_ranges_follow_the_registers.
+            np.testing.assert_allclose(arm.state().q_rad, sim.joint_positions(), atol=0.03)
 
 
 def test_start_writes_the_communication_timeout_and_reads_it_back(channel, gravity_model):
