@@ -197,3 +197,21 @@ def test_start_writes_the_communication_timeout_and_reads_it_back(channel, gravi
             assert {sim.registers(m)[Register.TIMEOUT] for m in ALL_MOTOR_IDS} == {15000}  # 0.75 s / 50 us
             time.sleep(0.1)  # longer than the 0.05 s power-on timeout: the written one holds
             assert set(sim.motor_errors().values()) == {MotorError.ENABLED}
+
+
+def test_start_refuses_a_motor_whose_own_over_temperature_line_is_below_the_drivers(channel, gravity_model):
+    # The maker's table allows OT_Value >= 80 deg C, above any valid temp_damp_c; a motor that reports less
+    # (firmware outside the table) would cut out before the driver damps.
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S, ot_value_c=70.0)) as sim:
+        arm = ArxR5(arm_config(channel), gravity_model=gravity_model)
+        with pytest.raises(StartupError, match=r"motor 1 \(joint1\): register OT_VALUE \(2\) reads 70 deg C"):
+            arm.start()
+        assert not any(sim.motor_enabled().values())
+
+
+def test_the_written_timeout_is_checked_in_the_config():
+    from drivers.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="motor_comm_timeout_s must be in"):
+        arm_config("x", motor_comm_timeout_s=0.0)
+    assert arm_config("x", motor_comm_timeout_s=None).motor_comm_timeout_s is None
