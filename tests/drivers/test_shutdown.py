@@ -237,3 +237,45 @@ def test_a_lost_bus_ends_with_the_motors_cutting_out_on_the_written_timeout(chan
         assert "could not disable motor" in caplog.text
         assert wait_for(lambda: set(sim.motor_errors().values()) == {MotorError.LOST_COMMUNICATION}, timeout_s=2.0)
         assert not any(sim.motor_enabled().values()) and time.monotonic() - lost_s >= 0.3 - 0.05
+
+
+class RecvFailingBus(can.BusABC):
+    """A virtual bus whose receive raises an unexpected error once ``fail`` is set (a driver bug, say)."""
+
+    def __init__(self, channel: str) -> None:
+        super().__init__(channel=channel)
+        self._inner = can.Bus(interface="virtual", channel=channel)
+        self.fail = False
+        self.channel_info = f"recv-failing virtual bus {channel}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.fail:
+            raise RuntimeError("receive path broke")
+        return self._inner.recv(timeout), False
+
+    def shutdown(self) -> None:
+        self._inner.shutdown()
+        super().shutdown()
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_a_dead_receive_thread_ends_damped_then_disabled(channel, gravity_model):
+    holder = {}
+
+    def factory() -> can.BusABC:
+        holder["bus"] = RecvFailingBus(channel)
+        return holder["bus"]
+
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
+        arm = ArxR5(arm_config(channel, shutdown_damping_s=SHUTDOWN_S), gravity_model=gravity_model, bus_factory=factory)
+        arm.start()
+        arm.set_target(HOME_QPOS_RAD)
+        holder["bus"].fail = True
+        assert wait_for(lambda: arm.fault is not None, timeout_s=2.0)
+        assert arm.fault.rule is FaultRule.BUS and "receive thread stopped" in arm.fault.message
+        failed_s = time.monotonic()
+        arm.close()
+        assert_damped_then_disabled(sim, failed_s, min_damping_s=0.5 * SHUTDOWN_S)
