@@ -381,9 +381,11 @@ class StackExpert(ScriptedExpert):
         base, middle, top = getattr(self.env, "stack_order", (1, 0, 2))
         moves = []
         for cube, under in ((middle, base), (top, middle)):
+            # Each cube goes onto the one below it (not onto the base): the success rule checks each
+            # pair, so a learner's placement error on the middle cube does not add up at the top.
             moves.append(Move(
                 cube=cube,
-                target_xy=lambda u=base: self._pos(u)[:2],
+                target_xy=lambda u=under: self._pos(u)[:2],
                 support_z=lambda u=under: float(self._pos(u)[2] + self._half(u)),
                 place_yaw=lambda u=base: nearest_face_yaw(
                     cube_yaw(self._poses()[u, 3:]), neutral_finger_yaw(self._pos(u)[:2])),

@@ -13,8 +13,9 @@ Features (`privileged_features`), float32 (22,):
   bottom, middle, top of the instructed stack, or small to large for sort, so the
   instruction enters as a permutation and the network needs no text.
 
-Output: `horizon` absolute actions (7 each), trained with an L1 loss on
-normalised targets. `PrivilegedPolicy.select_action` executes the first
+Output: `horizon` actions (7 each), trained with an L1 loss on normalised
+targets; with `relative_actions` the six joint targets are predicted as offsets
+from the current joint positions (the gripper width stays absolute). `PrivilegedPolicy.select_action` executes the first
 `n_action_steps` of each chunk.
 """
 
@@ -53,6 +54,8 @@ class PrivilegedConfig:
         steps: Optimiser steps.
         time_budget_s: Wall-time cap (s) on training; it stops early at the cap.
         seed: Torch and sampling seed.
+        relative_actions: Predict joint targets relative to the current joints (smaller targets, finer
+            placement); False predicts absolute targets.
     """
 
     horizon: int = 16
@@ -64,6 +67,7 @@ class PrivilegedConfig:
     steps: int = 16_000
     time_budget_s: float = 600.0
     seed: int = 0
+    relative_actions: bool = True
 
     def __post_init__(self) -> None:
         for name in ("horizon", "n_action_steps", "hidden", "layers", "batch_size", "steps"):
@@ -114,12 +118,21 @@ class PrivilegedMLP(nn.Module):
         return y * self.act_std + self.act_mean
 
 
-def build_training_set(episodes: Sequence[LowDimEpisode], task: str, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+def action_origin(agent_pos: np.ndarray, relative: bool) -> np.ndarray:
+    """(..., 7) what the predicted chunk is relative to: the current joints (gripper 0), or zeros."""
+    origin = np.zeros(np.shape(agent_pos), dtype=np.float32)
+    if relative:
+        origin[..., :6] = np.asarray(agent_pos, dtype=np.float32)[..., :6]
+    return origin
+
+
+def build_training_set(episodes: Sequence[LowDimEpisode], task: str, horizon: int,
+                       relative: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Features (N, 22) and action chunks (N, horizon, 7) over every step of `episodes`."""
     feats, chunks = [], []
     for ep in episodes:
         feats.append(privileged_features(ep.agent_pos, ep.environment_state, role_order(task, ep.task)))
-        chunks.append(_chunks(ep.action, horizon))
+        chunks.append(_chunks(ep.action, horizon) - action_origin(ep.agent_pos, relative)[:, None])
     return np.concatenate(feats), np.concatenate(chunks)
 
 
@@ -129,7 +142,7 @@ def train_privileged(
     """Fit the baseline on `episodes`; returns the policy and a log (steps, seconds, final loss)."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    x, y = build_training_set(episodes, task, cfg.horizon)
+    x, y = build_training_set(episodes, task, cfg.horizon, cfg.relative_actions)
     stats = {"feat_mean": x.mean(0), "feat_std": x.std(0) + 1e-3,
              "act_mean": y.reshape(-1, ACTION_DIM).mean(0), "act_std": y.reshape(-1, ACTION_DIM).std(0) + 1e-3}
     model = PrivilegedMLP(cfg, stats)
@@ -157,7 +170,7 @@ def train_privileged(
     model.eval()
     log = {"steps": step + 1, "train_s": time.perf_counter() - t0, "loss": loss_value,
            "samples": int(len(x)), "episodes": len(episodes), "config": asdict(cfg)}
-    return PrivilegedPolicy(model, task, cfg.n_action_steps), log
+    return PrivilegedPolicy(model, task, cfg.n_action_steps, cfg.relative_actions), log
 
 
 class PrivilegedPolicy:
@@ -167,10 +180,12 @@ class PrivilegedPolicy:
         model: A trained `PrivilegedMLP`.
         task: ``"stack"`` or ``"sort"`` (selects the role order).
         n_action_steps: Actions executed per predicted chunk.
+        relative_actions: The model predicts joint offsets from the current joints.
     """
 
-    def __init__(self, model: PrivilegedMLP, task: str, n_action_steps: int) -> None:
+    def __init__(self, model: PrivilegedMLP, task: str, n_action_steps: int, relative_actions: bool = True) -> None:
         self.model, self.task, self.n_action_steps = model, task, n_action_steps
+        self.relative_actions = relative_actions
         self._queue: deque[np.ndarray] = deque()
 
     def reset(self) -> None:
@@ -185,7 +200,7 @@ class PrivilegedPolicy:
         tasks = obs["task"]
         tasks = [tasks] * len(pos) if isinstance(tasks, str) else list(tasks)
         feats = np.stack([privileged_features(p, s, role_order(self.task, t)) for p, s, t in zip(pos, state, tasks)])
-        return self.model(torch.from_numpy(feats)).numpy()
+        return self.model(torch.from_numpy(feats)).numpy() + action_origin(pos, self.relative_actions)[:, None]
 
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         """Next action (B, 7) from the queue, refilled from a new chunk when empty."""
