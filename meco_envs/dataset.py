@@ -13,6 +13,7 @@ Layout of ``<root>/episode_XXXXXX.h5`` (T control steps, see docs/CONTRACTS.md):
     /info/progress             float32 (T,)
     /info/is_success           bool    (T,)
     /info/corrections          int32   (T,)
+    (every dataset chunked with a Fletcher-32 checksum)
     attrs: task, episode_index, env_id, seed, success, control_hz, noise, stack_order
 
 ``obs/environment_state`` holds, for cube 0, 1, 2 in turn, x, y, z (m, world =
@@ -25,8 +26,10 @@ before these keys existed lack them; readers that need them raise `DatasetError`
 HDF5 rather than zarr: h5py is already a dependency, one file per episode makes
 atomic writes a single `os.replace`, and lzf decompresses fast enough that a
 CPU data loader reading 33-frame windows is not the bottleneck.
-Files are written under a hidden ``.part`` name and renamed when complete, so
-a killed writer never leaves a half episode under an ``episode_*.h5`` name.
+Files are built in memory, written under a hidden ``.part`` name and renamed
+when complete, so a killed writer never leaves a half episode under an
+``episode_*.h5`` name, and a full disk is a plain ``OSError`` (ENOSPC). A
+truncated or corrupt episode file raises `DatasetError` naming it.
 """
 
 from __future__ import annotations
@@ -107,8 +110,28 @@ class EpisodeBuffer:
     def _stack(self, key: str) -> np.ndarray:
         return np.stack([s[key] for s in self._steps])
 
+    def to_bytes(self, attrs: Mapping[str, Any]) -> bytes:
+        """The episode as the bytes of a complete HDF5 file, built in memory.
+
+        HDF5 never touches the disk here: a write error on a real file (a full
+        disk) leaves HDF5's metadata cache unflushable and ``File.close`` then
+        segfaults (h5py 3.16 / HDF5 2.0), so files go to disk as bytes via
+        `write_bytes_atomic` instead.
+
+        Args:
+            attrs: File attributes: task, episode_index, env_id, seed, success, control_hz.
+        """
+        if not self._steps:
+            raise DatasetError("cannot write an empty episode")
+        with h5py.File.in_memory() as f:
+            self._write_arrays(f)
+            for key, value in attrs.items():
+                f.attrs[key] = value
+            f.flush()
+            return f.id.get_file_image()
+
     def write(self, path: str | os.PathLike, attrs: Mapping[str, Any]) -> Path:
-        """Write the episode to `path` atomically (temp file + `os.replace`).
+        """Write the episode to `path` atomically (in-memory file, then `write_bytes_atomic`).
 
         Args:
             path: Final file path (``.../episode_XXXXXX.h5``).
@@ -116,46 +139,103 @@ class EpisodeBuffer:
 
         Returns:
             The final path.
+
+        Raises:
+            OSError: The bytes could not be written (e.g. ENOSPC); nothing is left at `path`'s temp name.
         """
-        if not self._steps:
-            raise DatasetError("cannot write an empty episode")
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-        try:
-            with h5py.File(tmp, "w") as f:
-                self._write_arrays(f)
-                for key, value in attrs.items():
-                    f.attrs[key] = value
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        return path
+        return write_bytes_atomic(self.to_bytes(attrs), path)
 
     def _write_arrays(self, f: h5py.File) -> None:
+        # Every dataset carries a Fletcher-32 checksum per chunk, so a flipped byte is an error on read,
+        # not a silently wrong number.
         n = len(self._steps)
         chunk = min(FRAME_CHUNK, n)
+
+        def put(name: str, data: np.ndarray, **kw) -> None:
+            f.create_dataset(name, data=data, fletcher32=True, **kw)
+
         for cam in self.cameras:
             px = self._stack(f"pixels/{cam}")
-            f.create_dataset(
-                f"obs/pixels/{cam}", data=px, chunks=(chunk, *px.shape[1:]), compression="lzf"
-            )
+            put(f"obs/pixels/{cam}", px, chunks=(chunk, *px.shape[1:]), compression="lzf")
             if self.with_depth:
                 dp = self._stack(f"depth/{cam}")
-                f.create_dataset(
-                    f"obs/depth/{cam}", data=dp, chunks=(chunk, *dp.shape[1:]),
-                    compression="lzf", shuffle=True,
-                )
-                f.create_dataset(f"camera/{cam}/intrinsics", data=self._steps[0][f"intr/{cam}"])
-                f.create_dataset(f"camera/{cam}/extrinsics", data=self._stack(f"extr/{cam}"))
-        f.create_dataset("obs/agent_pos", data=self._stack("agent_pos"))
+                put(f"obs/depth/{cam}", dp, chunks=(chunk, *dp.shape[1:]), compression="lzf", shuffle=True)
+                put(f"camera/{cam}/intrinsics", self._steps[0][f"intr/{cam}"])
+                put(f"camera/{cam}/extrinsics", self._stack(f"extr/{cam}"))
+        put("obs/agent_pos", self._stack("agent_pos"))
         if all("environment_state" in st for st in self._steps):
-            f.create_dataset("obs/environment_state", data=self._stack("environment_state"))
-        f.create_dataset("action", data=self._stack("action"))
-        f.create_dataset("action_executed", data=self._stack("action_executed"))
-        f.create_dataset("info/progress", data=self._stack("progress").astype(np.float32))
-        f.create_dataset("info/is_success", data=self._stack("is_success").astype(bool))
-        f.create_dataset("info/corrections", data=self._stack("corrections").astype(np.int32))
+            put("obs/environment_state", self._stack("environment_state"))
+        put("action", self._stack("action"))
+        put("action_executed", self._stack("action_executed"))
+        put("info/progress", self._stack("progress").astype(np.float32))
+        put("info/is_success", self._stack("is_success").astype(bool))
+        put("info/corrections", self._stack("corrections").astype(np.int32))
+
+
+PART_SUFFIX = ".part"
+"""Suffix of the hidden temp files `write_bytes_atomic` writes before the rename."""
+
+
+def write_bytes_atomic(data: bytes, path: str | os.PathLike) -> Path:
+    """Write `data` to `path` via a hidden ``.<name>.<pid>.part`` file, fsync and `os.replace`.
+
+    Plain `os` calls only, so a full disk is an ordinary `OSError` (ENOSPC) and
+    the temp file is removed before it propagates.
+
+    Returns:
+        The final path.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}{PART_SUFFIX}")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view):]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def set_episode_index(image: bytes, index: int) -> bytes:
+    """`image` (the bytes of an episode file) with its ``episode_index`` attribute set to `index`."""
+    with h5py.File.in_memory(image) as f:
+        f.attrs["episode_index"] = int(index)
+        f.flush()
+        return f.id.get_file_image()
+
+
+def open_episode(path: str | os.PathLike) -> h5py.File:
+    """Open episode file `path` read-only; a truncated or corrupt file raises `DatasetError` naming it."""
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise DatasetError(f"episode file {path} is unreadable (truncated or corrupt: {e}); "
+                           "delete it or re-collect") from e
+
+
+def read_arrays(f: h5py.File, path: str | os.PathLike, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """Read datasets `keys` of open episode file `f` (at `path`) in full.
+
+    Raises:
+        DatasetError: A key is missing, or its bytes do not decode (corruption), naming `path`.
+    """
+    out = {}
+    for key in keys:
+        if key not in f:
+            raise DatasetError(f"episode file {path} has no dataset {key!r}")
+        try:
+            out[key] = f[key][()]
+        except OSError as e:
+            raise DatasetError(f"episode file {path}: dataset {key!r} is corrupt ({e}); "
+                               "delete it or re-collect") from e
+    return out
 
 
 def require_environment_state(f: h5py.File, path: str | os.PathLike) -> None:
@@ -195,9 +275,10 @@ def load_low_dim(root: str | os.PathLike, limit: int | None = None) -> list[LowD
         raise DatasetError(f"no episodes found under {root}")
     out = []
     for path in paths:
-        with h5py.File(path, "r") as f:
+        with open_episode(path) as f:
             require_environment_state(f, path)
-            out.append(LowDimEpisode(f["obs/agent_pos"][()], f["obs/environment_state"][()], f["action"][()],
+            a = read_arrays(f, path, ("obs/agent_pos", "obs/environment_state", "action"))
+            out.append(LowDimEpisode(a["obs/agent_pos"], a["obs/environment_state"], a["action"],
                                      str(f.attrs["task"]), int(f.attrs["seed"])))
     return out
 
@@ -280,7 +361,7 @@ class EpisodeDataset:
         wanted = None if subset is None else set(int(i) for i in subset)
         out = []
         for path in paths:
-            with h5py.File(path, "r") as f:
+            with open_episode(path) as f:
                 idx = int(f.attrs["episode_index"])
                 if wanted is not None and idx not in wanted:
                     continue
@@ -302,11 +383,22 @@ class EpisodeDataset:
         if self.load_depth:
             keys += [f"camera/{c}/intrinsics" for c in self.cameras]
             keys += [f"camera/{c}/extrinsics" for c in self.cameras]
-        with h5py.File(path, "r") as f:
-            return {k: f[k][()] for k in keys}
+        with open_episode(path) as f:
+            return read_arrays(f, path, keys)
 
     def _images(self, k: int, key: str, steps: np.ndarray) -> np.ndarray:
-        """Frames `steps` (episode step indices, any order, repeats allowed) of image dataset `key`."""
+        """Frames `steps` (episode step indices, any order, repeats allowed) of image dataset `key`.
+
+        Raises:
+            DatasetError: The frames do not decode (a corrupt chunk), naming the file.
+        """
+        try:
+            return self._read_images(k, key, steps)
+        except OSError as e:
+            raise DatasetError(f"episode file {self._episodes[k].path}: dataset {key!r} is corrupt ({e}); "
+                               "delete it or re-collect") from e
+
+    def _read_images(self, k: int, key: str, steps: np.ndarray) -> np.ndarray:
         if self.cache_images:
             if (k, key) not in self._image_cache:
                 self._image_cache[(k, key)] = self._file(k)[key][()]
@@ -337,7 +429,7 @@ class EpisodeDataset:
         if os.getpid() != self._pid:
             self._files, self._pid = {}, os.getpid()
         if k not in self._files:
-            self._files[k] = h5py.File(self._episodes[k].path, "r")
+            self._files[k] = open_episode(self._episodes[k].path)
         return self._files[k]
 
     def locate(self, i: int) -> tuple[int, int]:

@@ -118,3 +118,169 @@ def test_environment_state_and_dart_labels_round_trip(tmp_path: Path) -> None:
         EpisodeDataset(out, window=4, load_depth=False, load_environment_state=True)
     with pytest.raises(DatasetError, match="re-collect"):
         load_low_dim(out)
+
+
+SMALL = dict(env_id="MecoStackCubes-v0", image_size=16)
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() if p.is_file() else None for p in sorted(folder.iterdir())}
+
+
+def test_overwrite_refuses_a_folder_with_foreign_files_and_deletes_nothing(tmp_path: Path) -> None:
+    (tmp_path / "episode_000000.h5").write_bytes(b"old episode")
+    (tmp_path / "summary.json").write_text("{}")
+    (tmp_path / "thesis.txt").write_text("four years of work")
+    (tmp_path / "notes").mkdir()
+    before = _snapshot(tmp_path)
+    with pytest.raises(CollectError, match=r"did not write.*'notes', 'thesis.txt'"):
+        collect(episodes=1, out=str(tmp_path), overwrite=True, **SMALL)
+    assert _snapshot(tmp_path) == before
+
+
+def test_bad_arguments_are_refused_before_the_disk_is_touched(tmp_path: Path) -> None:
+    (tmp_path / "episode_000000.h5").write_bytes(b"old episode")
+    before = _snapshot(tmp_path)
+    for bad, match in [(dict(cameras=("Front",)), r"cameras: .*\['front', 'wrist'\].*\['Front'\]"),
+                       (dict(image_size=4000), r"image_size must be <= 480"),
+                       (dict(noise=float("nan")), "noise must be a finite number"),
+                       (dict(noise=-1.0), "noise must be a finite number"),
+                       (dict(workers=0), "workers must be an integer >= 1"),
+                       (dict(seed=-1), "seed must be an integer >= 0"),
+                       (dict(env_id="MecoStack-v9"), "unknown task id 'MecoStack-v9'"),
+                       (dict(cameras=()), "cameras must be a non-empty tuple"),
+                       (dict(resume=True), "overwrite and resume exclude each other")]:
+        kw = {**SMALL, "episodes": 1, "out": str(tmp_path), "overwrite": True, **bad}
+        with pytest.raises(CollectError, match=match):
+            collect(**kw)
+        assert _snapshot(tmp_path) == before, bad
+
+
+def test_overwrite_replaces_only_what_the_collector_wrote(tmp_path: Path) -> None:
+    for name in ("episode_000000.h5", "episode_000007.h5", "summary.json", ".seed_00000003.h5.part",
+                 ".episode_000001.h5.4242.part"):
+        (tmp_path / name).write_bytes(b"stale")
+    collect(episodes=1, out=str(tmp_path), overwrite=True, seed=4, **SMALL)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_000000.h5", "summary.json"]
+    with h5py.File(tmp_path / "episode_000000.h5") as f:
+        assert f.attrs["seed"] == 4
+
+
+def test_resume_tops_up_keeping_episodes_and_seeds(tmp_path: Path) -> None:
+    collect(episodes=1, out=str(tmp_path), seed=10, **SMALL)
+    first = (tmp_path / "episode_000000.h5").read_bytes()
+    (tmp_path / "summary.json").unlink()  # as a killed run leaves it
+    (tmp_path / ".episode_000001.h5.999.part").write_bytes(b"half")
+    with pytest.raises(CollectError, match="--resume"):
+        collect(episodes=2, out=str(tmp_path), seed=10, **SMALL)
+    summary = collect(episodes=2, out=str(tmp_path), seed=10, resume=True, **SMALL)
+    assert (tmp_path / "episode_000000.h5").read_bytes() == first
+    assert summary["seeds"] == [10, 11] and summary["resumed_episodes"] == 1 and summary["episodes"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_000000.h5", "episode_000001.h5",
+                                                          "summary.json"]
+    with h5py.File(tmp_path / "episode_000001.h5") as f:
+        assert f.attrs["seed"] == 11 and f.attrs["episode_index"] == 1
+    again = collect(episodes=2, out=str(tmp_path), seed=10, resume=True, **SMALL)  # complete: nothing to do
+    assert again["seeds"] == [10, 11] and again["timing"]["per_attempt_s"] is None
+    with pytest.raises(CollectError, match=r"recorded with .*noise=0.0.*asks for .*noise=0.5"):
+        collect(episodes=3, out=str(tmp_path), seed=10, resume=True, noise=0.5, **SMALL)
+
+
+def test_full_disk_is_one_collect_error_and_leaves_no_part_file(tmp_path: Path, monkeypatch) -> None:
+    import errno
+
+    from meco_envs import dataset
+
+    real_write, calls = dataset.os.write, []
+
+    def fills_up(fd, data):
+        calls.append(len(data))
+        if len(calls) > 1:  # the first episode fits, the second does not
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    monkeypatch.setattr(dataset.os, "write", fills_up)
+    with pytest.raises(CollectError, match=r"episode_000001.h5: disk full; the 1 complete episode\(s\)"):
+        collect(episodes=2, out=str(tmp_path), **SMALL)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["episode_000000.h5"]
+    with h5py.File(tmp_path / "episode_000000.h5") as f:
+        assert f["action"].shape[0] > 0
+
+
+def _can_mount_tmpfs() -> bool:
+    import shutil
+    import subprocess
+
+    if shutil.which("unshare") is None:
+        return False
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt"],
+                           capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs `unshare -m` and mount rights for a small tmpfs")
+def test_full_tmpfs_ends_in_one_line_error_without_segfault(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    mnt = tmp_path / "mnt"
+    mnt.mkdir()
+    script = (f"mount -t tmpfs -o size=3m tmpfs {mnt} && "
+              f"{sys.executable} -m meco_envs.collect --episodes 5 --out {mnt}/d --image-size 96 "
+              f"2>{tmp_path}/err; echo rc=$?; ls -a {mnt}/d")
+    proc = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    rc_line, *listing = proc.stdout.split()
+    err_lines = [ln for ln in (tmp_path / "err").read_text().splitlines() if "error" in ln]
+    assert rc_line == "rc=2", proc.stdout  # not 139 (the segfault of h5py's close after ENOSPC)
+    assert len(err_lines) == 1 and "disk full" in err_lines[0], err_lines
+    files = [n for n in listing if n not in (".", "..")]
+    assert files and all(n.startswith("episode_") for n in files), files  # no .part, no summary
+
+
+def test_sigterm_with_workers_leaves_no_part_files_and_resume_completes(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "termed"
+    cmd = [sys.executable, "-m", "meco_envs.collect", "--episodes", "30", "--out", str(out),
+           "--image-size", "16", "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(list(out.glob("episode_*.h5"))) < 1:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "terminated by SIGTERM" in err
+    names = sorted(p.name for p in out.iterdir())
+    assert names and all(n.startswith("episode_") for n in names), names  # no .part, no summary
+    kept = {n: (out / n).read_bytes() for n in names}
+    summary = collect(episodes=len(names) + 1, out=str(out), resume=True, image_size=16)
+    assert all((out / n).read_bytes() == b for n, b in kept.items())
+    assert summary["episodes"] == len(names) + 1 and len(set(summary["seeds"])) == len(names) + 1
+
+
+def test_cli_errors_are_one_line_with_exit_2(tmp_path: Path, capsys) -> None:
+    from meco_envs.collect import main
+
+    for argv, match in [(["--env", "Nope-v0"], "unknown task id 'Nope-v0'"),
+                        (["--episodes", "0"], "episodes must be an integer >= 1"),
+                        (["--cameras", "Front", "--out", str(tmp_path / "d")], "cameras:"),
+                        (["--overwrite", "--resume"], "not allowed with argument")]:
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert info.value.code == 2 and "error: " in err[-1] and match in err[-1], (argv, err)
+        assert not any("Traceback" in ln for ln in err)
+    assert not (tmp_path / "d").exists()
+
+
+def test_help_gives_description_and_default_per_flag(capsys) -> None:
+    from meco_envs.collect import build_parser
+
+    text = build_parser().format_help()
+    for flag, words in [("--image-size", "(px) (default: 96)"), ("--workers", "(default: 1)"),
+                        ("--resume", "top the dataset up")]:
+        assert flag in text and words in " ".join(text.split()), flag

@@ -123,3 +123,56 @@ def test_failed_write_leaves_no_file(tmp_path: Path) -> None:
     with pytest.raises(TypeError):
         buf.write(tmp_path / "episode_000000.h5", {"bad": object()})
     assert os.listdir(tmp_path) == []
+
+
+def test_truncated_episode_file_is_a_dataset_error_naming_it(tmp_path: Path) -> None:
+    _write(tmp_path, 0, 4)
+    path = _write(tmp_path, 1, 4)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="episode_000001.h5 is unreadable"):
+        EpisodeDataset(tmp_path, window=2)
+
+
+def test_flipped_byte_in_a_dataset_is_caught_by_its_checksum(tmp_path: Path) -> None:
+    path = _write(tmp_path, 0, 6)
+    with h5py.File(path) as f:  # where the raw bytes of the first action chunk sit in the file
+        info = f["action"].id.get_chunk_info(0)
+        offset, original = info.byte_offset, f["action"][()]
+    data = bytearray(path.read_bytes())
+    data[offset + 5] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with h5py.File(path) as f:  # the corruption is real: h5py itself refuses the chunk
+        with pytest.raises(OSError, match="filter returned failure"):
+            f["action"][()]
+    with pytest.raises(DatasetError, match=r"episode_000000.h5: dataset 'action' is corrupt"):
+        EpisodeDataset(tmp_path, window=2)
+    assert original.shape == (6, 7)
+
+
+def test_corrupt_image_chunk_is_named_when_first_read(tmp_path: Path) -> None:
+    path = _write(tmp_path, 0, 8)
+    with h5py.File(path) as f:
+        offset = f["obs/pixels/front"].id.get_chunk_info(1).byte_offset
+    data = bytearray(path.read_bytes())
+    data[offset] ^= 0xFF
+    path.write_bytes(bytes(data))
+    ds = EpisodeDataset(tmp_path, window=2, load_depth=False)  # the small arrays are intact
+    ds[0]  # frames 0-1 sit in the intact chunk 0
+    with pytest.raises(DatasetError, match="episode_000000.h5: dataset 'obs/pixels/front' is corrupt"):
+        ds[4]
+    ds.close()
+
+
+def test_write_bytes_atomic_leaves_nothing_on_a_full_disk(tmp_path: Path, monkeypatch) -> None:
+    import errno
+
+    from meco_envs import dataset
+
+    def full(fd, data):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(dataset.os, "write", full)
+    with pytest.raises(OSError) as info:
+        dataset.write_bytes_atomic(b"x" * 100, tmp_path / "episode_000000.h5")
+    assert info.value.errno == errno.ENOSPC and os.listdir(tmp_path) == []
