@@ -12,7 +12,8 @@ A checkpoint is a folder::
 Folders are written under a temporary name and renamed into place, and a run's
 `checkpoints/latest` pointer is replaced atomically, so a killed run never leaves a half-written
 checkpoint where a reader would look. Loading verifies the manifest, so truncation or bit rot
-raises `CheckpointCorrupt` instead of a confusing error deep inside torch.
+raises `CheckpointCorrupt` instead of a confusing error deep inside torch. Weights holding NaN or inf
+are refused both ways (`NonFiniteWeights`): a diverged run cannot leave a loadable checkpoint.
 """
 from __future__ import annotations
 
@@ -48,6 +49,10 @@ class CheckpointNotFound(CheckpointError):
 
 class CheckpointCorrupt(CheckpointError):
     """A checkpoint file is missing, truncated or does not match its manifest."""
+
+
+class NonFiniteWeights(CheckpointCorrupt):
+    """Weights hold NaN or infinite values (a diverged run): refused on save and on load."""
 
 
 class CheckpointMismatch(CheckpointError):
@@ -94,6 +99,16 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def non_finite_tensors(tensors: Mapping[str, torch.Tensor]) -> list[str]:
+    """Names of the floating-point tensors in `tensors` holding a NaN or an infinity, sorted."""
+    return sorted(k for k, v in tensors.items()
+                  if torch.is_floating_point(v) and not bool(torch.isfinite(v.detach()).all()))
+
+
+def _describe_non_finite(bad: list[str], total: int) -> str:
+    return f"{len(bad)} of {total} weight tensors hold NaN or inf (e.g. {bad[:3]})"
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -123,8 +138,14 @@ def save_checkpoint(
 
     Returns:
         The final checkpoint folder.
+
+    Raises:
+        NonFiniteWeights: `state_dict` holds NaN or inf; nothing is written.
     """
     ckpt_dir = Path(ckpt_dir)
+    bad = non_finite_tensors(state_dict)
+    if bad:
+        raise NonFiniteWeights(f"refusing to write {ckpt_dir}: {_describe_non_finite(bad, len(state_dict))}")
     ckpt_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".tmp-{ckpt_dir.name}-", dir=ckpt_dir.parent))
     try:
@@ -234,7 +255,7 @@ def load_checkpoint(path: Path, load_training_state: bool = False, verify: bool 
         verify: check sizes and hashes against the manifest first.
 
     Raises:
-        CheckpointNotFound, CheckpointCorrupt, CheckpointMismatch.
+        CheckpointNotFound, CheckpointCorrupt (NonFiniteWeights for NaN/inf weights), CheckpointMismatch.
     """
     ckpt_dir = resolve_checkpoint(path)
     manifest = verify_checkpoint(ckpt_dir) if verify else _read_manifest(ckpt_dir)
@@ -244,6 +265,10 @@ def load_checkpoint(path: Path, load_training_state: bool = False, verify: bool 
         normalization = json.loads((ckpt_dir / NORM_FILE).read_text())
     except (SafetensorError, json.JSONDecodeError, OSError) as exc:
         raise CheckpointCorrupt(f"{ckpt_dir}: cannot read ({type(exc).__name__}: {exc})") from exc
+    bad = non_finite_tensors(state_dict)
+    if bad:
+        raise NonFiniteWeights(f"{ckpt_dir / MODEL_FILE}: {_describe_non_finite(bad, len(state_dict))}; "
+                               "the run that wrote it diverged")
     training_state = None
     if load_training_state:
         if STATE_FILE not in manifest["files"]:

@@ -23,6 +23,10 @@ class CheckpointError(MecoPolicyError):
     """A checkpoint file is missing, unreadable or does not match the configuration."""
 
 
+class TrainingDiverged(MecoPolicyError):
+    """The loss or the gradient norm became NaN or infinite; the run stops without checkpointing."""
+
+
 class TeacherUnavailableError(MecoPolicyError):
     """An optional geometry teacher (its package or its weights) is not installed."""
 

@@ -61,6 +61,8 @@ class MecoPolicy:
         normalizer: the checkpoint's state/action statistics.
         config: re-planning and inference settings.
         default_task: instruction used when the observation does not carry one.
+        image_hw: (H, W) the tokenizer expects; every observation's image is checked against it
+            (None: only the planning calls check it, through `encode_frames`).
     """
 
     def __init__(
@@ -71,6 +73,7 @@ class MecoPolicy:
         normalizer: Normalizer,
         config: PolicyConfig,
         default_task: str | None,
+        image_hw: tuple[int, int] | None = None,
     ) -> None:
         self.deployed = deployed.eval()
         self.encode_frames = encode_frames
@@ -78,6 +81,7 @@ class MecoPolicy:
         self.normalizer = normalizer
         self.config = config
         self.default_task = default_task
+        self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
         self.device = torch.device(config.device)
         self._queue: deque[np.ndarray] = deque(maxlen=config.n_action_steps)
         self._sample = TracedActionSampler(self.deployed) if config.traced else self.deployed.predict_actions
@@ -103,11 +107,15 @@ class MecoPolicy:
     def select_action(self, obs: Mapping[str, Any]) -> np.ndarray:
         """Next action to execute: float32 (7,), or (B, 7) for batched observations.
 
+        Every call validates `obs`, also those served from the queue (a NaN joint or a wrong image
+        mid-chunk is an error, not an action computed from an earlier observation).
+
         Raises:
-            ShapeError: the observation's batching differs from the queued chunk's (call `reset()`
-                when switching between single and vector envs).
+            ShapeError: a malformed observation (see `check_observation`), or its batching differs from
+                the queued chunk's (call `reset()` when switching between single and vector envs).
         """
         if self._queue:
+            self.check_observation(obs)
             batch = np.shape(obs["agent_pos"])[:-1]
             if batch != self._queue[0].shape[:-1]:
                 raise ShapeError(f"obs: batch shape {batch} differs from the queued actions' "
@@ -120,25 +128,47 @@ class MecoPolicy:
         return self._queue.popleft()
 
     # ------------------------------------------------------------------ observation handling
-    def prepare_inputs(self, obs: Mapping[str, Any]) -> PolicyInputs:
-        """Validate an env observation dict and convert it to model inputs."""
-        if "agent_pos" not in obs or "pixels" not in obs:
-            raise ShapeError(f"obs: expected keys 'agent_pos' and 'pixels', got {sorted(obs)}")
-        cam = self.config.camera
-        if cam not in obs["pixels"]:
-            raise ShapeError(f"obs['pixels']: expected camera {cam!r}, got {sorted(obs['pixels'])}")
+    def check_observation(self, obs: Any) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Validate an env observation dict.
+
+        Returns:
+            state float32 (B, 7), frames uint8 (B, H, W, 3) of the policy's camera, and whether `obs`
+            was batched (B = 1 otherwise).
+
+        Raises:
+            ShapeError: `obs` is not a dict with ``agent_pos`` and a ``pixels`` dict holding the camera;
+                agent_pos is not (7,) / (B, 7) or holds NaN/inf; the image is not uint8 (H, W, 3) /
+                (B, H, W, 3) at the tokenizer's size.
+        """
+        if not isinstance(obs, Mapping) or "agent_pos" not in obs or "pixels" not in obs:
+            got = sorted(obs) if isinstance(obs, Mapping) else type(obs).__name__
+            raise ShapeError(f"obs: expected a dict with keys 'agent_pos' and 'pixels', got {got}")
+        cam, pixels = self.config.camera, obs["pixels"]
+        if not isinstance(pixels, Mapping):
+            raise ShapeError(f"obs['pixels']: expected a dict camera name -> image (e.g. {{{cam!r}: (H, W, 3) uint8}}), "
+                             f"got {type(pixels).__name__} {np.shape(pixels)}")
+        if cam not in pixels:
+            raise ShapeError(f"obs['pixels']: expected camera {cam!r}, got {sorted(pixels)}")
         state = np.asarray(obs["agent_pos"], dtype=np.float32)
-        frames = np.asarray(obs["pixels"][cam])
+        frames = np.asarray(pixels[cam])
         batched = state.ndim == 2
         if state.ndim == 1:
             state, frames = state[None], frames[None]
         if state.ndim != 2 or state.shape[1] != self.normalizer.state.mean.shape[0]:
             raise ShapeError(f"obs['agent_pos']: expected (7,) or (B, 7), got {np.shape(obs['agent_pos'])}")
-        if frames.ndim != 4 or frames.shape[0] != state.shape[0] or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-            raise ShapeError(f"obs['pixels'][{cam!r}]: expected uint8 (H, W, 3) or (B, H, W, 3) matching "
-                             f"agent_pos, got {frames.dtype} {frames.shape}")
+        hw = self.image_hw or (None, None)
+        if frames.ndim != 4 or frames.shape[0] != state.shape[0] or frames.shape[-1] != 3 or frames.dtype != np.uint8 \
+                or any(want is not None and want != got for want, got in zip(hw, frames.shape[1:3])):
+            size = "H, W" if self.image_hw is None else f"{hw[0]}, {hw[1]}"
+            raise ShapeError(f"obs['pixels'][{cam!r}]: expected uint8 ({size}, 3) or (B, {size}, 3) matching "
+                             f"agent_pos, got {frames.dtype} {np.shape(pixels[cam])}")
         if not np.all(np.isfinite(state)):
-            raise ShapeError("obs['agent_pos']: contains non-finite values")
+            raise ShapeError(f"obs['agent_pos']: contains non-finite values, got {np.asarray(obs['agent_pos']).tolist()}")
+        return state, frames, batched
+
+    def prepare_inputs(self, obs: Mapping[str, Any]) -> PolicyInputs:
+        """Validate an env observation dict (`check_observation`) and convert it to model inputs."""
+        state, frames, batched = self.check_observation(obs)
         tasks = self._tasks(obs.get("task"), state.shape[0])
         ids = torch.stack([torch.as_tensor(self.tokenize(t), dtype=torch.long).reshape(-1) for t in tasks])
         return PolicyInputs(
@@ -170,7 +200,8 @@ def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> Meco
         **overrides: `PolicyConfig` fields to override (e.g. n_action_steps=4); None values are ignored.
 
     Raises:
-        CheckpointNotFound, CheckpointCorrupt, CheckpointMismatch: see checkpoint.py.
+        CheckpointNotFound, CheckpointCorrupt, CheckpointMismatch: see checkpoint.py (NaN/inf weights are
+            `NonFiniteWeights`, a `CheckpointCorrupt`).
     """
     from meco_policy.checkpoint import load_checkpoint
     from meco_policy.precompute import load_run_encoders, rebuild_model
@@ -184,4 +215,5 @@ def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> Meco
     tasks = sorted(set(ckpt.config.get("tasks", [])))
     deployed = model.deploy().to(config.device)
     return MecoPolicy(deployed, encoders.encode, encoders.tokenize, Normalizer.from_dict(ckpt.normalization),
-                      config, default_task=tasks[0] if len(tasks) == 1 else None)
+                      config, default_task=tasks[0] if len(tasks) == 1 else None,
+                      image_hw=tuple(encoders.tokenizer.config.image_hw))

@@ -269,7 +269,17 @@ def _deployable_weights(s: "_Session") -> dict[str, torch.Tensor]:
 
 
 def _save(s: _Session, step: int, elapsed_s: float) -> Path:
-    """Checkpoint after `step` steps (collective: every rank must call it)."""
+    """Checkpoint after `step` steps (collective: every rank must call it).
+
+    Raises:
+        TrainingDiverged: the weights hold NaN/inf (identical on every rank, so every rank raises).
+    """
+    from meco_policy.errors import TrainingDiverged
+
+    bad = ckpt_io.non_finite_tensors(s.model.state_dict())
+    if bad:
+        raise TrainingDiverged(f"training diverged by step {step}: {len(bad)} weight tensors hold NaN or inf "
+                               f"(e.g. {bad[:3]}); no checkpoint was written. Lower --lr (now {s.cfg.lr})")
     rngs = [_pack_rng(r) for r in gather_rng_states(s.info)]
     path = s.run_dir / ckpt_io.CHECKPOINTS_DIR / f"step_{step:06d}"
     if s.info.is_main:
@@ -290,6 +300,18 @@ def _save(s: _Session, step: int, elapsed_s: float) -> Path:
     return path
 
 
+def _check_finite(s: _Session, step: int, loss: torch.Tensor, grad_norm: torch.Tensor) -> None:
+    """Raise `TrainingDiverged` on every rank if any rank's loss or gradient norm at `step` is NaN/inf."""
+    from meco_policy.errors import TrainingDiverged
+
+    loss_f, grad_f = float(loss.detach()), float(grad_norm)
+    if _agree(not (math.isfinite(loss_f) and math.isfinite(grad_f)), s.info):
+        raise TrainingDiverged(
+            f"training diverged at step {step} of {s.cfg.steps}: loss {loss_f}, grad norm {grad_f}; no checkpoint "
+            f"was written from these weights (checkpoints already in {s.run_dir / ckpt_io.CHECKPOINTS_DIR} are "
+            f"kept). Lower --lr (now {s.cfg.lr}) or --grad-clip (now {s.cfg.grad_clip})")
+
+
 def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     from tqdm import tqdm
 
@@ -299,7 +321,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     t_start, window_t, window_logs = time.monotonic(), time.monotonic(), []
     step, loss_value, stopped, path, interrupted = s.start_step, float("nan"), False, None, False
     budget_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
-    with _StopFlag() as flag:
+    with _StopFlag() as flag, bar:  # the bar closes (ends its line) before an error message is printed
         while step < cfg.steps:
             batch = make_batch(s.assets.cache, s.train_index, s.sampler.next_rows(), s.assets.normalizer,
                                s.assets.keyframe_offsets, s.assets.horizon, info.device)
@@ -308,6 +330,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
             s.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
+            _check_finite(s, step + 1, loss, grad_norm)  # before the step: the weights are still finite
             s.optimizer.step()
             s.scheduler.step()
             if s.ema is not None:

@@ -104,3 +104,29 @@ def test_prune_keeps_newest_and_latest(tmp_path):
     set_latest(tmp_path, ck)
     prune_checkpoints(tmp_path, keep=2)
     assert sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*")) == ["step_000002", "step_000003"]
+
+
+def test_non_finite_weights_are_refused_on_save_and_on_load(tmp_path):
+    from safetensors.torch import save_file
+
+    from meco_policy.checkpoint import MANIFEST_FILE, NonFiniteWeights, _sha256
+
+    net = _net()
+    with torch.no_grad():
+        net[2].bias[1] = float("nan")
+    with pytest.raises(NonFiniteWeights, match=r"1 of 4 weight tensors hold NaN or inf \(e.g. \['2.bias'\]\)"):
+        _save(tmp_path / "checkpoints" / "step_000001", net)
+    assert not (tmp_path / "checkpoints").exists() or list((tmp_path / "checkpoints").iterdir()) == []
+    # A checkpoint whose weights were written NaN by something else (or an older version): intact files,
+    # valid manifest, but the weights are unusable.
+    ck = _save(tmp_path / "ck", _net())
+    bad = {k: v.clone() for k, v in _net().state_dict().items()}
+    bad["0.weight"][0, 0] = float("inf")
+    save_file(bad, str(ck / "model.safetensors"), metadata={"format_version": "1"})
+    manifest = json.loads((ck / MANIFEST_FILE).read_text())
+    manifest["files"]["model.safetensors"] = {"sha256": _sha256(ck / "model.safetensors"),
+                                             "bytes": (ck / "model.safetensors").stat().st_size}
+    (ck / MANIFEST_FILE).write_text(json.dumps(manifest))
+    with pytest.raises(NonFiniteWeights, match="model.safetensors: 1 of 4 .*diverged") as err:
+        load_checkpoint(ck)
+    assert isinstance(err.value, CheckpointCorrupt)

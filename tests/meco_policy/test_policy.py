@@ -95,3 +95,23 @@ def test_policy_drives_a_gymnasium_rollout(run_dir):
         if terminated or truncated:
             break
     env.close()
+
+
+def test_every_select_action_call_validates_the_observation(run_dir):
+    policy = load_policy(run_dir, n_action_steps=8)
+    policy.select_action(_obs())  # plans: 7 actions stay queued
+    nan_pos = {**_obs(), "agent_pos": np.full(7, np.nan, np.float32)}
+    with pytest.raises(ShapeError, match="agent_pos.*non-finite"):
+        policy.select_action(nan_pos)
+    with pytest.raises(ShapeError, match=r"pixels'\]\['front'\]: expected uint8 \(96, 96, 3\).*\(5, 5, 3\)"):
+        policy.select_action({**_obs(), "pixels": {"front": np.zeros((5, 5, 3), np.uint8)}})
+    with pytest.raises(ShapeError, match=r"obs\['pixels'\]: expected a dict camera name -> image.*ndarray"):
+        policy.select_action({**_obs(), "pixels": np.zeros((96, 96, 3), np.uint8)})
+    with pytest.raises(ShapeError, match="obs: expected a dict with keys 'agent_pos' and 'pixels', got NoneType"):
+        policy.select_action(None)
+    assert len(policy._queue) == 7  # the refused calls consumed nothing
+    policy.reset()
+    with pytest.raises(ShapeError, match=r"expected uint8 \(96, 96, 3\)"):  # the planning call, too
+        policy.select_action({**_obs(), "pixels": {"front": np.zeros((5, 5, 3), np.uint8)}})
+    with pytest.raises(ShapeError, match="got NoneType"):
+        policy.predict_action_chunk(None)

@@ -123,3 +123,53 @@ def test_sigterm_checkpoints_and_exits_cleanly(dataset, tmp_path):
     assert proc.wait(timeout=60) == 0
     state = load_checkpoint(tmp_path / "run", load_training_state=True).training_state
     assert 3 <= state["step"] < 100000
+
+
+def test_a_non_finite_loss_ends_the_run_naming_the_step_and_keeps_the_last_good_checkpoint(
+        dataset, tmp_path, monkeypatch, capsys):
+    from meco_policy import train as train_mod
+    from meco_policy.cli import run_cli
+    from meco_policy.errors import TrainingDiverged
+
+    real = train_mod.model_step
+
+    def diverges_at_step_6(model, batch, step):
+        loss, logs = real(model, batch, step)
+        return (loss * float("nan") if step == 5 else loss), logs
+
+    monkeypatch.setattr(train_mod, "model_step", diverges_at_step_6)
+    with pytest.raises(TrainingDiverged, match=r"diverged at step 6 of 8: loss nan.*no checkpoint was written"):
+        train(small_train_config(dataset, tmp_path / "run"), quiet=True)
+    ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert ckpts == ["latest", "step_000004"]
+    good = load_checkpoint(tmp_path / "run")  # the step-4 checkpoint is intact and finite
+    assert all(torch.isfinite(v).all() for v in good.state_dict.values())
+    cfg = small_train_config(dataset, tmp_path / "cli")
+    argv = ["--dataset", cfg.dataset, "--out", cfg.out, "--steps", "8", "--batch-size", "4", "--ckpt-every", "4",
+            "--tokenizer-steps", "4", "--num-threads", "1", "--eval-episodes", "0",
+            "--model-overrides", cfg.model_overrides]
+    with pytest.raises(SystemExit) as info:
+        run_cli("python -m meco_policy.train", main, argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert info.value.code == 2 and err[-1].startswith("python -m meco_policy.train: error: training diverged at step 6")
+
+
+def test_non_finite_weights_are_never_checkpointed(dataset, tmp_path, monkeypatch):
+    from meco_policy import train as train_mod
+    from meco_policy.errors import TrainingDiverged
+
+    real_step = torch.optim.AdamW.step
+
+    def poisons_weights(self, *a, **kw):  # a finite loss and gradient, but an update that overflows
+        out = real_step(self, *a, **kw)
+        if self.state and next(iter(self.state.values()))["step"] == 3:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(float("inf"))
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", poisons_weights)
+    with pytest.raises(TrainingDiverged, match="diverged"):
+        train(small_train_config(dataset, tmp_path / "run", steps=3, ckpt_every=3), quiet=True)
+    assert not (tmp_path / "run" / "checkpoints").exists() or \
+        not list((tmp_path / "run" / "checkpoints").glob("step_*"))
+    assert train_mod  # module imported for the monkeypatch target above
