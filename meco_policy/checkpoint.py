@@ -280,6 +280,65 @@ def load_checkpoint(path: Path, load_training_state: bool = False, verify: bool 
     return Checkpoint(ckpt_dir, config, normalization, state_dict, training_state)
 
 
+class CheckpointWarning(UserWarning):
+    """A checkpoint was skipped (corrupt) or a leftover temporary was removed while preparing a resume."""
+
+
+def list_checkpoints(run_dir: Path) -> list[Path]:
+    """The ``step_*`` checkpoint folders of a run, oldest first (complete or not)."""
+    folder = Path(run_dir) / CHECKPOINTS_DIR
+    return sorted(p for p in folder.glob("step_*") if p.is_dir()) if folder.is_dir() else []
+
+
+def remove_stale_temporaries(run_dir: Path) -> list[Path]:
+    """Remove what a killed checkpoint write leaves in RUN/checkpoints: ``.tmp-step_*`` and ``.old-step_*``
+    folders and ``.latest.*`` temp files. Call only while no other process writes checkpoints there.
+
+    Returns:
+        The removed paths.
+    """
+    folder = Path(run_dir) / CHECKPOINTS_DIR
+    if not folder.is_dir():
+        return []
+    stale = sorted(p for pattern in (".tmp-step_*", ".old-step_*", f".{LATEST_FILE}.*") for p in folder.glob(pattern))
+    for path in stale:
+        if path.is_dir():
+            shutil.rmtree(path)
+        else:
+            path.unlink(missing_ok=True)
+    return stale
+
+
+def load_resumable(run_dir: Path) -> Checkpoint | None:
+    """The newest intact checkpoint of run folder `run_dir`, with its training state.
+
+    Tries every ``step_*`` folder from the newest down, whatever `latest` says (a kill between a
+    checkpoint's rename and the pointer update leaves `latest` one behind); a corrupt one (incomplete,
+    failing its manifest, non-finite weights) is skipped with a `CheckpointWarning` naming it.
+
+    Returns:
+        The checkpoint, or None when the run folder holds no intact checkpoint (the run was killed
+        before or during its first checkpoint write): the run restarts from step 0.
+
+    Raises:
+        CheckpointNotFound: `run_dir` is not a run folder (no ``checkpoints/`` and no ``train_config.json``).
+        CheckpointMismatch: the newest intact checkpoint cannot be resumed (no training state, other format).
+    """
+    import warnings
+
+    run_dir = Path(run_dir)
+    folder = run_dir / CHECKPOINTS_DIR
+    if not folder.is_dir() and not (run_dir / "train_config.json").is_file():
+        raise CheckpointNotFound(f"{run_dir}: not a run folder (no {CHECKPOINTS_DIR}/ and no train_config.json); "
+                                 "nothing to resume")
+    for ckpt_dir in reversed(list_checkpoints(run_dir)):
+        try:
+            return load_checkpoint(ckpt_dir, load_training_state=True)
+        except (CheckpointCorrupt, CheckpointNotFound) as exc:
+            warnings.warn(f"skipping checkpoint {ckpt_dir}: {exc}", CheckpointWarning, stacklevel=2)
+    return None
+
+
 def load_weights_strict(module: torch.nn.Module, state_dict: Mapping[str, torch.Tensor], source: str = "checkpoint") -> None:
     """Load weights, raising `CheckpointMismatch` that names missing, unexpected and mis-shaped keys."""
     own = module.state_dict()

@@ -29,6 +29,7 @@ import random
 import shutil
 import signal
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -162,13 +163,30 @@ def _unpack_rng(state: dict) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ metrics
+def _intact_lines(path: Path) -> list[str]:
+    """The lines of metrics file `path` that parse as a JSON record with a step; a line torn by a kill
+    mid-write (or otherwise damaged) is dropped with a warning."""
+    keep, torn = [], 0
+    for ln in path.read_text().splitlines():
+        try:
+            record = json.loads(ln) if ln.strip() else None
+        except json.JSONDecodeError:
+            record = None
+            torn += 1
+        if isinstance(record, dict) and isinstance(record.get("step"), int):
+            keep.append(ln)
+    if torn:
+        warnings.warn(f"{path}: dropped {torn} torn line(s)", ckpt_io.CheckpointWarning, stacklevel=3)
+    return keep
+
+
 class MetricsLog:
-    """Append-only JSONL metrics (rank 0); on resume, lines past the resumed step are dropped."""
+    """Append-only JSONL metrics (rank 0); on resume, lines past the resumed step (and torn lines) are dropped."""
 
     def __init__(self, path: Path, resume_step: int | None) -> None:
         self.path = path
         if resume_step is not None and path.is_file():
-            keep = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= resume_step]
+            keep = [ln for ln in _intact_lines(path) if json.loads(ln)["step"] <= resume_step]
             ckpt_io.atomic_write_bytes(path, ("\n".join(keep) + "\n" if keep else "").encode())
         elif resume_step is None and path.is_file():
             path.unlink()
@@ -466,8 +484,16 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
     from meco_policy.modeling_meco import MecoWAM
 
     run_dir = Path(cfg.out_dir())
-    resume = ckpt_io.load_checkpoint(run_dir, load_training_state=True) if cfg.resume else None
-    if resume is None and (run_dir / ckpt_io.CHECKPOINTS_DIR).exists():
+    if info.is_main:  # what a kill during a checkpoint write leaves behind
+        for stale in ckpt_io.remove_stale_temporaries(run_dir):
+            warnings.warn(f"removed {stale}, left by a checkpoint write that did not finish",
+                          ckpt_io.CheckpointWarning, stacklevel=2)
+    _barrier(info)
+    resume = ckpt_io.load_resumable(run_dir) if cfg.resume else None
+    if cfg.resume and resume is None:
+        warnings.warn(f"{run_dir} holds no intact checkpoint; --resume starts from step 0",
+                      ckpt_io.CheckpointWarning, stacklevel=2)
+    if not cfg.resume and ckpt_io.list_checkpoints(run_dir):
         raise ckpt_io.CheckpointMismatch(f"{run_dir} already holds checkpoints; pass --resume or another --out")
     if resume is not None:
         _check_resume_compatible(resume.config["train"], cfg)

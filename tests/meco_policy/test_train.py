@@ -173,3 +173,118 @@ def test_non_finite_weights_are_never_checkpointed(dataset, tmp_path, monkeypatc
     assert not (tmp_path / "run" / "checkpoints").exists() or \
         not list((tmp_path / "run" / "checkpoints").glob("step_*"))
     assert train_mod  # module imported for the monkeypatch target above
+
+
+def _tree_digest(folder):
+    import hashlib
+
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_resume_after_a_kill_during_the_first_checkpoint_write(dataset, tmp_path):
+    from meco_policy.checkpoint import CheckpointWarning
+
+    straight = train(small_train_config(dataset, tmp_path / "a", steps=4, ckpt_every=4), quiet=True)
+    run = tmp_path / "b"
+    run.mkdir()
+    shutil.copy(tmp_path / "a" / "train_config.json", run)
+    # A kill while the first checkpoint was being written: only its temporary folder exists, no `latest`.
+    half = run / "checkpoints" / ".tmp-step_000004-x1y2"
+    shutil.copytree(straight.checkpoint, half)
+    (half / "manifest.json").unlink()
+    with pytest.warns(CheckpointWarning, match="no intact checkpoint; --resume starts from step 0"):
+        resumed = train(small_train_config(dataset, run, steps=4, ckpt_every=4, resume=True), quiet=True)
+    assert resumed.steps_done == 4 and not half.exists()
+    a, b = load_checkpoint(straight.checkpoint), load_checkpoint(resumed.checkpoint)
+    assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)
+    # Killed after the rename but before `latest` was written: resume continues from that checkpoint.
+    (run / "checkpoints" / "latest").unlink()
+    again = train(small_train_config(dataset, run, steps=6, ckpt_every=4, resume=True), quiet=True)
+    state = load_checkpoint(again.checkpoint, load_training_state=True).training_state
+    assert again.steps_done == 6 and state["step"] == 6
+    # Restarting without --resume is refused only because intact checkpoints are there.
+    with pytest.raises(CheckpointMismatch, match="--resume"):
+        train(small_train_config(dataset, run, steps=6), quiet=True)
+
+
+def test_resume_falls_back_past_a_corrupt_latest_and_tolerates_a_torn_metrics_line(dataset, tmp_path):
+    from meco_policy.checkpoint import CheckpointWarning
+
+    straight = train(small_train_config(dataset, tmp_path / "a"), quiet=True)  # checkpoints at 4 and 8
+    run = tmp_path / "b"
+    shutil.copytree(tmp_path / "a", run)
+    newest = run / "checkpoints" / "step_000008"
+    data = bytearray((newest / "model.safetensors").read_bytes())
+    data[-3] ^= 0xFF
+    (newest / "model.safetensors").write_bytes(bytes(data))
+    stale = run / "checkpoints" / ".tmp-step_000012-abcd"
+    stale.mkdir()
+    (stale / "model.safetensors").write_bytes(b"\0" * 1000)
+    with open(run / "metrics.jsonl", "a") as f:
+        f.write('{"step": 10, "loss": 0.')  # a kill mid-write
+    step4 = _tree_digest(run / "checkpoints" / "step_000004")
+    with pytest.warns(CheckpointWarning) as caught:
+        resumed = train(small_train_config(dataset, run, resume=True), quiet=True)
+    messages = [str(w.message) for w in caught]
+    assert any("skipping checkpoint" in m and "step_000008" in m and "sha256" in m for m in messages), messages
+    assert any("torn line" in m for m in messages) and any(".tmp-step_000012-abcd" in m for m in messages)
+    assert not stale.exists() and resumed.steps_done == 8
+    assert _tree_digest(run / "checkpoints" / "step_000004") == step4  # the intact checkpoint is untouched
+    a, b = load_checkpoint(straight.checkpoint), load_checkpoint(resumed.checkpoint)
+    assert all(torch.equal(a.state_dict[k], b.state_dict[k]) for k in a.state_dict)  # step 8 rebuilt exactly
+    steps = [json.loads(x)["step"] for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6, 8]
+
+
+KILL_RUN = dict(steps=10, ckpt_every=2, keep_checkpoints=100)
+
+
+@pytest.fixture(scope="module")
+def straight_kill_run(dataset, tmp_path_factory):
+    """The final weights of the uninterrupted run the kill -9 cases are compared with."""
+    out = tmp_path_factory.mktemp("straight") / "run"
+    return load_checkpoint(train(small_train_config(dataset, out, **KILL_RUN), quiet=True).checkpoint).state_dict
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kill_9_at_a_random_moment_then_resume_finishes_and_keeps_complete_checkpoints(
+        dataset, straight_kill_run, tmp_path, seed):
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from meco_policy.checkpoint import list_checkpoints, verify_checkpoint
+    from meco_policy.errors import CheckpointError
+
+    kw = KILL_RUN
+    cfg = small_train_config(dataset, tmp_path / "run", **kw)
+    cmd = [sys.executable, "-m", "meco_policy.train", "--dataset", cfg.dataset, "--out", cfg.out, "--steps", "10",
+           "--ckpt-every", "2", "--keep-checkpoints", "100", "--batch-size", "4", "--log-every", "2",
+           "--warmup-steps", "2", "--holdout-episodes", "0.3", "--tokenizer-steps", "4", "--num-threads", "1",
+           "--eval-episodes", "0", "--model-overrides", cfg.model_overrides]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = tmp_path / "run" / "metrics.jsonl"
+    deadline = time.monotonic() + 90
+    while not metrics.is_file() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    time.sleep(random.Random(seed).uniform(0.0, 0.4))  # somewhere among the first checkpoint writes
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    complete = {}
+    for ck in list_checkpoints(tmp_path / "run"):
+        try:
+            verify_checkpoint(ck)
+        except CheckpointError:
+            continue
+        complete[ck.name] = _tree_digest(ck)
+    resumed = train(small_train_config(dataset, tmp_path / "run", resume=True, **kw), quiet=True)
+    assert resumed.steps_done == 10
+    b = load_checkpoint(resumed.checkpoint).state_dict
+    assert all(torch.equal(straight_kill_run[k], b[k]) for k in straight_kill_run)  # as if never killed
+    for name, digest in complete.items():  # nothing complete before the kill was lost or rewritten
+        assert _tree_digest(tmp_path / "run" / "checkpoints" / name) == digest, name
+    assert not list((tmp_path / "run" / "checkpoints").glob(".tmp-*"))
