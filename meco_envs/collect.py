@@ -458,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=d.image_size, help="square image side (px)")
     p.add_argument("--cameras", nargs="+", default=list(d.cameras), help="cameras to record (front, wrist)")
     p.add_argument("--max-attempts", type=int, default=d.max_attempts,
-                   help="attempt budget of this run (default: 2 x episodes missing + 10)")
+                   help="attempt budget of this run; None means 2 x episodes missing + 10")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--overwrite", action="store_true",
                       help="replace the dataset in --out (only episode_*.h5, summary.json and .part files)")

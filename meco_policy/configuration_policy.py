@@ -8,10 +8,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 from dataclasses import dataclass
-from typing import Any, Type, TypeVar
+from typing import Any, NoReturn, Sequence, Type, TypeVar
+
+from meco_policy.errors import ConfigError
 
 T = TypeVar("T")
+
+
+def _require(name: str, ok: bool, expected: str, got: Any) -> None:
+    """Raise `ConfigError` naming field `name`, the `expected` range and the value `got` unless `ok`."""
+    if not ok:
+        raise ConfigError(f"{name}: expected {expected}, got {got!r}")
 
 
 @dataclass
@@ -37,9 +46,9 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         if self.n_action_steps < 1:
-            raise ValueError(f"n_action_steps: expected >= 1, got {self.n_action_steps}")
+            raise ConfigError(f"n_action_steps: expected >= 1, got {self.n_action_steps}")
         if self.num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps: expected >= 1, got {self.num_inference_steps}")
+            raise ConfigError(f"num_inference_steps: expected >= 1, got {self.num_inference_steps}")
 
 
 @dataclass
@@ -112,24 +121,27 @@ class TrainConfig:
     eval_episodes: int = 50
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        if self.lr <= 0 or self.grad_clip <= 0:
-            raise ValueError(f"lr and grad_clip must be > 0, got lr={self.lr}, grad_clip={self.grad_clip}")
-        if self.eval_episodes < 0:
-            raise ValueError(f"eval_episodes: expected >= 0, got {self.eval_episodes}")
-        if not 0.0 <= self.ema_decay < 1.0:
-            raise ValueError(f"ema_decay: expected in [0, 1), got {self.ema_decay}")
-        if not 0.0 <= self.holdout_episodes < 1.0:
-            raise ValueError(f"holdout_episodes: expected in [0, 1), got {self.holdout_episodes}")
-        if self.time_budget_min is not None and self.time_budget_min <= 0:
-            raise ValueError(f"time_budget_min: expected > 0 or None, got {self.time_budget_min}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"device: expected auto, cpu or cuda, got {self.device!r}")
-        overrides = json.loads(self.model_overrides)
-        if not isinstance(overrides, dict):
-            raise ValueError(f"model_overrides: expected a JSON object, got {self.model_overrides!r}")
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes",
+                     "tokenizer_batch_size"):
+            _require(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        for name in ("eval_episodes", "warmup_steps", "num_threads", "tokenizer_steps"):
+            _require(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
+        for name in ("lr", "grad_clip"):  # nan and inf fail these comparisons or the isfinite
+            _require(name, math.isfinite(getattr(self, name)) and getattr(self, name) > 0, "finite and > 0",
+                     getattr(self, name))
+        _require("weight_decay", math.isfinite(self.weight_decay) and self.weight_decay >= 0, "finite and >= 0",
+                 self.weight_decay)
+        _require("ema_decay", 0.0 <= self.ema_decay < 1.0, "in [0, 1)", self.ema_decay)
+        _require("holdout_episodes", 0.0 <= self.holdout_episodes < 1.0, "in [0, 1)", self.holdout_episodes)
+        _require("time_budget_min", self.time_budget_min is None
+                 or (math.isfinite(self.time_budget_min) and self.time_budget_min > 0),
+                 "finite and > 0, or None", self.time_budget_min)
+        _require("device", self.device in ("auto", "cpu", "cuda"), "auto, cpu or cuda", self.device)
+        try:
+            overrides = json.loads(self.model_overrides)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"model_overrides: expected a JSON object, got {self.model_overrides!r} ({exc})") from exc
+        _require("model_overrides", isinstance(overrides, dict), "a JSON object", self.model_overrides)
 
     @property
     def overrides(self) -> dict[str, Any]:
@@ -173,34 +185,78 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.workers < 1:
-            raise ValueError(f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}")
+            raise ConfigError(f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}")
         if self.videos < 0:
-            raise ValueError(f"videos: expected >= 0, got {self.videos}")
+            raise ConfigError(f"videos: expected >= 0, got {self.videos}")
+
+
+def field_docs(cls: Type) -> dict[str, str]:
+    """Field name -> description, read from the ``Attributes:`` section of `cls`'s docstring (lines joined)."""
+    import inspect
+    import re
+
+    docs: dict[str, str] = {}
+    lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
+    if "Attributes:" not in lines:
+        return docs
+    name = None
+    for line in lines[lines.index("Attributes:") + 1:]:
+        if line and not line.startswith(" "):
+            break  # the next section
+        head = re.match(r"^    (\w+): ?(.*)$", line)
+        if head:
+            name, docs[head.group(1)] = head.group(1), head.group(2).strip()
+        elif name is not None and line.strip():
+            docs[name] += " " + line.strip()
+    return docs
 
 
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: Type, skip: tuple[str, ...] = ()) -> None:
-    """Add one `--field-name` option per dataclass field, with the dataclass default."""
+    """Add one `--field-name` option per dataclass field, with the dataclass default.
+
+    Each option's help is the field's description from the class docstring plus its default, so
+    ``--help`` lists what every flag does, its unit and its default without repeating either here.
+    """
+    docs = field_docs(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
         flag = "--" + f.name.replace("_", "-")
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        doc = docs.get(f.name, "").replace("%", "%%")
+        help_text = f"{doc} (default: %(default)s)" if doc else "(default: %(default)s)"
         if kind == "bool":
-            parser.add_argument(flag, action="store_true", default=default)
+            parser.add_argument(flag, action="store_true", default=default, help=help_text)
         elif kind.startswith("int"):
-            parser.add_argument(flag, type=_optional(int), default=default)
+            parser.add_argument(flag, type=_number(int, "None" in kind), default=default, help=help_text)
         elif kind.startswith("float"):
-            parser.add_argument(flag, type=_optional(float), default=default)
+            parser.add_argument(flag, type=_number(float, "None" in kind), default=default, help=help_text)
         else:
-            parser.add_argument(flag, type=str, default=default)
+            parser.add_argument(flag, type=str, default=default, help=help_text)
 
 
-def _optional(conv):
+def _number(conv, optional: bool):
+    """An argparse type: `conv`, and "none" -> None when the field is optional."""
     def parse(text: str):
-        return None if text.lower() == "none" else conv(text)
+        return None if optional and text.lower() == "none" else conv(text)
     parse.__name__ = conv.__name__
     return parse
+
+
+def parse_config(parser: argparse.ArgumentParser, cls: Type[T], argv: Sequence[str] | None = None,
+                 **extra: Any) -> T:
+    """Parse `argv` into a `cls` config; an invalid value exits with one ``prog: error: ...`` line, code 2."""
+    ns = parser.parse_args(argv)
+    try:
+        return from_namespace(cls, ns, **extra)
+    except ConfigError as exc:
+        exit_with_error(parser, str(exc))
+
+
+def exit_with_error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+    """Print ``prog: error: message`` (one line, without argparse's usage block) and exit with code 2."""
+    parser.exit(2, f"{parser.prog}: error: {message}\n")
 
 
 def from_namespace(cls: Type[T], ns: argparse.Namespace, **extra: Any) -> T:

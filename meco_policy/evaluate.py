@@ -27,7 +27,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 
 from meco_policy.checkpoint import atomic_write_json
-from meco_policy.configuration_policy import EvalConfig, add_dataclass_args, from_namespace
+from meco_policy.configuration_policy import EvalConfig, add_dataclass_args, parse_config
 
 METRIC_KEYS = ("success_rate", "progress_rate", "corrections", "completion_time")
 
@@ -295,7 +295,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.evaluate", description=__doc__.split("\n")[0])
     add_dataclass_args(parser, EvalConfig)
-    cfg = from_namespace(EvalConfig, parser.parse_args(argv))
+    cfg = parse_config(parser, EvalConfig, argv)  # a bad value: one `prog: error:` line, exit 2
     if not cfg.ckpt:
         parser.error("--ckpt RUN is required")
     return evaluate(cfg)

@@ -39,7 +39,7 @@ import torch
 import torch.distributed as dist
 
 from meco_policy import checkpoint as ckpt_io
-from meco_policy.configuration_policy import EvalConfig, PolicyConfig, TrainConfig, add_dataclass_args, from_namespace
+from meco_policy.configuration_policy import EvalConfig, PolicyConfig, TrainConfig, add_dataclass_args, parse_config
 from meco_policy.data import ShardedSampler, WindowIndex, make_batch, split_episodes, window_index
 from meco_policy.normalization import Normalizer
 from meco_policy.precompute import FrameCache
@@ -552,10 +552,33 @@ def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
     return result
 
 
+def _check_cli_paths(parser: argparse.ArgumentParser, cfg: TrainConfig, episodes_given: bool) -> None:
+    """Refuse (one error line, exit 2) an explicit --episodes the existing dataset cannot serve, and an --out
+    that cannot be created or written, before any collection, caching or training starts."""
+    from meco_envs.dataset import list_episodes
+    from meco_policy.configuration_policy import exit_with_error
+
+    dataset = Path(cfg.dataset_dir())
+    if episodes_given and dataset.is_dir():
+        present = len(list_episodes(dataset))
+        if 0 < present < cfg.episodes:
+            exit_with_error(parser, f"--episodes {cfg.episodes}: {dataset} holds only {present} episodes; top it "
+                            f"up with `python -m meco_envs.collect --env {cfg.env} --out {dataset} --episodes "
+                            f"{cfg.episodes} --resume` or pass --episodes {present}")
+    out = Path(cfg.out_dir())
+    existing = next(p for p in (out, *out.absolute().parents) if p.exists())  # nothing is created here
+    if not existing.is_dir():
+        exit_with_error(parser, f"--out {out}: cannot create it, {existing} is not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        exit_with_error(parser, f"--out {out}: {existing} is not writable")
+
+
 def main(argv: Sequence[str] | None = None) -> TrainResult:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.train", description=__doc__.split("\n")[0])
     add_dataclass_args(parser, TrainConfig)
-    cfg = from_namespace(TrainConfig, parser.parse_args(argv))
+    cfg = parse_config(parser, TrainConfig, argv)  # a bad value: one `prog: error:` line, exit 2
+    episodes_given = parser.parse_args(argv, namespace=argparse.Namespace(episodes=None)).episodes is not None
+    _check_cli_paths(parser, cfg, episodes_given)
     try:
         result = train(cfg)
     finally:
