@@ -284,3 +284,28 @@ def test_help_gives_description_and_default_per_flag(capsys) -> None:
     for flag, words in [("--image-size", "(px) (default: 96)"), ("--workers", "(default: 1)"),
                         ("--resume", "top the dataset up")]:
         assert flag in text and words in " ".join(text.split()), flag
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_kill_9_at_a_random_moment_then_resume_keeps_every_complete_episode(tmp_path: Path, seed: int) -> None:
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "meco_envs.collect", "--episodes", "30", "--out", str(out),
+                             "--image-size", "16", "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list(out.glob("episode_*.h5")):
+        time.sleep(0.01)
+    time.sleep(random.Random(seed).uniform(0.0, 1.0))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    kept = {p.name: p.read_bytes() for p in out.glob("episode_*.h5")}
+    summary = collect(episodes=len(kept) + 1, out=str(out), resume=True, image_size=16)
+    assert all((out / name).read_bytes() == data for name, data in kept.items())  # nothing complete changed
+    assert sorted(p.name for p in out.iterdir()) == sorted([*kept, f"episode_{len(kept):06d}.h5", "summary.json"])
+    assert summary["seeds"] == sorted(summary["seeds"]) and len(set(summary["seeds"])) == len(kept) + 1
