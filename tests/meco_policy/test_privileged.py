@@ -36,7 +36,7 @@ def test_policy_fits_a_state_dependent_chunk_and_replays_it(relative: bool) -> N
         episodes.append(LowDimEpisode(joints.astype(np.float32), state, action.astype(np.float32),
                                       stack_instruction((1, 0, 2)), 0))
     cfg = PrivilegedConfig(horizon=4, n_action_steps=2, hidden=64, layers=2, steps=600, batch_size=64,
-                           relative_actions=relative)
+                           relative_actions=relative, ensemble_decay=None)
     policy, log = train_privileged(episodes, "stack", cfg, quiet=True)
     assert log["steps"] == 600 and np.isfinite(log["loss"])
     ep = episodes[0]
@@ -55,3 +55,34 @@ def test_bad_config_is_rejected() -> None:
         PrivilegedConfig(horizon=4, n_action_steps=8)
     with pytest.raises(ValueError, match="lr"):
         PrivilegedConfig(lr=float("nan"))
+
+
+def test_temporal_ensemble_averages_the_chunks_predicted_for_this_step() -> None:
+    class Fixed:
+        """A stand-in model whose chunk k-th action is the call count times 10 plus k."""
+        horizon = 3
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def __call__(self, feats):
+            import torch
+
+            self.calls += 1
+            steps = torch.arange(3, dtype=torch.float32)[None, :, None]  # (1, 3, 1)
+            return (10.0 * self.calls + steps).expand(feats.shape[0], 3, 7)
+
+    from meco_policy.privileged import PrivilegedPolicy
+
+    obs = {"agent_pos": np.zeros(7, np.float32), "environment_state": _state([[0.3, 0, 0.02]] * 3),
+           "task": stack_instruction((1, 0, 2))}
+    policy = PrivilegedPolicy(Fixed(), "stack", 1, ensemble_decay=0.0)
+    assert policy.select_action(obs)[0, 0] == 10.0  # only chunk 1, its step 0
+    assert policy.select_action(obs)[0, 0] == np.mean([11.0, 20.0])  # chunk 1 step 1, chunk 2 step 0
+    assert policy.select_action(obs)[0, 0] == np.mean([12.0, 21.0, 30.0])
+    assert policy.select_action(obs)[0, 0] == np.mean([22.0, 31.0, 40.0])  # chunk 1 has run out
+    policy.ensemble_decay = 1.0
+    policy.reset()
+    policy.select_action(obs)
+    w = np.exp(-np.arange(2.0))
+    np.testing.assert_allclose(policy.select_action(obs)[0, 0], (w * [51.0, 60.0]).sum() / w.sum())
