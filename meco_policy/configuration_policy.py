@@ -36,6 +36,9 @@ class PolicyConfig:
         traced: sample chunks from a traced TorchScript graph of the deployed model (same numbers, far less
             Python overhead per op on a CPU; each new batch size costs a few seconds of tracing once).
             False runs the eager graph.
+        ensemble_decay: ACT-style temporal ensembling: predict a chunk at every step and execute the
+            weighted mean of every live chunk's action for this step, weights exp(-decay * i) with the
+            oldest chunk at i = 0; None (default) executes `n_action_steps` of each chunk instead.
     """
 
     n_action_steps: int = 8
@@ -43,12 +46,15 @@ class PolicyConfig:
     camera: str = "front"
     device: str = "cpu"
     traced: bool = True
+    ensemble_decay: float | None = None
 
     def __post_init__(self) -> None:
         if self.n_action_steps < 1:
             raise ConfigError(f"n_action_steps: expected >= 1, got {self.n_action_steps}")
         if self.num_inference_steps < 1:
             raise ConfigError(f"num_inference_steps: expected >= 1, got {self.num_inference_steps}")
+        if self.ensemble_decay is not None and not (math.isfinite(self.ensemble_decay) and self.ensemble_decay >= 0):
+            raise ConfigError(f"ensemble_decay: expected None or a finite value >= 0, got {self.ensemble_decay}")
 
 
 @dataclass
@@ -169,6 +175,8 @@ class EvalConfig:
         videos: how many rollouts to save as mp4.
         out: output folder; default `<ckpt>/eval/<env>`.
         n_action_steps: override the checkpoint's re-planning interval.
+        ensemble_decay: temporal ensembling of the executed actions (see `PolicyConfig.ensemble_decay`);
+            None keeps the checkpoint's setting.
         label: method name in the printed table.
     """
 
@@ -181,6 +189,7 @@ class EvalConfig:
     videos: int = 3
     out: str | None = None
     n_action_steps: int | None = None
+    ensemble_decay: float | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:

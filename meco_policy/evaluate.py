@@ -265,7 +265,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     from meco_policy.modeling_policy import load_policy
 
     if policy is None:
-        policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps)
+        policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps, ensemble_decay=cfg.ensemble_decay)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
     max_steps = cfg.max_steps or _registered_max_steps(cfg.env)

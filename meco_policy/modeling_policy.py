@@ -84,12 +84,14 @@ class MecoPolicy:
         self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
         self.device = torch.device(config.device)
         self._queue: deque[np.ndarray] = deque(maxlen=config.n_action_steps)
+        self._chunks: deque[np.ndarray] = deque(maxlen=deployed.config.slots.horizon)  # temporal ensemble
         self._sample = TracedActionSampler(self.deployed) if config.traced else self.deployed.predict_actions
 
     # ------------------------------------------------------------------ LeRobot-style API
     def reset(self) -> None:
-        """Forget queued actions; call at every episode start."""
+        """Forget queued actions and past chunks; call at every episode start."""
         self._queue.clear()
+        self._chunks.clear()
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -114,6 +116,8 @@ class MecoPolicy:
             ShapeError: a malformed observation (see `check_observation`), or its batching differs from
                 the queued chunk's (call `reset()` when switching between single and vector envs).
         """
+        if self.config.ensemble_decay is not None:
+            return self._ensembled_action(obs)
         if self._queue:
             self.check_observation(obs)
             batch = np.shape(obs["agent_pos"])[:-1]
@@ -126,6 +130,19 @@ class MecoPolicy:
             for action in steps[: self.config.n_action_steps]:
                 self._queue.append(action)
         return self._queue.popleft()
+
+    def _ensembled_action(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """A new chunk every call; the weighted mean of every live chunk's action for this step."""
+        chunk = self.predict_action_chunk(obs)  # (H, 7) or (B, H, 7)
+        if self._chunks and self._chunks[-1].shape[:-2] != chunk.shape[:-2]:
+            raise ShapeError(f"obs: batch shape {chunk.shape[:-2]} differs from the previous chunks' "
+                             f"{self._chunks[-1].shape[:-2]}; call reset() first")
+        self._chunks.append(chunk)
+        ages = range(len(self._chunks) - 1, -1, -1)  # the oldest chunk was predicted len - 1 steps ago
+        preds = np.stack([c[..., age, :] for c, age in zip(self._chunks, ages)])  # (K, [B,] 7) oldest first
+        weights = np.exp(-self.config.ensemble_decay * np.arange(len(preds)))
+        weights = weights.reshape(-1, *([1] * (preds.ndim - 1)))
+        return ((weights * preds).sum(0) / weights.sum()).astype(np.float32)
 
     # ------------------------------------------------------------------ observation handling
     def check_observation(self, obs: Any) -> tuple[np.ndarray, np.ndarray, bool]:

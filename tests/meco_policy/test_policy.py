@@ -39,6 +39,27 @@ def test_chunk_is_unnormalised_model_output(run_dir):
     assert np.allclose(chunk, expected, atol=1e-5)
 
 
+def test_temporal_ensemble_averages_live_chunks_for_this_step(run_dir):
+    policy = load_policy(run_dir, ensemble_decay=0.0)
+    calls = []
+
+    def fake(obs):  # chunk c (1-based call count): step k holds 100 c + k
+        calls.append(1)
+        batch = np.shape(obs["agent_pos"])[:-1]
+        return np.broadcast_to((100.0 * len(calls) + np.arange(32.0))[:, None], batch + (32, 7)).astype(np.float32)
+
+    policy.predict_action_chunk = fake
+    assert policy.select_action(_obs())[0] == 100.0
+    assert policy.select_action(_obs())[0] == np.mean([101.0, 200.0])
+    assert policy.select_action(_obs())[0] == np.mean([102.0, 201.0, 300.0])
+    assert len(calls) == 3  # a chunk at every step
+    with pytest.raises(ShapeError, match="reset"):
+        policy.select_action(_obs(batch=2))
+    policy.reset()
+    calls.clear()
+    assert policy.select_action(_obs(batch=2)).shape == (2, 7)
+
+
 def test_select_action_replans_every_n_action_steps(run_dir):
     policy = load_policy(run_dir, n_action_steps=4)
     calls = []
