@@ -30,7 +30,6 @@ import logging  # noqa: E402
 import math  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-import uuid  # noqa: E402
 from dataclasses import dataclass, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, Protocol  # noqa: E402
@@ -38,10 +37,17 @@ from typing import Any, Protocol  # noqa: E402
 import numpy as np  # noqa: E402
 
 from drivers.arm import ArxR5  # noqa: E402
-from drivers.config import REALTIME_PRIORITY, ArmConfig, BusConfig  # noqa: E402
+from drivers.config import REALTIME_PRIORITY, ArmConfig  # noqa: E402
 from drivers.realtime import check_priority  # noqa: E402
 from drivers.errors import ConfigError, DriverError, SafetyViolation, SourceError  # noqa: E402
-from drivers.safety import SignalStop  # noqa: E402
+from drivers.session import (  # noqa: E402, F401  (OpenCvCamera and the SIM_* timeouts are re-exported)
+    SIM_FEEDBACK_TIMEOUT_S,
+    SIM_MOTOR_TIMEOUT_S,
+    OpenCvCamera,
+    SessionSpec,
+    arm_config_for_bus,
+    open_session,
+)
 from robots.arx_r5 import GRIPPER_STROKE_M, HOME_QPOS_RAD, JOINT_NAMES  # noqa: E402
 
 LOG = logging.getLogger("drivers.run_arm")
@@ -57,10 +63,6 @@ HZ_RANGE = (2.0, 100.0)
 observation, policy) cannot keep up (``--hz 1e6`` ran at about 145 Hz with a scripted policy)."""
 MAX_SECONDS_RANGE = (0.1, 3600.0)
 """--max-seconds bounds (s): one episode; longer runs are several --episodes."""
-SIM_MOTOR_TIMEOUT_S = 1.0
-SIM_FEEDBACK_TIMEOUT_S = 0.25
-"""Under ``--can sim`` the motors are threads of this process: when the shared CPU starves them, their
-replies stop for everyone at once. Hardware keeps the driver's 50 ms default."""
 
 
 # -- policy sources ------------------------------------------------------------------
@@ -158,39 +160,6 @@ def _load_trained_policy(run_dir: Path) -> ActionSource:
 
 
 # -- cameras and the observation source ------------------------------------------------
-class OpenCvCamera:
-    """An OpenCV capture device delivering RGB frames.
-
-    Args:
-        index: Camera index (``/dev/videoN``).
-    """
-
-    def __init__(self, index: int) -> None:
-        import cv2
-
-        self._cv2 = cv2
-        self._capture = cv2.VideoCapture(index)
-        if not self._capture.isOpened():
-            self._capture.release()
-            raise SourceError(f"cannot open camera {index} (no /dev/video{index} or it is busy)")
-        self.index = index
-
-    def read(self, height: int, width: int) -> np.ndarray:
-        """One RGB frame uint8 (H, W, 3).
-
-        Raises:
-            SourceError: The camera delivered no frame.
-        """
-        ok, frame_bgr = self._capture.read()
-        if not ok or frame_bgr is None:
-            raise SourceError(f"camera {self.index} delivered no frame")
-        frame = self._cv2.cvtColor(frame_bgr, self._cv2.COLOR_BGR2RGB)
-        return self._cv2.resize(frame, (width, height), interpolation=self._cv2.INTER_AREA)
-
-    def close(self) -> None:
-        self._capture.release()
-
-
 class ArmObservationSource:
     """The `meco_envs.observations.ObsSource` of a driven arm: state from CAN, images from a camera.
 
@@ -348,18 +317,9 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
 
 def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
     """Driver configuration of a run (only what the command line changes)."""
-    interface = "virtual" if run.can == "sim" else run.interface
-    bus = BusConfig(interface=interface, channel=channel, bitrate=run.bitrate, receive_priority=run.rt_priority)
-    cfg = ArmConfig(
-        bus=bus, send_torque=not run.dry_run, first_segment_s=1.0 / run.hz, control_priority=run.rt_priority
-    )
-    if run.can == "sim":
-        cfg = replace(cfg, feedback_timeout_s=SIM_FEEDBACK_TIMEOUT_S, motor_comm_timeout_s=SIM_MOTOR_TIMEOUT_S)
-    if run.shutdown_damping_s is not None:
-        cfg = replace(cfg, shutdown_damping_s=run.shutdown_damping_s)
-    if run.watchdog_damp_s is not None:
-        cfg = replace(cfg, watchdog_damp_s=run.watchdog_damp_s)
-    return cfg
+    return arm_config_for_bus(run.can, channel, run.interface, run.bitrate, run.hz, run.rt_priority,
+                              dry_run=run.dry_run, shutdown_damping_s=run.shutdown_damping_s,
+                              watchdog_damp_s=run.watchdog_damp_s)
 
 
 def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeResult:
@@ -483,59 +443,12 @@ def prepare_source(run: RunConfig) -> ActionSource | None:
 
 
 def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeResult:
-    """Set everything up, run, and tear down in the safe order (damping, disable, close)."""
-    sim = None
-    camera = None
-    channel = run.can
-    try:
-        if run.can == "sim":
-            from drivers.virtual_arm import VirtualArm, VirtualArmConfig
-
-            channel = f"sim-{uuid.uuid4().hex[:8]}"
-            # The virtual motors share this process (and its CPU) with the driver, the renderer and the
-            # policy; a generous motor timeout keeps a descheduled process from looking like a dead bus.
-            # They keep normal priority, unlike the driver's threads. Under SCHED_FIFO, two runs side by
-            # side each tripped the 1 s target watchdog in their 8th episode: the policy's thread sent
-            # nothing for 1 s, most likely starved by the physics thread catching up after falling behind.
-            sim = VirtualArm(VirtualArmConfig(channel=channel, task=run.task, randomized=run.randomized,
-                                              seed=run.seed, comm_timeout_s=SIM_MOTOR_TIMEOUT_S))
-        needs_camera = source is not None and "pixels" in run.obs_type
-        if needs_camera and (run.camera is not None or sim is None):
-            camera = OpenCvCamera(0 if run.camera is None else run.camera)
-        return _drive(run, arm_config_for(run, channel), source, sim, camera, out)
-    finally:
-        if camera is not None:
-            camera.close()
-        if sim is not None:
-            sim.stop()
-            enabled = sorted(m for m, on in sim.motor_enabled().items() if on)
-            if enabled:
-                LOG.error("virtual motors still enabled at exit: %s", enabled)
-            else:
-                LOG.info("virtual motors at exit: all disabled")
-
-
-def _drive(run: RunConfig, config: ArmConfig, source: ActionSource | None, sim: Any, camera: Any, out) -> EpisodeResult:
-    """Start the arm, run, and close it, all under the signal handler.
-
-    SIGINT / SIGTERM are caught from before the first enable until after the final disable: during
-    start-up they abort it (damped, then disabled), while running they latch damping, and during the
-    shutdown damping they are ignored, so a second Ctrl-C cannot cut the shutdown short.
-    """
-    arm = ArxR5(config)
-    if sim is not None and source is not None and "pixels" in run.obs_type:
-        for name in run.cameras:  # the first render creates the GL context: not inside the first policy period
-            sim.render(name, run.image_size, run.image_size)
-    if sim is not None:
-        # Started only now: the unpowered virtual arm slumps under gravity (as a real one would), and a start
-        # caught mid-fall can trip the ramp's 0.2 rad guard; loading the gravity model above takes a while.
-        sim.start()
-    with SignalStop(lambda name: arm.request_stop(f"{name} received")):
-        try:
-            arm.start()
-            return _drive_started(run, config, arm, source, sim, camera, out)
-        finally:
-            arm.close()
+    """Set everything up (`drivers.session.open_session`), run, and tear down in the safe order."""
+    pixels = source is not None and "pixels" in run.obs_type
+    spec = SessionSpec(can=run.can, camera=run.camera, needs_camera=pixels, task=run.task, randomized=run.randomized,
+                       seed=run.seed, warm_cameras=run.cameras if pixels else (), image_size=run.image_size)
+    with open_session(spec, lambda channel: arm_config_for(run, channel)) as session:
+        return _drive_started(run, session.arm.config, session.arm, source, session.sim, session.camera, out)
 
 
 def _drive_started(
