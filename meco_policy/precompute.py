@@ -272,18 +272,33 @@ def tokenizer_dir(dataset_dir: Path, model_cfg, steps: int) -> Path:
     return Path(dataset_dir) / CACHE_DIR / f"tokenizer-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
 
 
-def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, quiet: bool = False) -> None:
-    """Collect `episodes` expert demonstrations of `env_id` into `dataset_dir` unless it has episodes."""
-    from meco_envs.dataset import list_episodes
+def episode_dir(dataset_dir: Path) -> Path:
+    """The episode folder training reads: `dataset_dir`, or for a LeRobot v3 dataset its converted copy."""
+    from meco_envs.export_lerobot import converted_folder, is_lerobot_dataset
 
+    return converted_folder(dataset_dir) if is_lerobot_dataset(dataset_dir) else Path(dataset_dir)
+
+
+def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, quiet: bool = False) -> Path:
+    """Collect `episodes` expert demonstrations of `env_id` into `dataset_dir` unless it has episodes.
+
+    A LeRobot v3 dataset (``meta/info.json``) is converted once into `episode_dir` instead.
+    Returns the episode folder.
+    """
+    from meco_envs.dataset import list_episodes
+    from meco_envs.export_lerobot import ensure_converted, is_lerobot_dataset
+
+    if is_lerobot_dataset(dataset_dir):
+        return ensure_converted(dataset_dir, quiet=quiet)
     if Path(dataset_dir).is_dir() and list_episodes(dataset_dir):
-        return
+        return Path(dataset_dir)
     from meco_envs.collect import CollectConfig, collect
 
     if not quiet:
         print(f"collecting {episodes} demonstrations of {env_id} into {dataset_dir}")
     workers = max(1, min(2, os.cpu_count() or 1))
     collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(dataset_dir), seed=seed, workers=workers))
+    return Path(dataset_dir)
 
 
 def _sample_frames(dataset_dir: Path, camera: str, max_frames: int, seed: int) -> np.ndarray:
@@ -340,10 +355,35 @@ def make_encoders(model_cfg, tokenizer_folder: Path, with_teacher: bool = True) 
 def dataset_cache(dataset_dir: Path, model_cfg, camera: str, tokenizer_steps: int) -> FrameCache:
     """The frame cache of a dataset for this model config's tokenizer and teacher (built if missing)."""
     folder = tokenizer_dir(dataset_dir, model_cfg, tokenizer_steps)
-    enc = make_encoders(model_cfg, folder, with_teacher=True)
+    has_depth = check_teacher_input(Path(dataset_dir), model_cfg, camera)
+    enc = make_encoders(model_cfg, folder, with_teacher=has_depth)
     parts = {"tokenizer": file_hash(folder / TOKENIZER_FILE), "patch": model_cfg.slots.patch_size,
              "teacher": model_cfg.to_dict()["teacher"], "language": model_cfg.to_dict()["language"]}
-    return get_or_build_cache(Path(dataset_dir), camera, enc.encode, enc.geometry, enc.tokenize, parts)
+    return get_or_build_cache(Path(dataset_dir), camera, enc.encode, enc.geometry if has_depth else None,
+                              enc.tokenize, parts)
+
+
+def check_teacher_input(dataset_dir: Path, model_cfg, camera: str) -> bool:
+    """Whether the dataset has depth for `camera` (its first episode); the teacher runs exactly then.
+
+    Datasets with depth always get teacher tokens (one cache for every variant). One without depth (converted
+    from LeRobot) serves only variants without the 4D expert.
+
+    Raises:
+        CacheError: The variant has the 4D expert and the dataset has no depth.
+    """
+    from meco_envs.dataset import list_episodes
+
+    files = list_episodes(dataset_dir)
+    if not files:
+        return True  # no episodes: the cache builder reports it
+    with h5py.File(files[0], "r") as f:
+        has_depth = f"obs/depth/{camera}" in f
+    if model_cfg.variant.geo_expert and not has_depth:
+        raise CacheError(f"{dataset_dir}: variant {model_cfg.variant.name!r} needs depth (/obs/depth/{camera}) for "
+                         "its geometry teacher and this dataset has none (a LeRobot dataset has no depth); "
+                         "train it with --variant fastwam")
+    return has_depth
 
 
 def rebuild_model(ckpt) -> tuple["torch.nn.Module", object]:

@@ -429,10 +429,12 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     from meco_policy import precompute
 
     model_cfg = model_config_for(cfg)
-    dataset = Path(cfg.dataset_dir())
+    source = Path(cfg.dataset_dir())
+    dataset = precompute.episode_dir(source)  # a LeRobot v3 dataset trains from its converted copy
     camera = PolicyConfig().camera
     if info.is_main:
-        precompute.ensure_dataset(dataset, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
+        precompute.ensure_dataset(source, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
+        precompute.check_teacher_input(dataset, model_cfg, camera)  # before the tokenizer is trained
         precompute.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
         precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)

@@ -97,3 +97,14 @@ def test_missing_extra_names_the_install(monkeypatch) -> None:
     monkeypatch.setattr(builtins, "__import__", no_ledataset)
     with pytest.raises(ex.ExtraNotInstalled, match=r'pip install -e "\.\[lerobot\]"'):
         ex.lerobot_dataset_class()
+
+
+def test_training_takes_a_lerobot_dataset_without_depth(exported: Path) -> None:
+    from meco_policy import precompute
+    from meco_policy.configuration_meco import MecoConfig
+
+    episodes = precompute.ensure_dataset(exported, "MecoStackCubes-v0", 2, 0, quiet=True)
+    assert episodes == precompute.episode_dir(exported) == ex.converted_folder(exported)
+    assert precompute.check_teacher_input(episodes, MecoConfig.create("tiny", "fastwam"), "front") is False
+    with pytest.raises(precompute.CacheError, match="--variant fastwam"):
+        precompute.check_teacher_input(episodes, MecoConfig.create("tiny", "meco"), "front")
