@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: demo test install clean bench
+.PHONY: demo test install install-lerobot clean bench
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# Opt-in, not part of the default install: the LeRobot interop extra, so tests/meco_envs/test_export_lerobot.py
+# runs instead of skipping (`make install-lerobot test`). Its resolve moves opencv-python-headless to 4.12.0.88
+# and numpy to 2.2.6 (lerobot-dataset pins opencv < 4.13, which pins numpy < 2.3).
+install-lerobot: $(STAMP)
+	$(BIN)/pip install --quiet -e ".[test,lerobot]"
 
 demo: $(STAMP)
 	$(BIN)/python -m meco_policy.demo
