@@ -9,6 +9,7 @@ module owns the arm's state machine::
               -> refuse on bad feedback -> DAMPING (command = measured)
               -> RAMPING (gains 0 -> running, refused if a joint is > 0.2 rad off) -> ACTIVE
               any exception or `request_stop` on the way -> damping, disable, close bus
+    ACTIVE -> GRAVITY_COMP (`enter_gravity_compensation`, for hand-guiding; final until close)
     any fault -> DAMPING, latched until the driver is restarted
     close():  DAMPING for `shutdown_damping_s` -> disable -> close bus
 
@@ -105,6 +106,8 @@ class ControlMode(enum.Enum):
     DAMPING = "damping"
     RAMPING = "ramping"
     ACTIVE = "active"
+    GRAVITY_COMP = "gravity_comp"
+    """Hand-guiding: kp 0, small kd, gravity feed-forward, a spring back past each soft limit."""
 
 
 class ArmState(NamedTuple):
@@ -188,6 +191,10 @@ class ArxR5:
         self._kp = np.array(cfg.kp)
         self._kd = np.array(cfg.kd)
         self._kd_damp = np.array(cfg.damping_kd)
+        self._kd_gravcomp = np.array(cfg.gravcomp_kd)
+        self._soft_kp = np.array(cfg.soft_limit_kp)
+        self._soft_lower = JOINT_LOWER_RAD + cfg.soft_limit_margin_rad
+        self._soft_upper = JOINT_UPPER_RAD - cfg.soft_limit_margin_rad
         self._derive_from_ranges()
         self._watchdog = safety.Watchdog(cfg.watchdog_hold_s, cfg.watchdog_damp_s)
         self._stale = safety.StaleFeedbackDetector(
@@ -242,9 +249,11 @@ class ArxR5:
     def _check_gains_fit_frames(self) -> None:
         for i, motor_id in enumerate(JOINT_MOTOR_IDS):
             r = self.ranges[motor_id]
-            if max(self._kp[i], 0.0) > r.kp_max or max(self._kd[i], self._kd_damp[i]) > r.kd_max:
+            kd_max = max(self._kd[i], self._kd_damp[i], self._kd_gravcomp[i])
+            if max(self._kp[i], 0.0) > r.kp_max or kd_max > r.kd_max:
                 raise ConfigError(
-                    f"{JOINT_NAMES[i]} gains kp {self._kp[i]}, kd {self._kd[i]}, damping kd {self._kd_damp[i]} "
+                    f"{JOINT_NAMES[i]} gains kp {self._kp[i]}, kd {self._kd[i]}, damping kd {self._kd_damp[i]}, "
+                    f"gravity-compensation kd {self._kd_gravcomp[i]} "
                     f"exceed the motor's frame ranges kp <= {r.kp_max}, kd <= {r.kd_max}"
                 )
 
@@ -580,6 +589,55 @@ class ArxR5:
             raise SafetyViolation("dry run: targets are not accepted (motors stay disabled)")
         if self._fault is not None:
             raise SafetyViolation(f"arm is damping after a fault and accepts no targets: {self._fault.message}")
+        if self._mode is ControlMode.GRAVITY_COMP:
+            raise SafetyViolation("gravity compensation: joint targets are not accepted (use set_gripper_target)")
+
+    def enter_gravity_compensation(self) -> None:
+        """Hand-guiding mode: every joint at kp 0 and ``gravcomp_kd``, torque = gravity feed-forward.
+
+        A joint past its soft limit (``soft_limit_margin_rad`` inside the joint limit) gets a spring
+        back toward it (``soft_limit_kp``); a reading past the hard limit plus
+        ``position_limit_margin_rad`` latches damping, as every other rule still does. The target
+        watchdog does not apply (there are no joint targets). The gripper keeps tracking
+        `set_gripper_target`. Final until `close`.
+
+        Raises:
+            ConfigError: The driver runs without a gravity model (the arm would fall).
+            NotConnected: The driver is not running.
+            SafetyViolation: The arm is not ACTIVE (dry run, ramping, or damping after a fault).
+        """
+        if self._gravity is None:
+            raise ConfigError("gravity compensation needs the gravity feed-forward (ArmConfig.gravity_ff=True)")
+        with self._lock:
+            if self._mode is ControlMode.STOPPED:
+                raise NotConnected("arm driver is not running; use it as a context manager or call start()")
+            if self._fault is not None:
+                raise SafetyViolation(f"arm is damping after a fault: {self._fault.message}")
+            if self._mode is not ControlMode.ACTIVE:
+                raise SafetyViolation(f"gravity compensation needs mode active, the arm is {self._mode.value}")
+            self._mode = ControlMode.GRAVITY_COMP
+        LOG.info("gravity compensation: kp 0, kd %s, soft limits %.3f rad inside the joint limits",
+                 self.config.gravcomp_kd, self.config.soft_limit_margin_rad)
+
+    def set_gripper_target(self, width_m: float) -> None:
+        """Gripper opening target (m), clamped to the stroke, in gravity-compensation mode.
+
+        Raises:
+            TargetError: ``width_m`` is not a finite number.
+            SafetyViolation: The arm is not in gravity compensation (in ACTIVE use `set_target`), or damping.
+            NotConnected: The driver is not running.
+        """
+        if not math.isfinite(width_m):
+            raise TargetError(f"gripper width must be a finite number in [0, {GRIPPER_STROKE_M}] m, got {width_m}")
+        width = float(np.clip(width_m, 0.0, GRIPPER_STROKE_M))
+        with self._lock:
+            if self._mode is ControlMode.STOPPED:
+                raise NotConnected("arm driver is not running; use it as a context manager or call start()")
+            if self._fault is not None:
+                raise SafetyViolation(f"arm is damping after a fault and accepts no targets: {self._fault.message}")
+            if self._mode is not ControlMode.GRAVITY_COMP:
+                raise SafetyViolation(f"set_gripper_target needs gravity compensation, the arm is {self._mode.value}")
+            self._target_gripper_rad = gripper_width_to_motor_rad(width)
 
     def request_damping(self, reason: str, rule: FaultRule = FaultRule.REQUESTED) -> None:
         """Latch the safe state (damping) now (not from a signal handler: it takes the driver's lock)."""
@@ -873,6 +931,8 @@ class ArxR5:
         ff = self._gravity_ff(q)
         if mode is ControlMode.DAMPING:
             return self._damping_frames(q, ff)
+        if mode is ControlMode.GRAVITY_COMP:
+            return self._gravity_comp_frames(q, ff, gripper_rad)
         if mode is ControlMode.RAMPING:
             far = safety.joints_far_from_command(q, self._command_q, self.config.max_start_error_rad)
             if far:
@@ -903,6 +963,21 @@ class ArxR5:
                 encode_mit(gripper_p, 0.0, 0.0, self.config.gripper_damping_kd, 0.0, self.ranges[GRIPPER_MOTOR_ID]),
             )
         )
+        return frames
+
+    def _gravity_comp_frames(self, q: np.ndarray, ff: np.ndarray, gripper_rad: float) -> list[tuple[int, bytes]]:
+        """Hand-guiding: kp 0, ``gravcomp_kd``, command = measured, torque = gravity + soft-limit spring."""
+        spring = safety.soft_limit_torque(q, self._soft_lower, self._soft_upper, self._soft_kp)
+        torque = np.clip(ff + spring, -self._tau_limit, self._tau_limit)
+        self._command_q = safety.clamp_to_limits(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        with self._lock:
+            self._target_q = self._command_q.copy()
+            gripper_goal = self._target_gripper_rad
+        frames = [
+            (m, encode_mit(self._command_q[i], 0.0, 0.0, self._kd_gravcomp[i], torque[i], self.ranges[m]))
+            for i, m in enumerate(JOINT_MOTOR_IDS)
+        ]
+        frames.append((GRIPPER_MOTOR_ID, self._gripper_frame(gripper_goal, gripper_rad, 1.0)))
         return frames
 
     def _tracking_frames(

@@ -18,6 +18,8 @@ from drivers.realtime import check_priority
 from robots.arx_r5 import (
     ARM_JOINTS,
     DRIVER_KD,
+    JOINT_LOWER_RAD,
+    JOINT_UPPER_RAD,
     DRIVER_KP,
     GRIPPER_KD,
     GRIPPER_KP,
@@ -31,6 +33,8 @@ DAMIAO_OT_VALUE_MIN_C: float = 80.0
 """Lowest over-temperature line a Damiao motor accepts (register 2, OT_Value, range [80, 200) deg C in the
 maker's register table, as the `damiao-motor` package reproduces it). The driver's own temperature lines stay
 below it, so the driver damps before the motor's firmware cuts its output with a MOS/rotor over-temperature code."""
+
+SMALLEST_JOINT_RANGE_RAD: float = float((JOINT_UPPER_RAD - JOINT_LOWER_RAD).min())
 
 REALTIME_PRIORITY: int = 50
 """Default SCHED_FIFO priority of the control and receive threads: above every normal process,
@@ -123,6 +127,10 @@ class ArmConfig:
         motor_comm_timeout_s: Written to every motor's TIMEOUT register at start-up and read back (s,
             in 50 us units): a motor that hears no command for this long cuts its output. None leaves
             the register alone. Not written in a dry run.
+        gravcomp_kd: Joint damping in gravity-compensation (hand-guiding) mode (N m s/rad), 6 values.
+        soft_limit_margin_rad: In gravity compensation, the soft limits lie this far inside the joint
+            limits (rad); past them a spring pulls the joint back.
+        soft_limit_kp: Stiffness of that spring (N m/rad), 6 values.
     """
 
     bus: BusConfig = field(default_factory=BusConfig)
@@ -157,10 +165,13 @@ class ArmConfig:
     verify_registers: bool = True
     adopt_register_ranges: bool = False
     motor_comm_timeout_s: float | None = 0.2
+    gravcomp_kd: tuple[float, ...] = (0.3, 0.3, 0.3, 0.1, 0.1, 0.05)
+    soft_limit_margin_rad: float = 0.05
+    soft_limit_kp: tuple[float, ...] = (20.0, 20.0, 20.0, 5.0, 5.0, 5.0)
 
     def __post_init__(self) -> None:
         check_priority(self.control_priority, "ArmConfig.control_priority")
-        for name in ("kp", "kd", "damping_kd"):
+        for name in ("kp", "kd", "damping_kd", "gravcomp_kd", "soft_limit_kp"):
             values = getattr(self, name)
             if len(values) != NUM_ARM_JOINTS or not all(math.isfinite(v) and v >= 0 for v in values):
                 raise ConfigError(f"ArmConfig.{name} needs {NUM_ARM_JOINTS} finite values >= 0, got {values!r}")
@@ -185,6 +196,11 @@ class ArmConfig:
             raise ConfigError(
                 f"ArmConfig.motor_comm_timeout_s must be in (0, 200000] s (uint32 of 50 us) or None, "
                 f"got {self.motor_comm_timeout_s!r}"
+            )
+        if not 0.0 <= self.soft_limit_margin_rad < 0.5 * SMALLEST_JOINT_RANGE_RAD:
+            raise ConfigError(
+                f"ArmConfig.soft_limit_margin_rad must be in [0, {0.5 * SMALLEST_JOINT_RANGE_RAD:.3f}) rad (half the "
+                f"smallest joint range), got {self.soft_limit_margin_rad!r}"
             )
         if self.max_rejected_targets < 1:
             raise ConfigError(f"ArmConfig.max_rejected_targets must be >= 1, got {self.max_rejected_targets}")

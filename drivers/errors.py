@@ -52,12 +52,17 @@ class SourceError(DriverError):
     """A policy, trajectory or camera source for `run_arm` is missing or invalid."""
 
 
+class RecordError(DriverError):
+    """A recorded episode cannot be saved (too short), or the dataset folder does not fit the session."""
+
+
 __all__ = [
     "BusError",
     "CodecError",
     "ConfigError",
     "DriverError",
     "NotConnected",
+    "RecordError",
     "RegisterError",
     "SafetyViolation",
     "SourceError",

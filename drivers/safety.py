@@ -79,6 +79,21 @@ def limit_step(previous_rad: np.ndarray, target_rad: np.ndarray, max_step_rad: n
     return previous + step
 
 
+def soft_limit_torque(
+    q_rad: np.ndarray, soft_lower_rad: np.ndarray, soft_upper_rad: np.ndarray, stiffness_nm_per_rad: np.ndarray
+) -> np.ndarray:
+    """Restoring torque (N m) of a spring pulling each joint back to [soft_lower, soft_upper]; zero inside.
+
+    Args:
+        q_rad: Measured joint positions (6,) rad.
+        soft_lower_rad: Soft lower limits (6,) rad.
+        soft_upper_rad: Soft upper limits (6,) rad.
+        stiffness_nm_per_rad: Spring stiffness per joint (6,) N m/rad.
+    """
+    q = np.asarray(q_rad, dtype=float)
+    return np.asarray(stiffness_nm_per_rad, dtype=float) * (np.clip(q, soft_lower_rad, soft_upper_rad) - q)
+
+
 def is_finite_target(target: np.ndarray) -> bool:
     """True when every element of a target is a finite number."""
     return bool(np.all(np.isfinite(np.asarray(target, dtype=float))))

@@ -19,7 +19,9 @@ and behaves as they do:
   feed-forward must hold the arm), or the bare arm when no task is given;
 - renders the env's cameras, so a policy can see through `run_arm --can sim`;
 - lets tests inject faults: dropped or delayed feedback, dropped commands,
-  motor error codes, torque readings, bus-off error frames and garbage frames.
+  motor error codes, torque readings, bus-off error frames and garbage frames;
+- applies external wrenches to links (`VirtualArm.set_external_force`, MuJoCo's
+  ``xfrc_applied``): an emulated hand for kinesthetic-teaching tests.
 
 Gripper transmission: motor angle = width / stroke * 5.03 (`robots.arx_r5`),
 so a motor torque ``tau`` pushes the width tendon with ``tau * dtheta/dwidth``
@@ -37,7 +39,7 @@ import logging  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
-from typing import Iterable, Mapping, NamedTuple  # noqa: E402
+from typing import Callable, Iterable, Mapping, NamedTuple  # noqa: E402
 
 import can  # noqa: E402
 import mujoco  # noqa: E402
@@ -92,6 +94,11 @@ _HISTORY = 5000
 """Accepted MIT commands kept per motor for tests (10 s at 500 Hz)."""
 _MAX_DRAIN_S = 0.005
 """Longest a due physics step waits while queued frames are still being answered (s)."""
+
+
+ExternalWrench = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
+"""(sim time s, body COM position (3,) m, COM velocity (6,): angular rad/s then linear m/s, world frame)
+-> wrench (6,): force (N) then torque (N m), world frame, applied at the body's centre of mass."""
 
 
 def _default_motor_models() -> Mapping[int, str]:
@@ -309,6 +316,7 @@ class VirtualArm:
         self._pending: list[tuple[float, int, bytes]] = []
         self._counts = dict(frames_rx=0, frames_tx=0, mit=0, undecodable=0, steps=0, skips=0, timeouts=0)
         self._tracker = None
+        self._external: dict[int, ExternalWrench] = {}
         self._place_start_state()
 
     # -- model set-up ----------------------------------------------------------------
@@ -501,10 +509,26 @@ class VirtualArm:
                 self._counts["timeouts"] += 1
                 LOG.warning("virtual motor %d: communication timeout, output off", motor.motor_id)
             self._apply_motor_law(motor)
+        self._apply_external_wrenches()
         mujoco.mj_step(self.model, self.data)
         self._counts["steps"] += 1
         if self._tracker is not None and self._counts["steps"] % max(1, round(0.1 / self.model.opt.timestep)) == 0:
             self._tracker.update(self._probe.cube_state(self.data), float(self.data.time))
+
+    def _apply_external_wrenches(self) -> None:
+        """Ask each registered callable for its body's wrench; a malformed one is logged and removed."""
+        velocity = np.zeros(6)
+        for body_id, wrench_fn in list(self._external.items()):
+            mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, body_id, velocity, 0)
+            wrench = np.asarray(
+                wrench_fn(float(self.data.time), self.data.xipos[body_id].copy(), velocity.copy()), dtype=float
+            )
+            if wrench.shape != (6,) or not np.all(np.isfinite(wrench)):
+                LOG.error("external wrench on body %s must be 6 finite numbers, got %r: removed",
+                          self.model.body(body_id).name, wrench)
+                del self._external[body_id]
+                wrench = np.zeros(6)
+            self.data.xfrc_applied[body_id] = wrench
 
     def _apply_motor_law(self, motor: _Motor) -> None:
         """Write actuator bias/ctrl so the actuator force is the motor's MIT law (zero when limp)."""
@@ -727,6 +751,32 @@ class VirtualArm:
             self.data.qvel[:] = 0.0
             mujoco.mj_forward(self.model, self.data)
 
+    def set_external_force(self, body: str, wrench_fn: ExternalWrench | None) -> None:
+        """Apply ``wrench_fn``'s wrench to ``body`` before every physics step (``xfrc_applied``); None removes it.
+
+        Raises:
+            ConfigError: The model has no body named ``body``.
+        """
+        body_id = _require(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        with self._lock:
+            if wrench_fn is None:
+                self._external.pop(body_id, None)
+                self.data.xfrc_applied[body_id] = 0.0
+            else:
+                self._external[body_id] = wrench_fn
+
+    def body_com_position(self, body: str) -> np.ndarray:
+        """Centre of mass (3,) m of ``body`` in the world frame, from the physics."""
+        body_id = _require(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        with self._lock:
+            return self.data.xipos[body_id].copy()
+
+    def external_wrench(self, body: str) -> np.ndarray:
+        """The wrench (6,) currently applied to ``body`` (force N, torque N m, world frame)."""
+        body_id = _require(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        with self._lock:
+            return self.data.xfrc_applied[body_id].copy()
+
     # -- cameras ---------------------------------------------------------------------
     def camera_names(self) -> list[str]:
         """Cameras of the scene."""
@@ -896,6 +946,7 @@ def _bare_arm_model() -> mujoco.MjModel:
 
 
 __all__ = [
+    "ExternalWrench",
     "GRIPPER_RAD_PER_M",
     "SendFailingBus",
     "VirtualArm",

@@ -230,3 +230,57 @@ def test_gripper_squeeze_on_an_object_is_capped_at_the_hold_torque(arm, sim):
     assert arm.fault is None  # the over-current line (95 % of 1.5 N m) is never reached
     sim.override_position_reading([8], None)
     assert drive_until_open()  # opening is not held back
+
+
+# -- gravity compensation (hand-guiding) -----------------------------------------------
+LOADED = dict(feedback_timeout_s=0.6, motor_comm_timeout_s=1.5)  # this shared machine stalls for 100s of ms
+
+
+def test_gravity_compensation_is_kp_zero_with_gravity_torque_and_no_target_watchdog(channel, gravity_model):
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=1.5)) as sim:
+        with ArxR5(arm_config(channel, **LOADED), gravity_model=gravity_model) as arm:
+            arm.enter_gravity_compensation()
+            entered_s = time.monotonic()
+            time.sleep(arm.config.watchdog_damp_s + 0.4)  # no targets for longer than the watchdog allows
+            assert arm.mode is ControlMode.GRAVITY_COMP and arm.fault is None
+            commands = [c for t, c in sim.command_history(2) if t > entered_s + 0.05]  # joint2
+            assert commands and all(c.kp == 0.0 and c.kd == pytest.approx(0.3, abs=0.01) for c in commands)
+            q = arm.state().q_rad
+            assert commands[-1].torque_nm == pytest.approx(gravity_model(q)[1], abs=0.05)
+            with pytest.raises(SafetyViolation, match="gravity compensation"):
+                arm.set_target(q)
+            arm.set_gripper_target(0.0)
+            assert wait_for(lambda: sim.gripper_width() < 0.01, timeout_s=3.0)
+
+
+def test_gravity_compensation_needs_an_active_arm_and_gripper_targets_need_it(channel, sim, gravity_model):
+    with ArxR5(arm_config(channel, send_torque=False), gravity_model=gravity_model) as arm:
+        with pytest.raises(SafetyViolation, match="needs mode active, the arm is monitor"):
+            arm.enter_gravity_compensation()
+    with ArxR5(arm_config(channel, **LOADED), gravity_model=gravity_model) as arm:
+        with pytest.raises(SafetyViolation, match="needs gravity compensation"):
+            arm.set_gripper_target(0.02)
+
+
+def test_a_joint_past_its_soft_limit_is_pulled_back(channel, gravity_model):
+    soft_upper = 2.618 - 0.05  # joint1's upper limit minus soft_limit_margin_rad
+    start = (soft_upper + 0.04, *HOME_QPOS_RAD[1:])
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=1.5, initial_qpos_rad=start)) as sim:
+        with ArxR5(arm_config(channel, **LOADED), gravity_model=gravity_model) as arm:
+            arm.enter_gravity_compensation()
+            entered_s = time.monotonic()
+            # joint1 has no gravity load: left alone in gravity compensation it would stay put; the spring
+            # (20 N m/rad x 0.04 rad = 0.8 N m) pushes it back inside the soft limit.
+            assert wait_for(lambda: sim.joint_positions()[0] < soft_upper + 0.005, timeout_s=3.0)
+            first = next(c for t, c in sim.command_history(1) if t > entered_s and c.kp == 0.0)
+            assert first.torque_nm < -0.4
+            assert arm.mode is ControlMode.GRAVITY_COMP
+
+
+def test_a_reading_past_the_hard_limit_in_gravity_compensation_latches_damping(channel, gravity_model):
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=1.5)) as sim:
+        with ArxR5(arm_config(channel, **LOADED), gravity_model=gravity_model) as arm:
+            arm.enter_gravity_compensation()
+            sim.override_position_reading([1], 2.618 + 0.15)  # past the limit + position_limit_margin_rad
+            assert wait_for(lambda: arm.fault is not None)
+            assert arm.fault.rule.value == "position_limit" and arm.mode is ControlMode.DAMPING

@@ -389,3 +389,11 @@ def test_a_hot_motor_is_warned_about_then_damped(arm, sim, limits, caplog):
     assert_safe_state(arm, sim, FaultRule.TEMPERATURE, caplog)
     assert arm.fault.motor_ids == (4,) and "4 (joint3): MOS 150 / rotor 70 deg C" in arm.fault.message
     finish(arm, sim, limits)
+
+
+def test_soft_limit_torque_pulls_back_only_past_the_soft_limits():
+    from drivers.safety import soft_limit_torque
+
+    lower, upper, k = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]), np.array([20.0, 20.0, 5.0])
+    torque = soft_limit_torque(np.array([0.5, 1.1, -1.2]), lower, upper, k)
+    np.testing.assert_allclose(torque, [0.0, -2.0, 1.0])  # zero inside, a spring toward the limit outside
