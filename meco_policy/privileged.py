@@ -42,7 +42,7 @@ ACTION_DIM = 7
 
 @dataclass(frozen=True)
 class PrivilegedConfig:
-    """Baseline hyper-parameters (defaults: about 5 min on one core for 1000 demonstrations).
+    """Baseline hyper-parameters (the budget is 16k steps at batch 256 on one core).
 
     Attributes:
         horizon: Actions predicted per chunk.
@@ -52,7 +52,8 @@ class PrivilegedConfig:
         lr: Peak Adam learning rate (cosine decay to 5 % of it).
         batch_size: Samples per step.
         steps: Optimiser steps.
-        time_budget_s: Wall-time cap (s) on training; it stops early at the cap.
+        time_budget_s: Wall-time cap (s) on training, a safety net: the budget is `steps`. On a machine
+            shared with other jobs the same steps take longer, and a tight cap would change the result.
         seed: Torch and sampling seed.
         relative_actions: Predict joint targets relative to the current joints; False predicts absolute
             targets (measured on stack, 1000 demos, 30 held-out episodes: 67 % relative vs 70 % absolute).
@@ -68,7 +69,7 @@ class PrivilegedConfig:
     lr: float = 1e-3
     batch_size: int = 256
     steps: int = 16_000
-    time_budget_s: float = 600.0
+    time_budget_s: float = 1500.0
     seed: int = 0
     relative_actions: bool = False
     ensemble_decay: float | None = 0.02
