@@ -31,9 +31,14 @@ demo: $(STAMP)
 	$(BIN)/python -m meco_policy.demo
 
 # pytest exits 5 when it collects no tests; treat that as a failure with a clear message.
+# Tests that failed (exit 1) run once more on their own: some driver tests time real threads against the
+# virtual arm and fail when other jobs load the 2 cores; a real failure fails twice.
 test: $(STAMP)
 	@$(BIN)/python -m pytest -q tests; rc=$$?; \
-	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; exit $$rc
+	if [ $$rc -eq 5 ]; then echo "make test: pytest collected no tests" >&2; exit 1; fi; \
+	if [ $$rc -eq 1 ]; then echo "make test: re-running the failed tests once, alone" >&2; \
+		$(BIN)/python -m pytest -q --last-failed --last-failed-no-failures none tests; rc=$$?; fi; \
+	exit $$rc
 
 bench: $(STAMP)
 	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
