@@ -120,18 +120,17 @@ def test_a_signal_during_start_up_ends_damped_then_disabled(channel, gravity_mod
             assert_damped_then_disabled(sim, since_s, min_damping_s=0.5 * SHUTDOWN_S)
 
 
-def test_keyboard_interrupt_during_the_ramp_ends_damped_then_disabled() -> None:
-    """Runs the case below in a fresh interpreter: in the full suite (after the real-time tests) it failed
-    in three of three runs and passed in every run on its own, so the order, not the driver, is at stake."""
-    case = f"{__file__}::test_keyboard_interrupt_during_the_ramp_case"
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", case],
-                          env={**os.environ, "MECO_ISOLATED_CASE": "1"}, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
-    assert "1 passed" in proc.stdout
+def test_keyboard_interrupt_during_the_ramp_ends_damped_then_disabled(channel, gravity_model):
+    # A process started in the background of a non-interactive shell inherits SIGINT ignored, and Python then
+    # installs no KeyboardInterrupt handler (that is how this test failed under `.ci/run &`): install it here.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _keyboard_interrupt_during_the_ramp(channel, gravity_model)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
-@pytest.mark.skipif(os.environ.get("MECO_ISOLATED_CASE") != "1", reason="run in its own interpreter by the test above")
-def test_keyboard_interrupt_during_the_ramp_case(channel, gravity_model):
+def _keyboard_interrupt_during_the_ramp(channel, gravity_model) -> None:
     holder: dict[str, SignalOnFrame] = {}
 
     def bus_factory() -> can.BusABC:
