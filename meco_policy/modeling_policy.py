@@ -30,6 +30,7 @@ import torch
 from meco_policy.configuration_policy import PolicyConfig
 from meco_policy.errors import ShapeError
 from meco_policy.normalization import Normalizer
+from meco_policy.temporal_ensemble import ensembled_action
 from meco_policy.traced_sampler import TracedActionSampler
 
 
@@ -138,11 +139,7 @@ class MecoPolicy:
             raise ShapeError(f"obs: batch shape {chunk.shape[:-2]} differs from the previous chunks' "
                              f"{self._chunks[-1].shape[:-2]}; call reset() first")
         self._chunks.append(chunk)
-        ages = range(len(self._chunks) - 1, -1, -1)  # the oldest chunk was predicted len - 1 steps ago
-        preds = np.stack([c[..., age, :] for c, age in zip(self._chunks, ages)])  # (K, [B,] 7) oldest first
-        weights = np.exp(-self.config.ensemble_decay * np.arange(len(preds)))
-        weights = weights.reshape(-1, *([1] * (preds.ndim - 1)))
-        return ((weights * preds).sum(0) / weights.sum()).astype(np.float32)
+        return ensembled_action(self._chunks, self.config.ensemble_decay)
 
     # ------------------------------------------------------------------ observation handling
     def check_observation(self, obs: Any) -> tuple[np.ndarray, np.ndarray, bool]:

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from meco_envs.dataset import LowDimEpisode
 from meco_envs.tasks import parse_stack_instruction
 from meco_policy.state_targets import CUBE_FEATURE_DIM, cube_features
+from meco_policy.temporal_ensemble import ensembled_action
 
 STATE_DIM = 7
 FEATURE_DIM = STATE_DIM + CUBE_FEATURE_DIM
@@ -217,11 +218,8 @@ class PrivilegedPolicy:
     def select_action(self, obs: dict[str, Any]) -> np.ndarray:
         """Next action (B, 7): from the queue, refilled from a new chunk when empty, or the ensemble."""
         if self.ensemble_decay is not None:
-            self._chunks.append(self.predict_action_chunk(obs))  # newest last; chunk k is k steps old
-            ages = range(len(self._chunks) - 1, -1, -1)
-            preds = np.stack([c[:, age] for c, age in zip(self._chunks, ages)])  # (K, B, 7) oldest first
-            w = np.exp(-self.ensemble_decay * np.arange(len(preds)))[:, None, None]
-            return (w * preds).sum(0) / w.sum()
+            self._chunks.append(self.predict_action_chunk(obs))  # (B, H, 7), newest last
+            return ensembled_action(self._chunks, self.ensemble_decay)
         if not self._queue:
             chunk = self.predict_action_chunk(obs)  # (B, H, 7)
             self._queue.extend(chunk[:, t] for t in range(self.n_action_steps))
