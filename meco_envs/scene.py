@@ -57,6 +57,9 @@ OFFSCREEN_SIZE = (640, 480)
 
 CLEAN_CUBE_RGBA = ((0.85, 0.2, 0.15, 1.0), (0.2, 0.65, 0.25, 1.0), (0.2, 0.35, 0.85, 1.0))
 CLEAN_TABLE_RGBA = (0.62, 0.5, 0.38, 1.0)
+FLOOR_RGBA = (0.30, 0.31, 0.33, 1.0)
+SCENE_EXTENT_M = 1.71
+"""Model extent (m) that sets the clip planes; the arm and table span about this much."""
 SLOT_RGBA = (0.25, 0.22, 0.2, 1.0)
 SLOT_MARGIN_M = 0.004
 """How much (m) a slot marker extends beyond its cube's footprint on each side."""
@@ -81,12 +84,6 @@ def look_at_quat(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.
 
 
 def _add_assets(spec: mujoco.MjSpec, randomized: bool) -> None:
-    spec.add_texture(
-        name="floor_tex", type=mujoco.mjtTexture.mjTEXTURE_2D,
-        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=64, height=64,
-        rgb1=[0.32, 0.33, 0.35], rgb2=[0.28, 0.29, 0.31],
-    )
-    spec.add_material(name="floor_mat", textures=["", "floor_tex"], texrepeat=[8, 8])
     if not randomized:
         return
     # A fixed pool of procedural textures; episodes pick one per object and tint it.
@@ -181,6 +178,9 @@ def build_scene_spec(task: str, randomized: bool = False) -> mujoco.MjSpec:
     spec.visual.quality.numstacks = 6
     spec.visual.quality.numquads = 1
     spec.visual.global_.offwidth, spec.visual.global_.offheight = OFFSCREEN_SIZE
+    # The clip planes scale with the extent (znear 0.01x, zfar 50x); fixed so that the floor's size,
+    # which the compiler would count, leaves them and the depth range where they were.
+    spec.stat.extent = SCENE_EXTENT_M
     spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
     spec.visual.headlight.diffuse = [0.35, 0.35, 0.35]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
@@ -195,8 +195,10 @@ def build_scene_spec(task: str, randomized: bool = False) -> mujoco.MjSpec:
     world.add_geom(name="table_slab", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF_SIZE_M),
                    pos=[*TABLE_CENTER_XY_M, -TABLE_HALF_SIZE_M[2] - 1e-4], rgba=CLEAN_TABLE_RGBA,
                    contype=0, conaffinity=0)
-    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.1],
-                   pos=[0.0, 0.0, -0.75], material="floor_mat", contype=0, conaffinity=0)
+    # The floor is a flat untextured box: a textured plane cost 0.4 ms of a 1.5 ms 96x96 frame on
+    # llvmpipe (benchmarks/bench_env.py), for a background the task never uses.
+    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_BOX, size=[3.0, 3.0, 0.01],
+                   pos=[0.0, 0.0, -0.76], rgba=FLOOR_RGBA, contype=0, conaffinity=0)
     world.add_light(name="key_light", pos=[0.3, -0.3, 1.5], dir=[0.0, 0.2, -1.0],
                     castshadow=False, diffuse=[0.6, 0.6, 0.6], specular=[0.1, 0.1, 0.1])
     _add_cameras(spec)
