@@ -23,6 +23,11 @@ from typing import Iterable, Sequence
 START_MARK = "<!-- meco-results:start -->"
 END_MARK = "<!-- meco-results:end -->"
 LEARNABILITY_MARKS = ("<!-- meco-learnability:start -->", "<!-- meco-learnability:end -->")
+RECIPE_MARKS = ("<!-- meco-recipe:start -->", "<!-- meco-recipe:end -->")
+# Train-config fields that name a run rather than change its recipe.
+_NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device"})
+# Eval-config fields that change how a checkpoint is run in closed loop.
+_EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "env")
 
 
 def read_metrics(path: Path) -> list[dict]:
@@ -231,6 +236,46 @@ def learnability_table(docs: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+def _recipe_changes(base: dict, cfg: dict) -> str:
+    """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked."""
+    def flat(c: dict) -> dict:
+        out = {k: v for k, v in c.items() if k not in _NOT_RECIPE and k != "model_overrides"}
+        out.update(json.loads(c.get("model_overrides") or "{}"))
+        return out
+    a, b = flat(base), flat(cfg)
+    diffs = [f"{k}={b.get(k)}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return ", ".join(diffs) or "baseline"
+
+
+def recipe_table(run_dirs: Sequence[Path]) -> str:
+    """One row per (run, evaluation): what differs from the first row's recipe, the budget, and SR / PR / CR.
+
+    The "change" column is computed from `train_config.json` and the evaluation's config, so the table says
+    exactly which lever each row moved.
+    """
+    rows: list[tuple[dict, dict, dict]] = []
+    for run in run_dirs:
+        run = Path(run)
+        cfg = json.loads((run / "train_config.json").read_text())
+        for res_path in sorted(run.glob("eval/*/results.json")):
+            res = json.loads(res_path.read_text())
+            ecfg = {k: res.get("config", {}).get(k) for k in _EVAL_RECIPE}
+            rows.append((cfg, ecfg, res | {"_run": run}))
+    if not rows:
+        return "(no evaluated runs)"
+    base_cfg, base_eval, _ = rows[0]
+    lines = ["| run | change vs first row | steps | train min | eval episodes | SR % | PR % | CR |",
+             "|---|---|---|---|---|---|---|---|"]
+    for cfg, ecfg, res in rows:
+        s = run_summary(res["_run"])
+        change = _recipe_changes(base_cfg | base_eval, cfg | ecfg)
+        n = len(res["success_rate"]["per_episode"])
+        lines.append(f"| {s['run']} | {change} | {s['steps']} | {s['train_minutes']:.1f} | {n} | "
+                     f"{res['success_rate']['mean']:.0f} | {res['progress_rate']['mean']:.0f} | "
+                     f"{res['corrections']['mean']:.2f} |")
+    return "\n".join(lines)
+
+
 def replace_block(text: str, block: str, marks: tuple[str, str] = (START_MARK, END_MARK)) -> str:
     """Replace the block between `marks` in `text` (append it when the markers are absent)."""
     start, end = marks
@@ -250,11 +295,13 @@ def main(argv: Sequence[str] | None = None) -> str:
     parser.add_argument("--ablation", default=None, help="ablation results.json from meco_policy.ablate")
     parser.add_argument("--depth-probe", default=None, help="results.json from meco_policy.depth_probe")
     parser.add_argument("--can-replay", nargs="*", default=(), help="JSON files from benchmarks/can_replay_parity.py")
+    parser.add_argument("--recipe", nargs="*", default=(),
+                        help="run folders for the recipe table, first = the reference row (own README block)")
     parser.add_argument("--readme", default=None, help="markdown file whose marked block is replaced")
     parser.add_argument("--out", default=None, help="also write the report to this markdown file")
     args = parser.parse_args(argv)
-    if not args.runs and not args.learnability:
-        parser.error("give --runs and/or --learnability")
+    if not args.runs and not args.learnability and not args.recipe:
+        parser.error("give --runs, --learnability and/or --recipe")
     report = ""
     if args.runs:
         report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe, args.can_replay)
@@ -264,6 +311,9 @@ def main(argv: Sequence[str] | None = None) -> str:
     if args.learnability:
         ladder = learnability_table([json.loads(Path(p).read_text()) for p in args.learnability])
         print(ladder)
+    if args.recipe:
+        recipe = recipe_table([Path(r) for r in args.recipe])
+        print(recipe)
     if args.readme:
         path = Path(args.readme)
         text = path.read_text() if path.is_file() else ""
@@ -271,6 +321,8 @@ def main(argv: Sequence[str] | None = None) -> str:
             text = replace_block(text, report)
         if args.learnability:
             text = replace_block(text, ladder, LEARNABILITY_MARKS)
+        if args.recipe:
+            text = replace_block(text, recipe, RECIPE_MARKS)
         path.write_text(text)
     return report
 

@@ -47,3 +47,31 @@ def test_can_replay_table_has_one_row_per_replay_file_with_the_gap():
     lines = can_replay_table([doc, {**doc, "env_id": "MecoSortCubes-v0", "can_success_rate": 100.0}]).splitlines()
     assert lines[2] == "| MecoStackCubes-v0 | 4 | 100 | 75 | -25 | 3x task success, 1x max-seconds |"
     assert lines[3].startswith("| MecoSortCubes-v0 | 4 | 100 | 100 | +0 |")
+
+
+def _fake_run(root, name, overrides, sr, ensemble=None, lr=1e-3):
+    run = root / name
+    (run / "eval" / "MecoStackCubes-v0").mkdir(parents=True)
+    cfg = {"env": "MecoStackCubes-v0", "variant": "fastwam", "preset": "tiny", "lr": lr, "steps": 100,
+           "out": str(run), "model_overrides": json.dumps(overrides)}
+    (run / "train_config.json").write_text(json.dumps(cfg))
+    (run / "metrics.jsonl").write_text(json.dumps({"step": 100, "elapsed_s": 120.0, "loss": 0.5}) + "\n")
+    per = [1.0] * sr + [0.0] * (10 - sr)
+    res = {"env": "MecoStackCubes-v0", "config": {"env": "MecoStackCubes-v0", "ensemble_decay": ensemble,
+                                                  "n_action_steps": None},
+           "success_rate": {"mean": 10.0 * sr, "per_episode": per}, "progress_rate": {"mean": 50.0},
+           "corrections": {"mean": 0.1}}
+    (run / "eval" / "MecoStackCubes-v0" / "results.json").write_text(json.dumps(res))
+    return run
+
+
+def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
+    from meco_policy.report import recipe_table
+
+    base = _fake_run(tmp_path, "a", {}, sr=2)
+    head = _fake_run(tmp_path, "b", {"loss.state": 1.0}, sr=5)
+    ens = _fake_run(tmp_path, "c", {}, sr=3, ensemble=0.05, lr=3e-4)
+    rows = recipe_table([base, head, ens]).splitlines()[2:]
+    assert rows[0].startswith("| a | baseline |") and "| 20 |" in rows[0]
+    assert "loss.state=1.0" in rows[1] and "| 50 |" in rows[1]
+    assert "ensemble_decay=0.05" in rows[2] and "lr=0.0003" in rows[2] and "loss.state" not in rows[2]
