@@ -17,15 +17,13 @@ import time
 import uuid
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from drivers.arm import ArxR5  # noqa: E402
-from drivers.config import REALTIME_PRIORITY, ArmConfig, BusConfig  # noqa: E402
-from drivers.realtime import thread_policy  # noqa: E402
-from drivers.virtual_arm import VirtualArm, VirtualArmConfig  # noqa: E402
-from robots.arx_r5 import HOME_QPOS_RAD  # noqa: E402
+from drivers.arm import ArxR5
+from drivers.config import REALTIME_PRIORITY, ArmConfig, BusConfig
+from drivers.realtime import thread_policy
+from drivers.virtual_arm import VirtualArm, VirtualArmConfig
+from robots.arx_r5 import HOME_QPOS_RAD
 
 
 def main() -> None:

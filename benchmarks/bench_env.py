@@ -15,8 +15,6 @@ import argparse
 import os
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import gymnasium as gym
 import numpy as np
 

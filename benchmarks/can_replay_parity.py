@@ -19,17 +19,15 @@ import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import gymnasium as gym
+import h5py
+import numpy as np
 
-import gymnasium as gym  # noqa: E402
-import h5py  # noqa: E402
-import numpy as np  # noqa: E402
-
-import meco_envs  # noqa: E402, F401
-from meco_envs.expert import make_expert  # noqa: E402
-from meco_envs.rollout import rollout_expert  # noqa: E402
-from drivers.run_arm import TrajectorySource, execute, parse_args  # noqa: E402
-from meco_policy.report import can_replay_table  # noqa: E402
+import meco_envs  # noqa: F401
+from meco_envs.expert import make_expert
+from meco_envs.rollout import rollout_expert
+from robot_loop.run_arm import TrajectorySource, execute, parse_args
+from meco_policy.report import can_replay_table
 
 TASK_OF_ENV = {"MecoStackCubes-v0": "stack", "MecoSortCubes-v0": "sort"}
 

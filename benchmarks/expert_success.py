@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
-import os
 import time
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 

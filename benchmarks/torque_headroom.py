@@ -12,19 +12,16 @@ such run in seconds. The source is the scripted expert, or a trained policy with
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import gymnasium as gym
+import numpy as np
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-import meco_envs  # noqa: E402, F401
-from drivers.config import ArmConfig  # noqa: E402
-from drivers.motors import ranges_for_motors  # noqa: E402
-from drivers.arm import JOINT_MOTOR_IDS  # noqa: E402
-from robots.arx_r5 import JOINT_TORQUE_LIMIT_NM  # noqa: E402
+import meco_envs  # noqa: F401  (registers the ids; before mujoco, it picks offscreen rendering)
+import mujoco
+from drivers.config import ArmConfig
+from drivers.motors import ranges_for_motors
+from drivers.arm import JOINT_MOTOR_IDS
+from robots.arx_r5 import JOINT_TORQUE_LIMIT_NM
 
 
 def _longest_run(flags: np.ndarray) -> int:

@@ -14,9 +14,10 @@ and behaves as they do:
   gains stay stable;
 - enforces the motors' communication timeout (an enabled motor that hears no
   command for ``comm_timeout_s`` reports LOST_COMMUNICATION and goes limp);
-- runs the env's task scene (`meco_envs.scene.build_task_model`) with real
+- runs the env's task scene, or the bare arm when no task is given, through
+  `meco_envs.arm_scene.ArmScene` (its one interface to the env), with real
   gravity (the scene's gravity compensation is switched off: the driver's
-  feed-forward must hold the arm), or the bare arm when no task is given;
+  feed-forward must hold the arm);
 - renders the env's cameras, so a policy can see through `run_arm --can sim`;
 - lets tests inject faults: dropped or delayed feedback, dropped commands,
   motor error codes, torque readings, bus-off error frames and garbage frames;
@@ -31,22 +32,21 @@ is the tendon force mapped back.
 
 from __future__ import annotations
 
-import os
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Mapping, NamedTuple
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import can
+import numpy as np
 
-import logging  # noqa: E402
-import threading  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-from typing import Callable, Iterable, Mapping, NamedTuple  # noqa: E402
+# meco_envs before mujoco: importing it picks offscreen rendering (MUJOCO_GL), which mujoco reads as it loads.
+from meco_envs.arm_scene import ArmScene
+import mujoco
 
-import can  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from drivers.bus import CAN_ERR_BUSOFF  # noqa: E402
-from drivers.damiao import (  # noqa: E402
+from drivers.bus import CAN_ERR_BUSOFF
+from drivers.damiao import (
     REGISTER_ARBITRATION_ID,
     TIMEOUT_UNIT_S,
     CtrlMode,
@@ -63,30 +63,30 @@ from drivers.damiao import (  # noqa: E402
     register_value,
     special_command_of,
 )
-from drivers.errors import CodecError, ConfigError, NotConnected  # noqa: E402
-from drivers.motors import DAMIAO_FACTORY_RANGES, MitRanges, ranges_for_motors  # noqa: E402
-from drivers.realtime import check_priority, promote_current_thread  # noqa: E402
-from robots.arx_r5 import (  # noqa: E402
+from drivers.errors import CodecError, ConfigError, NotConnected
+from drivers.motors import DAMIAO_FACTORY_RANGES, MitRanges, ranges_for_motors
+from drivers.realtime import check_priority, promote_current_thread
+from robots.arx_r5 import (
+    ARM_ACTUATORS,
     ARM_JOINTS,
+    GRIPPER_ACTUATOR,
     GRIPPER_JOINT_NAMES,
     GRIPPER_MOTOR_ID,
     GRIPPER_MOTOR_MODEL,
     GRIPPER_MOTOR_RAD_AT_FULL_STROKE,
     GRIPPER_STROKE_M,
+    GRIPPER_TENDON,
     HOME_QPOS_RAD,
     JOINT_NAMES,
     MASTER_ID_OFFSET,
-    MJCF_PATH,
     NUM_ARM_JOINTS,
 )
+from robots.arx_r5.scene import require_id
 
 LOG = logging.getLogger(__name__)
 
 GRIPPER_RAD_PER_M: float = GRIPPER_MOTOR_RAD_AT_FULL_STROKE / GRIPPER_STROKE_M
 """d(motor angle)/d(width) of the gripper transmission (rad/m)."""
-ARM_ACTUATORS = tuple(f"act_{name}" for name in JOINT_NAMES)
-GRIPPER_ACTUATOR = "act_gripper"
-GRIPPER_TENDON = "gripper_width"
 _ZERO_COMMAND = MitCommand(0.0, 0.0, 0.0, 0.0, 0.0)
 _MAX_CATCH_UP_STEPS = 250
 """Physics steps run back to back to catch up with wall-clock time after a stall (0.5 s at 2 ms)."""
@@ -290,10 +290,12 @@ class VirtualArm:
 
     def __init__(self, config: VirtualArmConfig | None = None) -> None:
         self.config = config or VirtualArmConfig()
-        self.model, self._probe = self._build_model()
+        self._scene = ArmScene(self.config.task, self.config.randomized, self.config.seed)
+        self.model = self._scene.model
+        self._adapt_model()
+        self._metrics_every_steps = max(1, round(ArmScene.METRICS_PERIOD_S / self.model.opt.timestep))
         self.data = mujoco.MjData(self.model)
         self._render_data = mujoco.MjData(self.model)
-        self._renderers = None
         self._joint_qpos, self._joint_dof, self._finger_qpos, self._tendon = self._resolve_indices()
         cfg = self.config
         ranges = ranges_for_motors(cfg.motor_models, cfg.model_ranges, cfg.range_overrides_by_id)
@@ -315,36 +317,26 @@ class VirtualArm:
         self._delay_s = 0.0
         self._pending: list[tuple[float, int, bytes]] = []
         self._counts = dict(frames_rx=0, frames_tx=0, mit=0, undecodable=0, steps=0, skips=0, timeouts=0)
-        self._tracker = None
         self._external: dict[int, ExternalWrench] = {}
         self._place_start_state()
 
     # -- model set-up ----------------------------------------------------------------
-    def _build_model(self) -> tuple[mujoco.MjModel, object]:
-        cfg = self.config
-        probe = None
-        if cfg.task is not None:
-            from meco_envs.probe import SceneProbe
-            from meco_envs.scene import build_task_model
-
-            model = build_task_model(cfg.task, cfg.randomized, np.random.default_rng(cfg.seed))
-            probe = SceneProbe(model, cfg.task)
-        else:
-            model = _bare_arm_model()
+    def _adapt_model(self) -> None:
+        """The scene's model as the motors see it: their physics step, rotor inertia and real gravity."""
+        cfg, model = self.config, self.model
         if cfg.physics_dt_s is not None:
             model.opt.timestep = cfg.physics_dt_s
         # Kinetic energy J (k dw/dt)^2 / 2 of the rotor, with each finger moving at dw/dt / 2,
         # equals an armature of 2 J k^2 on each finger dof.
         for name in GRIPPER_JOINT_NAMES:
-            dof = model.jnt_dofadr[_require(model, mujoco.mjtObj.mjOBJ_JOINT, name)]
+            dof = model.jnt_dofadr[require_id(model, mujoco.mjtObj.mjOBJ_JOINT, name, ConfigError)]
             model.dof_armature[dof] += 2.0 * cfg.gripper_rotor_inertia_kg_m2 * GRIPPER_RAD_PER_M**2
         # Real gravity: the driver's feed-forward, not the simulator, must hold the arm.
         model.body_gravcomp[:] = 0.0
-        return model, probe
 
     def _resolve_indices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
         def jid(name: str) -> int:
-            return _require(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            return require_id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name, ConfigError)
 
         joints = [jid(n) for n in JOINT_NAMES]
         fingers = [jid(n) for n in GRIPPER_JOINT_NAMES]
@@ -352,17 +344,17 @@ class VirtualArm:
             np.array([self.model.jnt_qposadr[j] for j in joints]),
             np.array([self.model.jnt_dofadr[j] for j in joints]),
             np.array([self.model.jnt_qposadr[j] for j in fingers]),
-            _require(self.model, mujoco.mjtObj.mjOBJ_TENDON, GRIPPER_TENDON),
+            require_id(self.model, mujoco.mjtObj.mjOBJ_TENDON, GRIPPER_TENDON, ConfigError),
         )
 
     def _setup_motor_actuators(self, ranges: Mapping[int, MitRanges]) -> dict[int, int]:
         """Turn the MJCF position actuators into MIT-law motors (force = ctrl - kp q - kd dq)."""
         m = self.model
         actuators = {}
-        names = {spec.motor_id: f"act_{spec.name}" for spec in ARM_JOINTS.values()}
+        names = {spec.motor_id: actuator for spec, actuator in zip(ARM_JOINTS.values(), ARM_ACTUATORS)}
         names[GRIPPER_MOTOR_ID] = GRIPPER_ACTUATOR
         for motor_id, name in names.items():
-            a = _require(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+            a = require_id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, name, ConfigError)
             m.actuator_gaintype[a] = mujoco.mjtGain.mjGAIN_FIXED
             m.actuator_gainprm[a, :] = 0.0
             m.actuator_gainprm[a, 0] = 1.0
@@ -390,14 +382,7 @@ class VirtualArm:
         q0 = HOME_QPOS_RAD if cfg.initial_qpos_rad is None else np.asarray(cfg.initial_qpos_rad, dtype=float)
         self.data.qpos[self._joint_qpos] = q0
         self.data.qpos[self._finger_qpos] = 0.5 * float(np.clip(cfg.initial_gripper_width_m, 0, GRIPPER_STROKE_M))
-        if self._probe is not None:
-            from meco_envs.tasks import TaskTracker, sample_start_poses
-
-            positions, yaws = sample_start_poses(cfg.task, self._rng)
-            for adr, pos, yaw in zip(self._probe.handles.cube_qpos, positions, yaws):
-                self.data.qpos[adr : adr + 3] = pos
-                self.data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
-            self._tracker = TaskTracker(cfg.task)
+        self._scene.place_cubes(self.data, self._rng)
         mujoco.mj_forward(self.model, self.data)
 
     # -- life cycle ------------------------------------------------------------------
@@ -432,9 +417,7 @@ class VirtualArm:
             self._drain()
             self._bus.shutdown()
             self._bus = None
-        if self._renderers is not None:
-            self._renderers.close()
-            self._renderers = None
+        self._scene.close()
 
     def __enter__(self) -> VirtualArm:
         self.start()
@@ -512,8 +495,8 @@ class VirtualArm:
         self._apply_external_wrenches()
         mujoco.mj_step(self.model, self.data)
         self._counts["steps"] += 1
-        if self._tracker is not None and self._counts["steps"] % max(1, round(0.1 / self.model.opt.timestep)) == 0:
-            self._tracker.update(self._probe.cube_state(self.data), float(self.data.time))
+        if self._counts["steps"] % self._metrics_every_steps == 0:
+            self._scene.update_metrics(self.data)
 
     def _apply_external_wrenches(self) -> None:
         """Ask each registered callable for its body's wrench; a malformed one is logged and removed."""
@@ -740,7 +723,7 @@ class VirtualArm:
     def task_metrics(self):
         """`meco_envs.tasks.TaskMetrics` of the task scene so far (None for the bare arm)."""
         with self._lock:
-            return None if self._tracker is None else self._tracker.metrics()
+            return self._scene.metrics()
 
     def set_joint_positions(self, q_rad: Iterable[float], gripper_width_m: float | None = None) -> None:
         """Teleport the arm (tests), zeroing its velocity."""
@@ -757,7 +740,7 @@ class VirtualArm:
         Raises:
             ConfigError: The model has no body named ``body``.
         """
-        body_id = _require(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        body_id = require_id(self.model, mujoco.mjtObj.mjOBJ_BODY, body, ConfigError)
         with self._lock:
             if wrench_fn is None:
                 self._external.pop(body_id, None)
@@ -767,20 +750,20 @@ class VirtualArm:
 
     def body_com_position(self, body: str) -> np.ndarray:
         """Centre of mass (3,) m of ``body`` in the world frame, from the physics."""
-        body_id = _require(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        body_id = require_id(self.model, mujoco.mjtObj.mjOBJ_BODY, body, ConfigError)
         with self._lock:
             return self.data.xipos[body_id].copy()
 
     def external_wrench(self, body: str) -> np.ndarray:
         """The wrench (6,) currently applied to ``body`` (force N, torque N m, world frame)."""
-        body_id = _require(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        body_id = require_id(self.model, mujoco.mjtObj.mjOBJ_BODY, body, ConfigError)
         with self._lock:
             return self.data.xfrc_applied[body_id].copy()
 
     # -- cameras ---------------------------------------------------------------------
     def camera_names(self) -> list[str]:
         """Cameras of the scene."""
-        return [self.model.camera(i).name for i in range(self.model.ncam)]
+        return self._scene.camera_names()
 
     def _snapshot_for_render(self) -> mujoco.MjData:
         with self._lock:
@@ -790,36 +773,24 @@ class VirtualArm:
         mujoco.mj_forward(self.model, self._render_data)
         return self._render_data
 
-    def _camera(self, name: str) -> int:
-        from meco_envs.cameras import RendererPool, camera_id
-
-        if self._renderers is None:
-            self._renderers = RendererPool(self.model)
-        return camera_id(self.model, name)
-
     def render(self, camera: str, height: int, width: int) -> np.ndarray:
         """RGB image uint8 (H, W, 3) from a scene camera (call from one thread only)."""
-        cam = self._camera(camera)
-        return self._renderers.rgb(self._snapshot_for_render(), cam, height, width)
+        return self._scene.render(self._snapshot_for_render(), camera, height, width)
 
     def render_depth(self, camera: str, height: int, width: int) -> np.ndarray:
         """Depth float32 (H, W) in metres from a scene camera."""
-        cam = self._camera(camera)
-        return self._renderers.depth(self._snapshot_for_render(), cam, height, width)
+        return self._scene.render_depth(self._snapshot_for_render(), camera, height, width)
 
     def camera_params(self, camera: str, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """Intrinsics (3, 3) and camera-to-world extrinsics (4, 4), OpenCV axes."""
-        from meco_envs.cameras import extrinsics, intrinsics
-
-        cam = self._camera(camera)
-        return intrinsics(self.model, cam, height, width), extrinsics(self._snapshot_for_render(), cam)
+        return self._scene.camera_params(self._snapshot_for_render(), camera, height, width)
 
     def environment_state(self) -> np.ndarray:
         """Privileged cube state float32 (24,) as the env reports it (task scenes only)."""
-        if self._probe is None:
+        if self.config.task is None:
             raise ConfigError("environment_state needs a task scene (VirtualArmConfig.task)")
         with self._lock:
-            return self._probe.environment_state(self.data)
+            return self._scene.environment_state(self.data)
 
     # -- fault injection -------------------------------------------------------------
     def _select(self, motor_ids: Iterable[int] | None) -> list[_Motor]:
@@ -926,23 +897,6 @@ def _joint_index(motor_id: int) -> int:
         if spec.motor_id == motor_id:
             return i
     raise ConfigError(f"motor id {motor_id} drives no arm joint")
-
-
-def _require(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
-    i = mujoco.mj_name2id(model, kind, name)
-    if i < 0:
-        raise ConfigError(f"virtual arm model has no {kind.name} named {name!r}")
-    return i
-
-
-def _bare_arm_model() -> mujoco.MjModel:
-    """The arm MJCF on a floor with a light and a ``front`` camera (no task objects)."""
-    spec = mujoco.MjSpec.from_file(str(MJCF_PATH))
-    spec.visual.quality.shadowsize = 0
-    spec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.1], pos=[0, 0, -0.001])
-    spec.worldbody.add_light(name="light", pos=[0.3, -0.3, 1.5], dir=[0.0, 0.2, -1.0], castshadow=False)
-    spec.worldbody.add_camera(name="front", pos=[0.9, 0.0, 0.5], xyaxes=[0, 1, 0, -0.5, 0, 0.9], fovy=45.0)
-    return spec.compile()
 
 
 __all__ = [

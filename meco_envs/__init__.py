@@ -18,10 +18,19 @@ from __future__ import annotations
 
 import os
 
-# Headless rendering must be chosen before anything imports mujoco.
+# The one place MUJOCO_GL is set: offscreen EGL, which Mesa's llvmpipe serves without a display or GPU.
+# mujoco reads it once, when it is first imported, so whatever renders imports meco_envs before mujoco.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from gymnasium.envs.registration import register, registry
+from gymnasium.envs.registration import register, registry  # noqa: E402
+
+from meco_envs.errors import (  # noqa: E402
+    CollectError,
+    DatasetError,
+    ExpertError,
+    MecoEnvError,
+    SceneError,
+)
 
 MAX_EPISODE_STEPS = {"stack": 300, "sort": 300}
 """Time limit per task in control steps (10 Hz)."""
@@ -56,14 +65,6 @@ def make_expert(env, noise: float = 0.0):
 
     return _make_expert(env, noise=noise)
 
-
-from meco_envs.errors import (  # noqa: E402
-    CollectError,
-    DatasetError,
-    ExpertError,
-    MecoEnvError,
-    SceneError,
-)
 
 __all__ = [
     "ENV_IDS",

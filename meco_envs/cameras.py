@@ -12,12 +12,10 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from meco_envs.errors import SceneError  # noqa: E402
+from meco_envs.errors import SceneError
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
 

@@ -36,12 +36,10 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
+from tqdm import tqdm
 
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from meco_envs.dataset import (  # noqa: E402
+from meco_envs.dataset import (
     EpisodeBuffer,
     episode_filename,
     list_episodes,
@@ -49,8 +47,8 @@ from meco_envs.dataset import (  # noqa: E402
     set_episode_index,
     write_bytes_atomic,
 )
-from meco_envs.errors import CollectError, MecoEnvError  # noqa: E402
-from meco_envs.scene import CONTROL_HZ  # noqa: E402
+from meco_envs.errors import CollectError, MecoEnvError
+from meco_envs.scene import CONTROL_HZ
 
 SUMMARY_NAME = "summary.json"
 _EPISODE_RE = re.compile(r"^episode_\d{6}\.h5$")

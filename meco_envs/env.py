@@ -14,28 +14,24 @@ Reward: 1.0 on the step that reaches success, else 0.0 (sparse).
 
 from __future__ import annotations
 
-import os
+from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
 
-from typing import Any  # noqa: E402
-
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-
-from meco_envs import cameras as cam_utils  # noqa: E402
-from meco_envs.observations import ObsConfig, format_observation, observation_space  # noqa: E402
-from meco_envs.probe import SceneProbe  # noqa: E402
-from meco_envs.scene import (  # noqa: E402
+from meco_envs import cameras as cam_utils
+from meco_envs.observations import ObsConfig, format_observation, observation_space
+from meco_envs.probe import SceneProbe
+from meco_envs.scene import (
     CONTROL_HZ,
     N_SUBSTEPS,
     NominalScene,
     build_scene_spec,
     randomize_scene,
 )
-from meco_envs.tasks import (  # noqa: E402
+from meco_envs.tasks import (
     DEFAULT_STACK_ORDER,
     INSTRUCTIONS,
     TaskMetrics,
@@ -45,7 +41,7 @@ from meco_envs.tasks import (  # noqa: E402
     stack_instruction,
     validate_stack_order,
 )
-from robots.arx_r5 import (  # noqa: E402
+from robots.arx_r5 import (
     GRIPPER_STROKE_M,
     HOME_QPOS_RAD,
     JOINT_LOWER_RAD,

@@ -15,27 +15,20 @@ from meco_envs.errors import SceneError
 from meco_envs.scene import SceneHandles
 from meco_envs.tasks import CUBE_SETS, CubeState, require_task, sample_start_poses
 from robots.arx_r5 import (
+    ARM_ACTUATORS,
     FINGER_TRAVEL_M,
+    GRIPPER_ACTUATOR,
     GRIPPER_JOINT_NAMES,
     GRIPPER_STROKE_M,
+    GRIPPER_TENDON,
     HOME_QPOS_RAD,
     JOINT_NAMES,
     TCP_SITE,
 )
+from robots.arx_r5.scene import require_id
 
 SETTLE_STEPS = 10
 """Physics steps run after placing the cubes, so soft contacts reach equilibrium."""
-
-GRIPPER_TENDON = "gripper_width"
-ARM_ACTUATORS = tuple(f"act_{name}" for name in JOINT_NAMES)
-GRIPPER_ACTUATOR = "act_gripper"
-
-
-def _require_id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
-    i = mujoco.mj_name2id(model, kind, name)
-    if i < 0:
-        raise SceneError(f"scene model has no {kind.name} named {name!r}")
-    return i
 
 
 class SceneProbe:
@@ -50,17 +43,17 @@ class SceneProbe:
         self.task = require_task(task)
         self.handles = SceneHandles.from_model(model, task)
         self.half_sizes_m = np.asarray(CUBE_SETS[task].half_sizes_m, dtype=float)
-        joints = [_require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINT_NAMES]
+        joints = [require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, SceneError) for n in JOINT_NAMES]
         self.arm_qpos = np.array([model.jnt_qposadr[j] for j in joints])
         self.arm_qvel = np.array([model.jnt_dofadr[j] for j in joints])
-        fingers = [_require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in GRIPPER_JOINT_NAMES]
+        fingers = [require_id(model, mujoco.mjtObj.mjOBJ_JOINT, n, SceneError) for n in GRIPPER_JOINT_NAMES]
         self.finger_qpos = np.array([model.jnt_qposadr[j] for j in fingers])
-        self.gripper_tendon = _require_id(model, mujoco.mjtObj.mjOBJ_TENDON, GRIPPER_TENDON)
+        self.gripper_tendon = require_id(model, mujoco.mjtObj.mjOBJ_TENDON, GRIPPER_TENDON, SceneError)
         self.arm_actuators = np.array(
-            [_require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in ARM_ACTUATORS]
+            [require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, n, SceneError) for n in ARM_ACTUATORS]
         )
-        self.gripper_actuator = _require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, GRIPPER_ACTUATOR)
-        self.tcp_site = _require_id(model, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE)
+        self.gripper_actuator = require_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, GRIPPER_ACTUATOR, SceneError)
+        self.tcp_site = require_id(model, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE, SceneError)
         # Geoms of each finger body, to tell one-finger touches from two-finger grasps.
         self.finger_geoms = [
             np.flatnonzero(model.geom_bodyid == model.jnt_bodyid[j]) for j in fingers
@@ -94,15 +87,19 @@ class SceneProbe:
             if xy.shape != (3, 2) or yaws.shape != (3,) or not (np.isfinite(xy).all() and np.isfinite(yaws).all()):
                 raise SceneError(f"layout: expected finite xy (3, 2) and yaw (3,), got {xy.shape} and {yaws.shape}")
             positions = np.column_stack([xy, self.half_sizes_m])
-        for adr, pos, yaw in zip(self.handles.cube_qpos, positions, yaws):
-            data.qpos[adr : adr + 3] = pos
-            data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        self.place_cubes(data, positions, yaws)
         data.qpos[self.arm_qpos] = HOME_QPOS_RAD
         data.qpos[self.finger_qpos] = FINGER_TRAVEL_M
         data.ctrl[self.arm_actuators] = HOME_QPOS_RAD
         data.ctrl[self.gripper_actuator] = GRIPPER_STROKE_M
         mujoco.mj_forward(model, data)
         mujoco.mj_step(model, data, nstep=SETTLE_STEPS)
+
+    def place_cubes(self, data: mujoco.MjData, positions_m: np.ndarray, yaws_rad: np.ndarray) -> None:
+        """Put the cubes at ``positions_m`` (3, 3) m, turned by ``yaws_rad`` (3,) about z (no forward, no settle)."""
+        for adr, pos, yaw in zip(self.handles.cube_qpos, positions_m, yaws_rad):
+            data.qpos[adr : adr + 3] = pos
+            data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
 
     def agent_pos(self, data: mujoco.MjData) -> np.ndarray:
         """Six joint positions (rad) and the gripper width (m), float32 (7,)."""

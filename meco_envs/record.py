@@ -13,16 +13,14 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import cv2
+import gymnasium as gym
+import numpy as np
 
-import cv2  # noqa: E402
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-
-import meco_envs  # noqa: E402
-from meco_envs.errors import MecoEnvError  # noqa: E402
-from meco_envs.rollout import rollout_expert  # noqa: E402
-from meco_envs.scene import CONTROL_HZ  # noqa: E402
+import meco_envs
+from meco_envs.errors import MecoEnvError
+from meco_envs.rollout import rollout_expert
+from meco_envs.scene import CONTROL_HZ
 
 
 def record_expert(

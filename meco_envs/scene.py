@@ -19,18 +19,15 @@ Rendering is configured for fast software rendering: no shadows (lights have
 
 from __future__ import annotations
 
-import os
+from dataclasses import dataclass
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-from dataclasses import dataclass  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from meco_envs.errors import SceneError  # noqa: E402
-from meco_envs.tasks import CUBE_SETS, require_task, sort_slots_xy  # noqa: E402
-from robots.arx_r5 import MJCF_PATH  # noqa: E402
+from meco_envs.errors import SceneError
+from meco_envs.tasks import CUBE_SETS, require_task, sort_slots_xy
+from robots.arx_r5 import MJCF_PATH
+from robots.arx_r5.scene import require_id
 
 PHYSICS_DT_S = 0.0125
 """Physics time step (s); see README for the speed / grasp-stability trade-off."""
@@ -242,10 +239,7 @@ class SceneHandles:
     def from_model(cls, model: mujoco.MjModel, task: str) -> "SceneHandles":
         """Look the elements up by name in a model built by `build_scene_spec`."""
         def oid(kind: mujoco.mjtObj, name: str) -> int:
-            i = mujoco.mj_name2id(model, kind, name)
-            if i < 0:
-                raise SceneError(f"scene model has no {kind.name} named {name!r}")
-            return i
+            return require_id(model, kind, name, SceneError)
 
         names = CUBE_SETS[require_task(task)].names
         joints = [oid(mujoco.mjtObj.mjOBJ_JOINT, f"{n}_joint") for n in names]

@@ -16,13 +16,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Sequence
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 

@@ -1,5 +1,6 @@
-"""Shared test setup: headless rendering must be chosen before mujoco is imported."""
-import os
+"""Shared test setup: headless rendering must be chosen before mujoco is imported.
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+Importing `meco_envs` sets ``MUJOCO_GL`` (its one place); test modules that import mujoco themselves are
+collected after this file.
+"""
+import meco_envs  # noqa: F401

@@ -102,6 +102,12 @@ MASTER_ID_OFFSET: int = 0x10
 
 TCP_SITE: str = "tcp"
 """Name of the tool-centre-point site (MJCF) and frame (URDF)."""
+ARM_ACTUATORS: tuple[str, ...] = tuple(f"act_{name}" for name in JOINT_NAMES)
+"""MJCF position actuators of the six joints, in joint order."""
+GRIPPER_ACTUATOR: str = "act_gripper"
+"""MJCF position actuator of the gripper (ctrl = width, m)."""
+GRIPPER_TENDON: str = "gripper_width"
+"""MJCF tendon whose length is the gripper opening (m)."""
 TCP_OFFSET_IN_LINK6_M: np.ndarray = np.array([0.155, 0.0, 0.0])
 """Position of the tcp in the link6 frame (m): 0.155 m along link6 x."""
 TCP_OFFSET_IN_LINK6_M.setflags(write=False)
@@ -146,10 +152,12 @@ def gripper_motor_rad_to_width(angle_rad: float) -> float:
 
 
 __all__ = [
+    "ARM_ACTUATORS",
     "ARM_JOINTS",
     "DRIVER_KD",
     "DRIVER_KP",
     "FINGER_TRAVEL_M",
+    "GRIPPER_ACTUATOR",
     "GRIPPER_JOINT_NAMES",
     "GRIPPER_KD",
     "GRIPPER_KP",
@@ -158,6 +166,7 @@ __all__ = [
     "GRIPPER_MOTOR_MODEL",
     "GRIPPER_MOTOR_RAD_AT_FULL_STROKE",
     "GRIPPER_STROKE_M",
+    "GRIPPER_TENDON",
     "GRIPPER_TORQUE_MAX_NM",
     "GRIPPER_VMAX_M_S",
     "HOME_QPOS_RAD",

@@ -1,8 +1,9 @@
-"""Attach the arm into a MuJoCo scene, and a minimal floor + cube scene.
+"""Attach the arm into a MuJoCo scene, a minimal floor + cube scene, and name lookups in a compiled scene.
 
 `attach_arm` is the supported way to put `arx_r5.xml` into a task scene with
 `mujoco.MjSpec`. `make_cube_scene` builds the small scene the robot tests use
-(floor, light, one free cube); task environments build their own.
+(floor, light, one free cube); task environments build their own. `require_id`
+is the one "name -> id, or raise" that the env and the virtual arm share.
 """
 
 from __future__ import annotations
@@ -97,4 +98,18 @@ def make_cube_scene(
     return spec.compile()
 
 
-__all__ = ["CUBE_BODY", "attach_arm", "make_cube_scene"]
+def require_id(
+    model: mujoco.MjModel, kind: mujoco.mjtObj, name: str, error: type[Exception] = ModelFileError
+) -> int:
+    """Id of the element ``name`` of type ``kind`` in ``model``.
+
+    Raises:
+        error: The model has no such element (the caller's package error; `ModelFileError` by default).
+    """
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise error(f"model has no {kind.name} named {name!r}")
+    return i
+
+
+__all__ = ["CUBE_BODY", "attach_arm", "make_cube_scene", "require_id"]

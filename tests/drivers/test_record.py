@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import ConfigError, RecordError
-from drivers.record import (
+from robot_loop.record import (
     Action,
     EpisodeControl,
     EpisodeWriter,

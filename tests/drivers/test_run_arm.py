@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers import run_arm
+from robot_loop import run_arm
 from robots.arx_r5 import HOME_QPOS_RAD
 
 REPO = Path(__file__).resolve().parents[2]
@@ -143,7 +143,7 @@ def test_a_fault_latched_between_check_and_target_ends_the_episode_as_a_safety_s
     from types import SimpleNamespace
 
     from drivers.errors import SafetyViolation
-    from drivers.run_arm import TrajectorySource, parse_args, run_episode
+    from robot_loop.run_arm import TrajectorySource, parse_args, run_episode
 
     class FaultingArm:
         """Accepts two targets, then latches a fault inside set_target (the control thread's race)."""
@@ -181,7 +181,7 @@ def test_a_fault_latched_between_check_and_target_ends_the_episode_as_a_safety_s
 def test_rt_priority_flag_reaches_the_driver_threads_and_is_checked():
     from drivers.config import REALTIME_PRIORITY
     from drivers.errors import ConfigError
-    from drivers.run_arm import arm_config_for, parse_args
+    from robot_loop.run_arm import arm_config_for, parse_args
 
     default, _ = parse_args(["--can", "sim"])
     config = arm_config_for(default, "chan")

@@ -1,4 +1,4 @@
-"""Bring-up shared by `drivers.run_arm` and `drivers.record`: bus or virtual arm, camera, started driver.
+"""Bring-up shared by `robot_loop.run_arm` and `robot_loop.record`: bus or virtual arm, camera, started driver.
 
 `open_session` does, in this order: build the virtual arm (``can == "sim"``) on a fresh virtual
 channel, open the OpenCV camera, build the driver, render each simulated camera once (the first
@@ -10,6 +10,7 @@ camera and the virtual arm, and logs whether a virtual motor was still enabled.
 from __future__ import annotations
 
 import logging
+import os
 import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -17,12 +18,16 @@ from typing import Any, Callable, Iterator, NamedTuple
 
 import numpy as np
 
+from drivers import virtual_arm
 from drivers.arm import ArxR5, GravityModel
 from drivers.config import ArmConfig, BusConfig
 from drivers.errors import SourceError
 from drivers.safety import SignalStop
 
-LOG = logging.getLogger("drivers.session")
+LOG = logging.getLogger(__name__)
+
+# Read by OpenCV when it is first imported (in OpenCvCamera): one clear error line instead of V4L2 warnings.
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 SIM_MOTOR_TIMEOUT_S = 1.0
 SIM_FEEDBACK_TIMEOUT_S = 0.25
@@ -139,8 +144,6 @@ def open_session(
     channel = spec.can
     try:
         if spec.can == "sim":
-            from drivers import virtual_arm
-
             channel = f"sim-{uuid.uuid4().hex[:8]}"
             # The virtual motors share this process (and its CPU) with the driver, the renderer and the
             # policy; a generous motor timeout keeps a descheduled process from looking like a dead bus.
