@@ -20,10 +20,10 @@ import time
 from pathlib import Path
 
 import gymnasium as gym
-import h5py
 import numpy as np
 
 import meco_envs  # noqa: F401
+from meco_envs.dataset import episode_info, list_episodes, read_episode
 from meco_envs.expert import make_expert
 from meco_envs.rollout import rollout_expert
 from robot_loop.run_arm import TrajectorySource, execute, parse_args
@@ -60,13 +60,13 @@ def expert_episodes(env_id: str, seed: int, n: int) -> list[tuple[str, int, str,
 
 def dataset_episodes(folder: Path, n: int) -> list[tuple[str, int, str, np.ndarray]]:
     """(name, seed, env id, actions) of the first `n` episodes of a demonstration folder."""
-    files = sorted(folder.glob("episode_*.h5"))[:n]
+    files = list_episodes(folder)[:n]
     if not files:
         raise SystemExit(f"no episode_*.h5 files in {folder}")
     episodes = []
     for path in files:
-        with h5py.File(path, "r") as f:
-            episodes.append((path.name, int(f.attrs["seed"]), str(f.attrs["env_id"]), np.asarray(f["action"])))
+        attrs = episode_info(path).attrs
+        episodes.append((path.name, int(attrs["seed"]), str(attrs["env_id"]), read_episode(path, ("action",))["action"]))
     if episodes[0][2] not in TASK_OF_ENV:
         raise SystemExit(f"{folder}: env {episodes[0][2]!r} has no CAN-path scene here; use one of {sorted(TASK_OF_ENV)}")
     return episodes

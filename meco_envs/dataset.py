@@ -226,16 +226,17 @@ def read_arrays(f: h5py.File, path: str | os.PathLike, keys: Sequence[str]) -> d
     Raises:
         DatasetError: A key is missing, or its bytes do not decode (corruption), naming `path`.
     """
-    out = {}
-    for key in keys:
-        if key not in f:
-            raise DatasetError(f"episode file {path} has no dataset {key!r}")
-        try:
-            out[key] = f[key][()]
-        except OSError as e:
-            raise DatasetError(f"episode file {path}: dataset {key!r} is corrupt ({e}); "
-                               "delete it or re-collect") from e
-    return out
+    return {key: _read_dataset(f, path, key) for key in keys}
+
+
+def _read_dataset(f: h5py.File, path: str | os.PathLike, key: str, index: slice | tuple = ()) -> np.ndarray:
+    """``f[key][index]``; a missing key or undecodable bytes raise `DatasetError` naming `path`."""
+    if key not in f:
+        raise DatasetError(f"episode file {path} has no dataset {key!r}")
+    try:
+        return f[key][index]
+    except OSError as e:
+        raise DatasetError(f"episode file {path}: dataset {key!r} is corrupt ({e}); delete it or re-collect") from e
 
 
 def require_environment_state(f: h5py.File, path: str | os.PathLike) -> None:
@@ -244,6 +245,85 @@ def require_environment_state(f: h5py.File, path: str | os.PathLike) -> None:
         raise DatasetError(
             f"{Path(path).name} has no obs/environment_state (recorded before the privileged state was "
             "stored); re-collect it with `python -m meco_envs.collect`")
+
+
+_FIELD_KEYS: Mapping[str, str] = {
+    "pixels": "obs/pixels/{camera}",
+    "depth": "obs/depth/{camera}",
+    "intrinsics": "camera/{camera}/intrinsics",
+    "extrinsics": "camera/{camera}/extrinsics",
+    "agent_pos": "obs/agent_pos",
+    "environment_state": "obs/environment_state",
+    "action": "action",
+    "action_executed": "action_executed",
+    "progress": "info/progress",
+    "is_success": "info/is_success",
+    "corrections": "info/corrections",
+}
+"""Field name (as `EpisodeDataset` names it) -> dataset path inside an episode file."""
+_PER_EPISODE_FIELDS = frozenset({"intrinsics"})
+"""Fields with no time axis (`read_episode` does not slice them)."""
+
+
+class EpisodeInfo(NamedTuple):
+    """What an episode file holds, read without its arrays.
+
+    Attributes:
+        length: Control steps T.
+        cameras: Cameras with images.
+        depth_cameras: Cameras with depth.
+        attrs: The file's attributes (task, episode_index, env_id, seed, ...), as Python values.
+    """
+
+    length: int
+    cameras: tuple[str, ...]
+    depth_cameras: tuple[str, ...]
+    attrs: dict[str, Any]
+
+
+def episode_info(path: str | os.PathLike) -> EpisodeInfo:
+    """Length, cameras and attributes of episode file `path`.
+
+    Raises:
+        DatasetError: The file is unreadable or has no ``action``.
+    """
+    with open_episode(path) as f:
+        if "action" not in f:
+            raise DatasetError(f"episode file {path} has no dataset 'action'")
+        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+        return EpisodeInfo(int(f["action"].shape[0]), tuple(f["obs/pixels"]) if "obs/pixels" in f else (),
+                           tuple(f["obs/depth"]) if "obs/depth" in f else (), attrs)
+
+
+def read_episode(
+    path: str | os.PathLike,
+    fields: Sequence[str],
+    camera: str = "front",
+    steps: slice = slice(None),
+    optional: Sequence[str] = (),
+) -> dict[str, np.ndarray]:
+    """Arrays of episode file `path`, by field name (see `_FIELD_KEYS`), at control steps `steps`.
+
+    Args:
+        path: The episode file.
+        fields: Fields to read; a missing one raises.
+        camera: The camera of the per-camera fields (pixels, depth, intrinsics, extrinsics).
+        steps: Which steps of the per-step fields to read (e.g. ``slice(None, None, 5)``: every fifth).
+        optional: Fields to read when the file has them, left out of the result when it does not.
+
+    Raises:
+        DatasetError: Unknown field name, missing field, or an unreadable file, naming `path`.
+    """
+    unknown = [name for name in (*fields, *optional) if name not in _FIELD_KEYS]
+    if unknown:
+        raise DatasetError(f"fields: unknown {unknown}; expected some of {sorted(_FIELD_KEYS)}")
+    out = {}
+    with open_episode(path) as f:
+        for name in (*fields, *optional):
+            key = _FIELD_KEYS[name].format(camera=camera)
+            if name in fields or key in f:
+                out[name] = _read_dataset(f, path, key, () if name in _PER_EPISODE_FIELDS else steps)
+    return out
 
 
 class LowDimEpisode(NamedTuple):

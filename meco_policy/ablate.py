@@ -25,6 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from meco_envs.dataset import episode_filename, read_episode
 from meco_policy.checkpoint import atomic_write_json
 
 # Two-sided 95% Student t critical values for 1..30 degrees of freedom.
@@ -85,15 +86,8 @@ def ssim(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # ------------------------------------------------------------------------------------------ offline metrics
 def _episode_frames(dataset_dir: Path, episode_index: Sequence[int], camera: str) -> dict[int, np.ndarray]:
     """Recorded frames of the listed dataset episodes: episode index -> uint8 (T, H, W, 3)."""
-    import h5py
-
-    from meco_envs.dataset import episode_filename
-
-    out = {}
-    for idx in episode_index:
-        with h5py.File(Path(dataset_dir) / episode_filename(int(idx)), "r") as f:
-            out[int(idx)] = f[f"obs/pixels/{camera}"][()]
-    return out
+    return {int(idx): read_episode(Path(dataset_dir) / episode_filename(int(idx)), ("pixels",), camera)["pixels"]
+            for idx in episode_index}
 
 
 @torch.no_grad()

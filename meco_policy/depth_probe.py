@@ -17,12 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-import h5py
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from meco_envs.dataset import episode_filename, episode_info, list_episodes, read_episode
 from meco_policy.checkpoint import atomic_write_json
 
 DEPTH_DOWNSAMPLE = 4  # target depth resolution is image / 4 (24 x 24 for 96 x 96 frames)
@@ -51,11 +51,11 @@ def load_probe_data(files: Sequence[Path], camera: str, every: int, max_depth_m:
     """Read every `every`-th frame of the given episode files."""
     frames, states, depths, tasks = [], [], [], []
     for path in files:
-        with h5py.File(path, "r") as f:
-            frames.append(f[f"obs/pixels/{camera}"][::every])
-            states.append(f["obs/agent_pos"][::every])
-            depths.append(f[f"obs/depth/{camera}"][::every])
-            tasks += [str(f.attrs["task"])] * len(frames[-1])
+        arrays = read_episode(path, ("pixels", "agent_pos", "depth"), camera, steps=slice(None, None, every))
+        frames.append(arrays["pixels"])
+        states.append(arrays["agent_pos"])
+        depths.append(arrays["depth"])
+        tasks += [str(episode_info(path).attrs["task"])] * len(frames[-1])
     depth = torch.from_numpy(np.concatenate(depths)).float()[:, None]  # (N, 1, H, W)
     ok = (torch.isfinite(depth) & (depth > 0) & (depth < max_depth_m)).float()
     num = F.avg_pool2d(torch.where(ok > 0, depth, torch.zeros_like(depth)), DEPTH_DOWNSAMPLE)
@@ -135,7 +135,6 @@ def probe_features(run_dir: Path, data: ProbeData, last_layers: int = 4, batch_s
 
 
 def _split_files(run_dir: Path, dataset_dir: Path) -> tuple[list[Path], list[Path]]:
-    from meco_envs.dataset import episode_filename, list_episodes
     from meco_policy.checkpoint import load_checkpoint
 
     held = set(load_checkpoint(run_dir).config["held_out_episode_index"])

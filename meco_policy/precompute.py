@@ -19,11 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import h5py
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from meco_envs.dataset import episode_info, list_episodes, read_episode
 from meco_policy.checkpoint import atomic_write_json
 from meco_policy.errors import MecoPolicyError
 from meco_policy.state_targets import state_head_targets
@@ -104,24 +104,25 @@ def _encode_in_chunks(fn: Callable, *arrays: np.ndarray):
 
 
 def _encode_episode(path: Path, camera: str, encode: EncodeFn, teacher: TeacherFn | None) -> dict:
-    with h5py.File(path, "r") as f:
-        if f"obs/pixels/{camera}" not in f:
-            raise CacheError(f"{path.name}: no camera {camera!r} (has {list(f['obs/pixels'])})")
-        pixels = f[f"obs/pixels/{camera}"][()]
-        out = {
-            "agent_pos": torch.from_numpy(f["obs/agent_pos"][()].astype(np.float32)),
-            "action": torch.from_numpy(f["action"][()].astype(np.float32)),
-            "task": str(f.attrs["task"]),
-            "episode_index": int(f.attrs["episode_index"]),
-            "cube_targets": (state_head_targets(f["obs/environment_state"][()])
-                             if "obs/environment_state" in f else None),
-        }
-        if teacher is not None:
-            if f"obs/depth/{camera}" not in f:
-                raise CacheError(f"{path.name}: the geometry teacher needs /obs/depth/{camera}, which is missing")
-            depth = f[f"obs/depth/{camera}"][()]
-            intr = f[f"camera/{camera}/intrinsics"][()]
-            extr = f[f"camera/{camera}/extrinsics"][()]
+    info = episode_info(path)
+    if camera not in info.cameras:
+        raise CacheError(f"{path.name}: no camera {camera!r} (has {list(info.cameras)})")
+    if teacher is not None and camera not in info.depth_cameras:
+        raise CacheError(f"{path.name}: the geometry teacher needs /obs/depth/{camera}, which is missing")
+    geometry_fields = ("depth", "intrinsics", "extrinsics") if teacher is not None else ()
+    arrays = read_episode(path, ("pixels", "agent_pos", "action", *geometry_fields), camera,
+                          optional=("environment_state",))
+    pixels = arrays["pixels"]
+    out = {
+        "agent_pos": torch.from_numpy(arrays["agent_pos"].astype(np.float32)),
+        "action": torch.from_numpy(arrays["action"].astype(np.float32)),
+        "task": str(info.attrs["task"]),
+        "episode_index": int(info.attrs["episode_index"]),
+        "cube_targets": (state_head_targets(arrays["environment_state"])
+                         if "environment_state" in arrays else None),
+    }
+    if teacher is not None:
+        depth, intr, extr = arrays["depth"], arrays["intrinsics"], arrays["extrinsics"]
     out["latents"] = _encode_in_chunks(encode, pixels).float()
     n = out["latents"].shape[0]
     if teacher is not None:
@@ -212,8 +213,6 @@ def get_or_build_cache(
     key_parts: dict,
 ) -> FrameCache:
     """Load the dataset's frame cache for these encoders, building and saving it if missing."""
-    from meco_envs.dataset import list_episodes
-
     files = list_episodes(dataset_dir)
     if not files:
         raise CacheError(f"{dataset_dir}: no episode_*.h5 files")
@@ -285,7 +284,6 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
     A LeRobot v3 dataset (``meta/info.json``) is converted once into `episode_dir` instead.
     Returns the episode folder.
     """
-    from meco_envs.dataset import list_episodes
     from meco_envs.export_lerobot import ensure_converted, is_lerobot_dataset
 
     if is_lerobot_dataset(dataset_dir):
@@ -302,19 +300,11 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
 
 
 def _sample_frames(dataset_dir: Path, camera: str, max_frames: int, seed: int) -> np.ndarray:
-    from meco_envs.dataset import list_episodes
-
     files = list_episodes(dataset_dir)
-    lengths = []
-    for p in files:
-        with h5py.File(p, "r") as f:
-            lengths.append(f[f"obs/pixels/{camera}"].shape[0])
+    lengths = [episode_info(p).length for p in files]
     stride = max(1, int(np.ceil(sum(lengths) / max_frames)))
     offset = int(np.random.default_rng(seed).integers(stride))
-    frames = []
-    for p in files:
-        with h5py.File(p, "r") as f:
-            frames.append(f[f"obs/pixels/{camera}"][offset::stride])
+    frames = [read_episode(p, ("pixels",), camera, steps=slice(offset, None, stride))["pixels"] for p in files]
     return np.concatenate(frames)
 
 
@@ -372,13 +362,10 @@ def check_teacher_input(dataset_dir: Path, model_cfg, camera: str) -> bool:
     Raises:
         CacheError: The variant has the 4D expert and the dataset has no depth.
     """
-    from meco_envs.dataset import list_episodes
-
     files = list_episodes(dataset_dir)
     if not files:
         return True  # no episodes: the cache builder reports it
-    with h5py.File(files[0], "r") as f:
-        has_depth = f"obs/depth/{camera}" in f
+    has_depth = camera in episode_info(files[0]).depth_cameras
     if model_cfg.variant.geo_expert and not has_depth:
         raise CacheError(f"{dataset_dir}: variant {model_cfg.variant.name!r} needs depth (/obs/depth/{camera}) for "
                          "its geometry teacher and this dataset has none (a LeRobot dataset has no depth); "

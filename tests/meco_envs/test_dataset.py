@@ -8,7 +8,14 @@ import h5py
 import numpy as np
 import pytest
 
-from meco_envs.dataset import EpisodeBuffer, EpisodeDataset, episode_filename, list_episodes
+from meco_envs.dataset import (
+    EpisodeBuffer,
+    EpisodeDataset,
+    episode_filename,
+    episode_info,
+    list_episodes,
+    read_episode,
+)
 from meco_envs.errors import DatasetError
 
 H, W = 8, 10
@@ -176,3 +183,24 @@ def test_write_bytes_atomic_leaves_nothing_on_a_full_disk(tmp_path: Path, monkey
     with pytest.raises(OSError) as info:
         dataset.write_bytes_atomic(b"x" * 100, tmp_path / "episode_000000.h5")
     assert info.value.errno == errno.ENOSPC and os.listdir(tmp_path) == []
+
+
+def test_read_episode_reads_named_fields_at_the_given_steps(tmp_path: Path) -> None:
+    path = _write(tmp_path, 3, 12, cams=("front", "wrist"))
+    info = episode_info(path)
+    assert info.length == 12 and info.cameras == ("front", "wrist") and info.depth_cameras == ("front", "wrist")
+    assert info.attrs["task"] == "Stack it." and info.attrs["episode_index"] == 3 and info.attrs["seed"] == 3
+    arrays = read_episode(path, ("pixels", "action", "intrinsics"), "wrist", steps=slice(1, None, 5))
+    np.testing.assert_array_equal(arrays["action"][:, 0], [101, 106, 111])
+    np.testing.assert_array_equal(arrays["pixels"][:, 0, 0, 0], [11, 16, 21])  # the wrist camera's marker
+    assert arrays["intrinsics"].shape == (3, 3)  # no time axis: not sliced
+
+
+def test_read_episode_optional_fields_and_errors(tmp_path: Path) -> None:
+    path = _write(tmp_path, 0, 4)
+    arrays = read_episode(path, ("agent_pos",), optional=("environment_state",))
+    assert set(arrays) == {"agent_pos"}  # written without the privileged state
+    with pytest.raises(DatasetError, match="no dataset 'obs/environment_state'"):
+        read_episode(path, ("environment_state",))
+    with pytest.raises(DatasetError, match="unknown"):
+        read_episode(path, ("images",))
