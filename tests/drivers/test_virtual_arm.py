@@ -145,7 +145,7 @@ def test_command_history_ring_drops_the_oldest_and_allocates_no_tracked_objects(
     import gc
 
     from drivers.damiao import MitCommand
-    from drivers.virtual_arm import _CommandHistory
+    from drivers.virtual_arm.motors import _CommandHistory
 
     history = _CommandHistory(4)
     for k in range(6):
