@@ -32,8 +32,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from meco_envs.dataset import EpisodeBuffer, episode_filename, list_episodes, open_episode, read_arrays, \
-    write_bytes_atomic
+from meco_envs.dataset import (
+    EpisodeBuffer,
+    episode_filename,
+    episode_info,
+    list_episodes,
+    open_episode,
+    read_arrays,
+    write_bytes_atomic,
+)
 from meco_envs.errors import DatasetError, MecoEnvError
 
 PROG = "python -m meco_envs.export_lerobot"
@@ -138,11 +145,6 @@ def _features(first: dict[str, Any], cameras: Sequence[str], video: bool) -> dic
     return feats
 
 
-def _cameras_of(path: Path) -> tuple[str, ...]:
-    with open_episode(path) as f:
-        return tuple(sorted(f["obs/pixels"])) if "obs/pixels" in f else ()
-
-
 def _prepare_out(out: Path) -> None:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ExportError(f"--out {out} already exists and is not an empty folder; choose another or remove it")
@@ -178,7 +180,7 @@ def export_to_lerobot(dataset: str | Path, out: str | Path, repo_id: str | None 
     out = Path(out)
     _prepare_out(out)
     LeRobotDataset = lerobot_dataset_class()
-    cameras = _cameras_of(paths[0])
+    cameras = episode_info(paths[0]).cameras
     first = _episode_arrays(paths[0], cameras)
     features = _features(first, cameras, video)
     lr = LeRobotDataset.create(repo_id=repo_id or f"local/{out.name}", fps=_fps(first["fps"], paths[0]),

@@ -49,7 +49,7 @@ from drivers.errors import ConfigError, DriverError, RecordError, SafetyViolatio
 from drivers.realtime import check_priority
 from drivers.sim_hand import HAND_BODY, ScriptedHand
 from meco_envs.collect import remove_part_files
-from meco_envs.dataset import EpisodeBuffer, episode_filename, list_episodes, open_episode, write_bytes_atomic
+from meco_envs.dataset import EpisodeBuffer, episode_filename, episode_info, list_episodes, write_bytes_atomic
 from meco_envs.errors import MecoEnvError
 from meco_envs.observations import ObsConfig, format_observation
 from meco_envs.tasks import INSTRUCTIONS
@@ -277,8 +277,7 @@ class EpisodeWriter:
         remove_part_files(out)  # a crash mid-write leaves only a hidden .part file; never a half episode
         existing = list_episodes(out)
         if existing:
-            with open_episode(existing[-1]) as f:
-                task = str(f.attrs.get("task"))
+            task = str(episode_info(existing[-1]).attrs.get("task"))
             if task != attrs["task"]:
                 raise RecordError(f"--out {out} holds episodes of task {task!r}, this session records "
                                   f"{attrs['task']!r}; pick another --out")
