@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import math
+import sys
+from typing import Callable
+
+from drivers.errors import DriverError, SafetyViolation
+from meco_envs.errors import MecoEnvError
 
 EXIT_OK = 0
 EXIT_ERROR = 2
@@ -37,4 +43,32 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(EXIT_ERROR, f"{self.prog}: error: {message}\n")
 
 
-__all__ = ["EXIT_ERROR", "EXIT_OK", "EXIT_SAFETY_STOP", "HZ_RANGE", "OneLineErrorParser", "bounded_float"]
+def run_command(name: str, body: Callable[[], int], scene_context: str = "") -> int:
+    """``body()``'s exit code; an expected failure becomes one line on stderr and its exit code.
+
+    Args:
+        name: The command's name, first on the line.
+        body: Parses, runs and returns the exit code.
+        scene_context: Put before a simulated scene's error (`MecoEnvError`).
+    """
+    try:
+        return body()
+    except MecoEnvError as exc:
+        print(f"{name}: error: {scene_context}{exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except SafetyViolation as exc:
+        print(f"{name}: safety stop: {exc}", file=sys.stderr)
+        return EXIT_SAFETY_STOP
+    except DriverError as exc:  # ConfigError from parsing among them
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+def configure_logging(verbose: bool) -> None:
+    """INFO with ``-v``, else WARNING, as ``LEVEL logger: message``."""
+    level = logging.INFO if verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+
+
+__all__ = ["EXIT_ERROR", "EXIT_OK", "EXIT_SAFETY_STOP", "HZ_RANGE", "OneLineErrorParser", "bounded_float",
+           "configure_logging", "run_command"]

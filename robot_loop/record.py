@@ -45,15 +45,15 @@ import numpy as np
 
 from drivers.arm import ArxR5, GravityModel
 from drivers.config import REALTIME_PRIORITY
-from drivers.errors import ConfigError, DriverError, RecordError, SafetyViolation
+from drivers.errors import ConfigError, RecordError
 from drivers.realtime import check_priority
 from drivers.sim_hand import HAND_BODY, ScriptedHand
 from meco_envs.collect import remove_part_files
 from meco_envs.dataset import EpisodeBuffer, episode_filename, episode_info, list_episodes, write_bytes_atomic
-from meco_envs.errors import MecoEnvError
 from meco_envs.observations import ObsConfig, format_observation
 from meco_envs.tasks import INSTRUCTIONS
-from robot_loop.cli import EXIT_ERROR, EXIT_OK, EXIT_SAFETY_STOP, HZ_RANGE, OneLineErrorParser, bounded_float
+from robot_loop.cli import EXIT_OK, EXIT_SAFETY_STOP, HZ_RANGE, OneLineErrorParser, bounded_float
+from robot_loop.cli import configure_logging, run_command
 from robot_loop.run_arm import ArmObservationSource
 from robot_loop.session import SessionSpec, arm_config_for_bus, open_session
 from robots.arx_r5 import GRIPPER_STROKE_M
@@ -463,27 +463,16 @@ def parse_args(argv: Sequence[str] | None) -> tuple[RecordConfig, bool]:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit code (0 quit, 2 error, 3 safety stop)."""
-    try:
+
+    def body() -> int:
         cfg, verbose = parse_args(argv)
-    except ConfigError as exc:
-        print(f"record: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
-    try:
+        configure_logging(verbose)
         result = run_recording(cfg)
-    except MecoEnvError as exc:
-        print(f"record: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    except SafetyViolation as exc:
-        print(f"record: safety stop: {exc}", file=sys.stderr)
-        return EXIT_SAFETY_STOP
-    except DriverError as exc:
-        print(f"record: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    print(f"episodes_saved: {len(result.saved)}")
-    print(f"end: {result.end}")
-    return EXIT_SAFETY_STOP if result.end.startswith("safety stop") else EXIT_OK
+        print(f"episodes_saved: {len(result.saved)}")
+        print(f"end: {result.end}")
+        return EXIT_SAFETY_STOP if result.end.startswith("safety stop") else EXIT_OK
+
+    return run_command("record", body)
 
 
 if __name__ == "__main__":

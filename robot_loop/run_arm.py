@@ -34,12 +34,12 @@ from gymnasium import spaces
 
 from drivers.arm import ArxR5
 from drivers.config import REALTIME_PRIORITY, ArmConfig
-from drivers.errors import ConfigError, DriverError, SafetyViolation, SourceError
+from drivers.errors import ConfigError, SafetyViolation, SourceError
 from drivers.realtime import check_priority
-from meco_envs.errors import MecoEnvError
 from meco_envs.observations import ObsConfig, format_observation, observation_space
 from meco_envs.tasks import INSTRUCTIONS
-from robot_loop.cli import EXIT_ERROR, EXIT_OK, EXIT_SAFETY_STOP, HZ_RANGE, OneLineErrorParser, bounded_float
+from robot_loop.cli import EXIT_ERROR, EXIT_OK, EXIT_SAFETY_STOP  # noqa: F401  (callers read the codes here)
+from robot_loop.cli import HZ_RANGE, OneLineErrorParser, bounded_float, configure_logging, run_command
 from robot_loop.session import OpenCvCamera, SessionSpec, arm_config_for_bus, open_session
 from robots.arx_r5 import GRIPPER_STROKE_M, HOME_QPOS_RAD, JOINT_NAMES
 
@@ -430,27 +430,16 @@ def _drive_started(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
-    try:
+    """Entry point; returns the process exit code (0 done, 2 error, 3 safety stop)."""
+
+    def body() -> int:
         run, verbose = parse_args(argv)
-    except ConfigError as exc:
-        print(f"run_arm: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    level = logging.INFO if verbose else logging.WARNING
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
-    try:
+        configure_logging(verbose)
         results = run_episodes(run)
-    except MecoEnvError as exc:
-        print(f"run_arm: error: simulated scene: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    except SafetyViolation as exc:
-        print(f"run_arm: safety stop: {exc}", file=sys.stderr)
-        return EXIT_SAFETY_STOP
-    except DriverError as exc:
-        print(f"run_arm: error: {exc}", file=sys.stderr)
-        return EXIT_ERROR
-    stopped = any(str(r.get("end", "")).startswith("safety stop") or r.get("fault") for r in results)
-    return EXIT_SAFETY_STOP if stopped else EXIT_OK
+        stopped = any(str(r.get("end", "")).startswith("safety stop") or r.get("fault") for r in results)
+        return EXIT_SAFETY_STOP if stopped else EXIT_OK
+
+    return run_command("run_arm", body, scene_context="simulated scene: ")
 
 
 def run_episodes(run: RunConfig) -> list[EpisodeResult]:

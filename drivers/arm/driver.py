@@ -35,15 +35,8 @@ from drivers import safety
 from drivers.arm.frames import FrameBuilder, Frames, Targets
 from drivers.arm.rules import FaultRules
 from drivers.arm.startup import StartupProtocol
-from drivers.arm.types import (
-    ALL_MOTOR_IDS,
-    JOINT_MOTOR_IDS,
-    MOTOR_NAMES,
-    ArmState,
-    ControlMode,
-    GravityModel,
-    LoopStats,
-)
+from drivers.arm.types import ALL_MOTOR_IDS, JOINT_MOTOR_IDS, MOTOR_NAMES, ArmState, ControlMode, GravityModel
+from drivers.arm.types import LoopStats
 from drivers.bus import CanBus, TimedFeedback
 from drivers.config import ArmConfig
 from drivers.damiao import REGISTER_ARBITRATION_ID, SpecialCommand, encode_refresh, encode_special
@@ -66,6 +59,8 @@ from robots.arx_r5 import (
 LOG = logging.getLogger(__name__)
 
 _PERIOD_HISTORY = 60_000
+_NOT_RUNNING = "arm driver is not running; use it as a context manager or call start()"
+_NO_TARGETS = "arm is damping after a fault and accepts no targets"
 
 
 def load_gravity_model() -> GravityModel:
@@ -341,11 +336,11 @@ class ArxR5:
 
     def _check_accepting_targets(self) -> None:
         if self._mode is ControlMode.STOPPED:
-            raise NotConnected("arm driver is not running; use it as a context manager or call start()")
+            raise NotConnected(_NOT_RUNNING)
         if self._mode is ControlMode.MONITOR:
             raise SafetyViolation("dry run: targets are not accepted (motors stay disabled)")
         if self._fault is not None:
-            raise SafetyViolation(f"arm is damping after a fault and accepts no targets: {self._fault.message}")
+            raise SafetyViolation(f"{_NO_TARGETS}: {self._fault.message}")
         if self._mode is ControlMode.GRAVITY_COMP:
             raise SafetyViolation("gravity compensation: joint targets are not accepted (use set_gripper_target)")
 
@@ -366,12 +361,8 @@ class ArxR5:
         if self._gravity is None:
             raise ConfigError("gravity compensation needs the gravity feed-forward (ArmConfig.gravity_ff=True)")
         with self._lock:
-            if self._mode is ControlMode.STOPPED:
-                raise NotConnected("arm driver is not running; use it as a context manager or call start()")
-            if self._fault is not None:
-                raise SafetyViolation(f"arm is damping after a fault: {self._fault.message}")
-            if self._mode is not ControlMode.ACTIVE:
-                raise SafetyViolation(f"gravity compensation needs mode active, the arm is {self._mode.value}")
+            self._require_mode(ControlMode.ACTIVE, "gravity compensation needs mode active",
+                               "arm is damping after a fault")
             self._mode = ControlMode.GRAVITY_COMP
         LOG.info("gravity compensation: kp 0, kd %s, soft limits %.3f rad inside the joint limits",
                  self.config.gravcomp_kd, self.config.soft_limit_margin_rad)
@@ -388,13 +379,17 @@ class ArxR5:
             raise TargetError(f"gripper width must be a finite number in [0, {GRIPPER_STROKE_M}] m, got {width_m}")
         width = float(np.clip(width_m, 0.0, GRIPPER_STROKE_M))
         with self._lock:
-            if self._mode is ControlMode.STOPPED:
-                raise NotConnected("arm driver is not running; use it as a context manager or call start()")
-            if self._fault is not None:
-                raise SafetyViolation(f"arm is damping after a fault and accepts no targets: {self._fault.message}")
-            if self._mode is not ControlMode.GRAVITY_COMP:
-                raise SafetyViolation(f"set_gripper_target needs gravity compensation, the arm is {self._mode.value}")
+            self._require_mode(ControlMode.GRAVITY_COMP, "set_gripper_target needs gravity compensation", _NO_TARGETS)
             self._target_gripper_rad = gripper_width_to_motor_rad(width)
+
+    def _require_mode(self, needed: ControlMode, requirement: str, after_fault: str) -> None:
+        """Raise unless running in mode ``needed`` without a fault (called with the lock held)."""
+        if self._mode is ControlMode.STOPPED:
+            raise NotConnected(_NOT_RUNNING)
+        if self._fault is not None:
+            raise SafetyViolation(f"{after_fault}: {self._fault.message}")
+        if self._mode is not needed:
+            raise SafetyViolation(f"{requirement}, the arm is {self._mode.value}")
 
     def request_damping(self, reason: str, rule: FaultRule = FaultRule.REQUESTED) -> None:
         """Latch the safe state (damping) now (not from a signal handler: it takes the driver's lock)."""
