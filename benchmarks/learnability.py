@@ -20,13 +20,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import meco_envs  # noqa: E402
 from meco_envs.collect import SUMMARY_NAME, CollectConfig, collect  # noqa: E402
 from meco_envs.dataset import list_episodes, load_low_dim  # noqa: E402
-from meco_policy.evaluate import _make_vec_factory, aggregate, run_rollouts  # noqa: E402
+from meco_envs.rollout import rollout_expert  # noqa: E402
+from meco_policy.evaluate import EpisodeResult, _make_vec_factory, aggregate, run_rollouts  # noqa: E402
 from meco_policy.privileged import PrivilegedConfig, train_privileged  # noqa: E402
 
 EVAL_SEED = 1_000_000
@@ -35,11 +37,6 @@ EVAL_SEED = 1_000_000
 
 def expert_metrics(env_id: str, seeds: list[int]) -> dict:
     """Aggregated metrics of the clean scripted expert on `seeds`."""
-    import gymnasium as gym
-
-    from meco_envs.rollout import rollout_expert
-    from meco_policy.evaluate import EpisodeResult
-
     env = gym.make(env_id, obs_type="state")
     expert, out = meco_envs.make_expert(env), []
     for s in seeds:

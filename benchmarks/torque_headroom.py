@@ -60,7 +60,7 @@ def main() -> None:
         source = meco_envs.make_expert(env)
         act = source.act
     else:
-        import meco_policy
+        import meco_policy  # here: torch is heavy, and the expert source never needs it
 
         source = meco_policy.load_policy(args.policy)
         act = source.select_action

@@ -36,9 +36,12 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
+import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
+import meco_envs
+from meco_envs import ENV_IDS
 from meco_envs.dataset import (
     EpisodeBuffer,
     episode_filename,
@@ -48,7 +51,8 @@ from meco_envs.dataset import (
     write_bytes_atomic,
 )
 from meco_envs.errors import CollectError, MecoEnvError
-from meco_envs.scene import CONTROL_HZ
+from meco_envs.rollout import rollout_expert
+from meco_envs.scene import CONTROL_HZ, build_scene_spec
 
 SUMMARY_NAME = "summary.json"
 _EPISODE_RE = re.compile(r"^episode_\d{6}\.h5$")
@@ -88,8 +92,6 @@ class CollectConfig:
     resume: bool = False
 
     def __post_init__(self) -> None:
-        from meco_envs import ENV_IDS
-
         if self.env_id not in ENV_IDS:
             raise CollectError(f"env_id: unknown task id {self.env_id!r}; expected one of {sorted(ENV_IDS)}")
         _require_int("episodes", self.episodes, 1)
@@ -127,9 +129,6 @@ def check_scene(cfg: CollectConfig) -> None:
     Raises:
         CollectError: A camera the scene lacks, or an image larger than its offscreen framebuffer.
     """
-    from meco_envs import ENV_IDS
-    from meco_envs.scene import build_scene_spec
-
     kw = ENV_IDS[cfg.env_id]
     model = build_scene_spec(kw["task"], kw["randomized"]).compile()
     names = [model.camera(i).name for i in range(model.ncam)]
@@ -159,10 +158,6 @@ _WORKER_CACHE: dict[tuple, tuple] = {}
 
 
 def _env_and_expert(cfg: CollectConfig):
-    import gymnasium as gym
-
-    import meco_envs
-
     key = (cfg.env_id, cfg.cameras, cfg.image_size, cfg.noise)
     if key not in _WORKER_CACHE:
         env = gym.make(cfg.env_id, obs_type="all", cameras=cfg.cameras,
@@ -180,8 +175,6 @@ def _close_worker_cache() -> None:
 
 def _run_attempt(cfg: CollectConfig, seed: int) -> _Attempt:
     """Roll one expert episode out and, if it succeeds, build its HDF5 file in memory."""
-    from meco_envs.rollout import rollout_expert
-
     t0 = time.perf_counter()
     env, expert = _env_and_expert(cfg)
     buffer = EpisodeBuffer(cameras=cfg.cameras, with_depth=True)
