@@ -85,18 +85,30 @@ class VariantConfig:
 
 @dataclass
 class TokenizerConfig:
-    """Convolutional autoencoder video tokenizer.
+    """Video tokenizer: a trained convolutional autoencoder (``conv``) or fixed pixel patches (``pixels``).
 
     Attributes:
+        kind: ``conv`` trains an autoencoder on the dataset frames; ``pixels`` needs no training: each latent
+            cell is the ``pixel_factor`` x ``pixel_factor`` block of the frame average-pooled by
+            ``downsample / pixel_factor``, stacked into channels (a lossless, colour-true latent of the pooled
+            frame, as pixel-space video diffusion uses).
         image_hw: Input frame size (height, width) in pixels.
-        latent_channels: Channels of the latent map.
+        latent_channels: Channels of the latent map (``pixels``: must be 3 * pixel_factor**2).
         hidden_channels: Encoder conv widths, one stride-2 stage each; the spatial downsampling factor is
             ``2 ** len(hidden_channels)``.
+        foreground_weight: Training only: extra reconstruction weight of the pixels that differ from the
+            training frames' per-pixel median (the moving arm and the cubes). With a plain MSE the 5-pixel
+            cubes of a 96x96 frame are a rounding error and the autoencoder drops their colour, so the policy
+            cannot tell them apart; 0 gives the plain MSE.
+        pixel_factor: ``pixels`` only: pooled pixels per latent cell side.
     """
 
+    kind: str = "conv"
     image_hw: tuple[int, int] = (96, 96)
     latent_channels: int = 8
     hidden_channels: tuple[int, ...] = (32, 64, 64)
+    foreground_weight: float = 0.0
+    pixel_factor: int = 4
 
     @property
     def downsample(self) -> int:
@@ -114,6 +126,14 @@ class TokenizerConfig:
             _check(size % self.downsample == 0,
                    f"tokenizer.image_hw: {axis}={size} is not divisible by the downsampling {self.downsample}")
         _check(self.latent_channels >= 1, f"tokenizer.latent_channels: expected >= 1, got {self.latent_channels}")
+        _check(self.foreground_weight >= 0, f"tokenizer.foreground_weight: expected >= 0, got {self.foreground_weight}")
+        _check(self.kind in ("conv", "pixels"), f"tokenizer.kind: expected 'conv' or 'pixels', got {self.kind!r}")
+        if self.kind == "pixels":
+            r = self.pixel_factor
+            _check(r >= 1 and self.downsample % r == 0,
+                   f"tokenizer.pixel_factor: expected a divisor of the downsampling {self.downsample}, got {r}")
+            _check(self.latent_channels == 3 * r * r, f"tokenizer.latent_channels: the pixels tokenizer with "
+                   f"pixel_factor {r} has {3 * r * r} channels, got {self.latent_channels}")
 
 
 @dataclass

@@ -331,9 +331,9 @@ def ensure_tokenizer(dataset_dir: Path, model_cfg, camera: str, steps: int, seed
 def make_encoders(model_cfg, tokenizer_folder: Path, with_teacher: bool = True) -> RunEncoders:
     """Load the frozen encoders of a model config (teacher only when requested)."""
     from meco_policy.language import WordHashTokenizer
-    from meco_policy.tokenizer import ConvAutoencoderTokenizer
+    from meco_policy.tokenizer import load_tokenizer
 
-    tok = ConvAutoencoderTokenizer.load(tokenizer_folder)
+    tok = load_tokenizer(tokenizer_folder)
     teacher = None
     if with_teacher:
         from meco_policy.geometry_teacher import build_teacher

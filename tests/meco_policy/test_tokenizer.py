@@ -70,3 +70,39 @@ def test_training_lowers_error_standardises_latents_and_freezes(tmp_path, one_th
     torch.testing.assert_close(loaded.encode(frames), z)
     with pytest.raises(CheckpointError, match="expected tokenizer.safetensors"):
         ConvAutoencoderTokenizer.load(tmp_path / "missing")
+
+
+def test_foreground_mask_marks_what_moves_against_the_median_frame():
+    from meco_policy.tokenizer import _median_frame, foreground_mask, frames_to_tensor
+
+    frames = _frames(24)
+    background = _median_frame(torch.as_tensor(frames))
+    assert (background == 90).all()  # each square covers a pixel in few frames: the median is the grey
+    target = frames_to_tensor(frames[:4], (32, 32))
+    mask = foreground_mask(target, frames_to_tensor(background, (32, 32)))
+    expected = torch.as_tensor((frames[:4] != 90).any(-1)).float()[:, None]
+    torch.testing.assert_close(mask, expected)
+
+
+def test_pixels_tokenizer_is_a_lossless_latent_of_the_pooled_frame(tmp_path):
+    from meco_policy.tokenizer import load_tokenizer
+
+    cfg = TokenizerConfig(kind="pixels", image_hw=(32, 32), latent_channels=12, hidden_channels=(8, 16),
+                          pixel_factor=2)  # downsample 4: pool 2, then 2x2 blocks -> (12, 8, 8)
+    frames = _frames(8)
+    tok = train_tokenizer(frames, cfg, steps=5, batch_size=4)
+    z = tok.encode(frames)
+    assert z.shape == (8, 12, 8, 8)
+    torch.testing.assert_close(z.mean((0, 2, 3)), torch.zeros(12), atol=1e-4, rtol=0)
+    pooled = torch.nn.functional.avg_pool2d(torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255.0, 2)
+    expect = torch.nn.functional.interpolate(pooled, scale_factor=2, mode="nearest").permute(0, 2, 3, 1)
+    torch.testing.assert_close(tok.decode(z), expect, atol=1e-5, rtol=0)
+    # one pixel changed moves exactly one latent cell
+    moved = frames.copy()
+    moved[0, 5, 9] = 255 - moved[0, 5, 9]
+    diff = (tok.encode(moved[:1]) - z[:1]).abs().sum(1)[0]
+    assert diff[5 // 4, 9 // 4] > 0 and int((diff > 0).sum()) == 1
+    tok.save(tmp_path / "tok")
+    again = load_tokenizer(tmp_path / "tok")
+    assert type(again).__name__ == "PixelPatchTokenizer"
+    torch.testing.assert_close(again.encode(frames), z)
