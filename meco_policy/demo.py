@@ -67,11 +67,26 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
         report, "", "![loss curve](loss_curve.png)", "",
         "Rollouts: " + ", ".join(str(p.relative_to(out)) for p in media), "",
         f"drivers.run_arm --can sim: {arm}", "",
-        f"SR {results['success_rate']['mean']:.1f}% - the demo budget is minutes, not the README's runs.",
+        verdict(results["success_rate"]["mean"], eval_episodes),
     ]
     (out / "report.md").write_text("\n".join(lines) + "\n")
     print(f"demo report: {out / 'report.md'}  |  drivers.run_arm: {arm}")
+    print(lines[-1])
     return out / "report.md"
+
+
+DEMO_TARGET_SR = 50.0
+"""The success rate the demo is meant to show on MecoStackCubes-v0 (percent of its evaluation episodes)."""
+
+
+def verdict(success_rate: float, episodes: int) -> str:
+    """The demo's last line: the measured SR, and whether the demo budget reached the target."""
+    head = f"measured SR {success_rate:.1f}% over {episodes} episodes on MecoStackCubes-v0"
+    if success_rate >= DEMO_TARGET_SR:
+        return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
+    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there yet; "
+            "the longer runs and what each lever did are in the README's pixel-policy recipe table "
+            "(python -m meco_policy.report --recipe ...).")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
