@@ -253,21 +253,20 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
     The "change" column is computed from `train_config.json` and the evaluation's config, so the table says
     exactly which lever each row moved.
     """
-    rows: list[tuple[dict, dict, dict]] = []
+    rows: list[tuple[dict, dict, dict, dict]] = []
     for run in run_dirs:
         run = Path(run)
-        cfg = json.loads((run / "train_config.json").read_text())
+        cfg, summary = json.loads((run / "train_config.json").read_text()), run_summary(run)
         for res_path in sorted(run.glob("eval/*/results.json")):
             res = json.loads(res_path.read_text())
             ecfg = {k: res.get("config", {}).get(k) for k in _EVAL_RECIPE}
-            rows.append((cfg, ecfg, res | {"_run": run}))
+            rows.append((cfg, ecfg, res, summary))
     if not rows:
         return "(no evaluated runs)"
-    base_cfg, base_eval, _ = rows[0]
+    base_cfg, base_eval, _, _ = rows[0]
     lines = ["| run | change vs first row | steps | train min | eval episodes | SR % | PR % | CR |",
              "|---|---|---|---|---|---|---|---|"]
-    for cfg, ecfg, res in rows:
-        s = run_summary(res["_run"])
+    for cfg, ecfg, res, s in rows:
         change = _recipe_changes(base_cfg | base_eval, cfg | ecfg)
         n = len(res["success_rate"]["per_episode"])
         lines.append(f"| {s['run']} | {change} | {s['steps']} | {s['train_minutes']:.1f} | {n} | "

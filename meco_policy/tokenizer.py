@@ -3,7 +3,8 @@
 :class:`VideoTokenizer` is the interface the model relies on (frames <-> latent maps of a fixed shape); a larger
 pretrained VAE can implement it. :class:`ConvAutoencoderTokenizer` is trained once on dataset frames with
 :func:`train_tokenizer`; :class:`PixelPatchTokenizer` has no weights (pooled pixel blocks). Both standardise
-their latents per channel with statistics from the dataset frames and are then frozen. :func:`patchify` turns a latent map into the tokens of one video slot.
+their latents per channel with statistics from the dataset frames and are then frozen. :func:`patchify` turns a
+latent map into the tokens of one video slot.
 """
 
 from __future__ import annotations
@@ -291,13 +292,17 @@ def train_tokenizer(
         return model.freeze()
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: 0.5 * (1 + math.cos(math.pi * s / steps)))
-    background = frames_to_tensor(_median_frame(frames), config.image_hw).to(device)
+    # The median frame and the mask only matter when the foreground is weighted.
+    background = (frames_to_tensor(_median_frame(frames), config.image_hw).to(device)
+                  if config.foreground_weight > 0 else None)
     model.train()
     for step in range(steps):
         index = torch.randint(0, frames.shape[0], (batch_size,), generator=generator)
         target = frames_to_tensor(frames[index], config.image_hw).to(device)
-        weight = 1.0 + config.foreground_weight * foreground_mask(target, background)
-        loss = (weight * (model._raw_decode(model._raw_encode(target)) - target) ** 2).mean()
+        sq_error = (model._raw_decode(model._raw_encode(target)) - target) ** 2
+        if background is not None:
+            sq_error = (1.0 + config.foreground_weight * foreground_mask(target, background)) * sq_error
+        loss = sq_error.mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
