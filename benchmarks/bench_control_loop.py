@@ -52,7 +52,7 @@ def main() -> None:
             "virtual arm": thread_policy(sim.motor_thread),
         }
         before = arm.loop_stats()
-        t0 = time.monotonic()
+        t0, cpu0_s = time.monotonic(), time.process_time()
         errors = []
         while (t := time.monotonic() - t0) < args.seconds:
             q_ref = HOME_QPOS_RAD + np.array([0.3, 0.2, -0.2, 0.3, 0.4, 0.5]) * np.sin(2 * np.pi * 0.25 * t)
@@ -60,6 +60,7 @@ def main() -> None:
             errors.append(np.abs(arm.state().q_rad - q_ref))
             time.sleep(0.02)
         after = arm.loop_stats()
+        cpu_share = (time.process_time() - cpu0_s) / (time.monotonic() - t0)
         bus = arm.bus.stats()
         sim_stats = sim.stats()
         fault = arm.fault
@@ -72,6 +73,7 @@ def main() -> None:
     print(f"control loop vs virtual arm, {args.seconds:.1f} s, target {args.hz:.0f} Hz ({target * 1e3:.3f} ms)")
     print(f"  machine                   {os.cpu_count()} CPUs, load average {load[0]:.2f} / {load[1]:.2f} (1 / 5 min); "
           "driver, virtual arm physics and bus share one Python process")
+    print(f"  CPU used by the process   {cpu_share:.2f} cores (one interpreter: above ~0.8 the loop starves)")
     print("  thread scheduling         " + ", ".join(f"{k} {v}" for k, v in policies.items()))
     print(f"  start-up                  {startup_s:.3f} s (scene, register checks, handshake, {config.gain_ramp_s} s ramp)")
     print(f"  cycles                    {n}  (expected {int(args.seconds * args.hz)}), achieved {n / args.seconds:.1f} Hz")

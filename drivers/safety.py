@@ -79,6 +79,16 @@ def limit_step(previous_rad: np.ndarray, target_rad: np.ndarray, max_step_rad: n
     return previous + step
 
 
+def gain_ramp_scale(now_s: float, ramp_start_s: float, ramp_s: float) -> float:
+    """Fraction 0..1 of the running gains ``now_s`` into a ramp of ``ramp_s`` that began at ``ramp_start_s``.
+
+    A cycle that read its clock just before the ramp began gets 0, not a negative gain.
+    """
+    if ramp_s <= 0:
+        return 1.0
+    return min(1.0, max(0.0, (now_s - ramp_start_s) / ramp_s))
+
+
 def soft_limit_torque(
     q_rad: np.ndarray, soft_lower_rad: np.ndarray, soft_upper_rad: np.ndarray, stiffness_nm_per_rad: np.ndarray
 ) -> np.ndarray:

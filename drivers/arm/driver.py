@@ -639,7 +639,7 @@ class ArxR5:
             holding = watchdog is WatchdogStatus.HOLD
             gripper_goal = self._frames.command_gripper_rad if holding else self._target_gripper_rad
             if mode is ControlMode.RAMPING:
-                scale = min(1.0, (now_s - self._ramp_start_s) / self.config.gain_ramp_s)
+                scale = safety.gain_ramp_scale(now_s, self._ramp_start_s, self.config.gain_ramp_s)
                 if scale >= 1.0:
                     self._mode = ControlMode.ACTIVE
             else:

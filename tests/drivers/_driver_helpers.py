@@ -23,8 +23,12 @@ LIMIT_TOLERANCE_RAD = 0.015
 
 # Short ramps and shutdowns keep the suite fast. Timeouts are looser than the defaults because this
 # 2-core machine is shared: the whole test process can be descheduled for a few hundred ms, which
-# real motors (separate hardware) would not suffer.
+# real motors (separate hardware) would not suffer. The loop runs at 200 Hz, not the default 500: driver,
+# virtual arm and test share one interpreter, and at 500 Hz (3500 frames/s each way) they need 0.7 of a
+# core here, so a machine half as fast saturates and the test thread starves (the CI run of 2026-12-16).
+# benchmarks/bench_control_loop.py measures the 500 Hz loop and its CPU share.
 FAST_TIMINGS = dict(
+    control_hz=200.0,
     gain_ramp_s=0.1,
     shutdown_damping_s=0.05,
     startup_timeout_s=1.0,

@@ -20,8 +20,9 @@ from _driver_helpers import SIM_COMM_TIMEOUT_S, arm_config, wait_for
 def test_start_enables_every_motor_and_reads_state(arm, sim):
     assert arm.mode is ControlMode.ACTIVE and arm.fault is None
     assert all(sim.motor_enabled().values())
+    # The arm may still settle from the gain ramp: the reading must agree with the physics once it has.
+    assert wait_for(lambda: np.allclose(arm.state().q_rad, sim.joint_positions(), atol=2e-3))
     state = arm.state()
-    np.testing.assert_allclose(state.q_rad, sim.joint_positions(), atol=2e-3)
     assert state.gripper_width_m == pytest.approx(sim.gripper_width(), abs=1e-3)
     assert set(state.motor_errors.values()) == {MotorError.ENABLED}
     obs = arm.agent_pos()
@@ -107,7 +108,12 @@ def test_gravity_feed_forward_removes_the_sag(channel, gravity_model):
         with VirtualArm(VirtualArmConfig(channel=f"{channel}-{ff}", comm_timeout_s=SIM_COMM_TIMEOUT_S)) as sim:
             config = arm_config(f"{channel}-{ff}", gravity_ff=ff, gain_ramp_s=0.3)
             with ArxR5(config, gravity_model=gravity_model if ff else None) as arm:
-                for _ in range(25):
+                # Stream the home target until the arm has settled (0.5 s on an idle machine, longer when
+                # the process gets a slice of a core), then read the steady sag.
+                t0 = time.monotonic()
+                while (elapsed := time.monotonic() - t0) < 0.5 or (
+                    elapsed < 3.0 and np.abs(arm.state().dq_rad_s).max() > 0.01
+                ):
                     arm.set_target(HOME_QPOS_RAD)
                     time.sleep(0.02)
                 sag[ff] = np.abs(sim.joint_positions() - HOME_QPOS_RAD).max()

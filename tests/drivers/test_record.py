@@ -38,11 +38,13 @@ PATH_TOLERANCE_M = 0.06
 is a spring (400 N/m) and damper pulling a compliant arm, so it cuts corners. Measured on the loaded 2-core
 machine (load average 8-11): 2.2-2.8 cm sampling the bare arm's physics at 10 Hz (2 runs), 1.1 cm and 4.8 cm
 for recorded episodes in the stack scene (2 runs; the cause of the 4.8 cm run was not established)."""
-WAYPOINT_REACH_M = 0.025
-"""Every waypoint after the start is passed within this distance (3-14 mm measured)."""
+WAYPOINT_REACH_M = 0.04
+"""Every waypoint after the start is passed within this distance: 3-14 mm measured on an idle machine, 35 mm with
+the test process held to 0.4 of a core (a cgroup CPU quota), where the arm lags the hand by more."""
 # On this shared 2-core machine the whole process stalls for a few hundred ms at times (stale-feedback faults
 # at 250 ms were seen while developing); the session test uses looser timeouts than --can sim's.
-LOADED_MACHINE = {"feedback_timeout_s": 0.6, "motor_comm_timeout_s": 1.5, "gain_ramp_s": 0.2}
+# It runs the driver at 200 Hz for the same reason as FAST_TIMINGS (one interpreter at 500 Hz needs 0.7 core).
+LOADED_MACHINE = {"feedback_timeout_s": 0.6, "motor_comm_timeout_s": 1.5, "gain_ramp_s": 0.2, "control_hz": 200.0}
 
 
 # -- keys ------------------------------------------------------------------------------

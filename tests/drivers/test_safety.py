@@ -397,3 +397,12 @@ def test_soft_limit_torque_pulls_back_only_past_the_soft_limits():
     lower, upper, k = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0]), np.array([20.0, 20.0, 5.0])
     torque = soft_limit_torque(np.array([0.5, 1.1, -1.2]), lower, upper, k)
     np.testing.assert_allclose(torque, [0.0, -2.0, 1.0])  # zero inside, a spring toward the limit outside
+
+
+def test_gain_ramp_scale_stays_in_zero_to_one():
+    # A control cycle whose clock was read just before start() began the ramp must not get a negative gain
+    # (it once encoded kp -1.1 and killed the control thread on a slow machine).
+    assert safety.gain_ramp_scale(now_s=9.999, ramp_start_s=10.0, ramp_s=0.1) == 0.0
+    assert safety.gain_ramp_scale(now_s=10.05, ramp_start_s=10.0, ramp_s=0.1) == pytest.approx(0.5)
+    assert safety.gain_ramp_scale(now_s=11.0, ramp_start_s=10.0, ramp_s=0.1) == 1.0
+    assert safety.gain_ramp_scale(now_s=10.0, ramp_start_s=10.0, ramp_s=0.0) == 1.0
