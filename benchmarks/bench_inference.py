@@ -25,9 +25,9 @@ import time
 
 import torch
 
-from meco_policy.configuration_meco import MecoConfig
-from meco_policy.modeling_meco import MecoWAM, TrainBatch
-from meco_policy.traced_sampler import TracedActionSampler
+from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
+from meco_policy.model.traced_sampler import TracedActionSampler
 
 MODES = ("traced", "cached", "uncached")
 

@@ -26,8 +26,8 @@ import meco_envs  # noqa: F401
 from meco_envs.dataset import episode_info, list_episodes, read_episode
 from meco_envs.expert import make_expert
 from meco_envs.rollout import rollout_expert
+from meco_policy.pipeline.report_tables import can_replay_table
 from robot_loop.run_arm import TrajectorySource, execute, parse_args
-from meco_policy.report import can_replay_table
 
 TASK_OF_ENV = {"MecoStackCubes-v0": "stack", "MecoSortCubes-v0": "sort"}
 

@@ -28,8 +28,9 @@ import meco_envs  # noqa: E402
 from meco_envs.collect import SUMMARY_NAME, CollectConfig, collect  # noqa: E402
 from meco_envs.dataset import list_episodes, load_low_dim  # noqa: E402
 from meco_envs.rollout import rollout_expert  # noqa: E402
-from meco_policy.evaluate import EpisodeResult, _make_vec_factory, aggregate, run_rollouts  # noqa: E402
-from meco_policy.privileged import PrivilegedConfig, train_privileged  # noqa: E402
+from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate  # noqa: E402
+from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # noqa: E402
+from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402
 
 EVAL_SEED = 1_000_000
 """First held-out evaluation seed; collection seeds start at 0 and stay far below it."""
@@ -72,7 +73,7 @@ def ladder(env_id: str, args: argparse.Namespace) -> dict:
     print(f"{env_id} expert: {rows['expert']}", flush=True)
     data = dataset_for(env_id, Path(args.data), max(args.demos), args.noise, args.workers)
     episodes = load_low_dim(data)
-    make_vec = _make_vec_factory(env_id, None, "front", obs_type="state")
+    make_vec = make_vec_factory(env_id, None, "front", obs_type="state")
     for n in args.demos:
         cfg = PrivilegedConfig(steps=args.steps, time_budget_s=args.budget_s, seed=args.seed)
         policy, log = train_privileged(episodes[:n], task, cfg, quiet=args.quiet)

@@ -22,6 +22,12 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from meco_policy.cli import run_cli
+from meco_policy.pipeline.configuration_policy import EvalConfig, TrainConfig
+from meco_policy.pipeline.evaluation import evaluate
+from meco_policy.pipeline.report_tables import build_report
+from meco_policy.pipeline.training import train
+
 
 def _run_arm(run_dir: Path, out: Path, timeout_s: float) -> str:
     """Run `python -m drivers.run_arm --can sim --policy RUN`; returns a one-line outcome."""
@@ -43,11 +49,6 @@ def _run_arm(run_dir: Path, out: Path, timeout_s: float) -> str:
 def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int, steps: int,
              arm_timeout_s: float) -> Path:
     """Run the demo pipeline; returns the report file."""
-    from meco_policy.configuration_policy import EvalConfig, TrainConfig
-    from meco_policy.evaluate import evaluate
-    from meco_policy.report import build_report
-    from meco_policy.train import train
-
     out.mkdir(parents=True, exist_ok=True)
     run_dir = out / "run"
     cfg = TrainConfig(env="MecoStackCubes-v0", dataset=str(out / "data" / "stack"), episodes=episodes,
@@ -103,6 +104,4 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    from meco_policy.cli import run_cli
-
     run_cli("python -m meco_policy.demo", main)

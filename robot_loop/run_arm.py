@@ -213,8 +213,9 @@ class RunConfig:
     rt_priority: int | None = REALTIME_PRIORITY
 
 
-class EpisodeResult(dict):
-    """Summary of one episode (printed as ``key: value`` lines)."""
+class EpisodeSummary(dict):
+    """Summary of one episode on the arm (printed as ``key: value`` lines); the CAN-path counterpart of
+    `meco_policy.pipeline.episode_metrics.EpisodeResult`, with the bus and control-loop figures besides."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -285,7 +286,7 @@ def arm_config_for(run: RunConfig, channel: str) -> ArmConfig:
                               watchdog_damp_s=run.watchdog_damp_s)
 
 
-def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeResult:
+def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeSummary:
     """Print the measured state at 2 Hz without sending torque (to ``out``, default stdout)."""
     out = sys.stdout if out is None else out
     end_s = time.monotonic() + seconds
@@ -295,12 +296,12 @@ def dry_run(arm: ArxR5, seconds: float, out=None) -> EpisodeResult:
         errors = ",".join(sorted({c.name for c in s.motor_errors.values()}))
         print(f"{joints} gripper={s.gripper_width_m:.4f}m motors={errors}", file=out, flush=True)
         time.sleep(max(0.0, min(0.5, end_s - time.monotonic())))
-    return EpisodeResult(mode="dry-run", bus=arm.bus.stats(), stopped_by=arm.stop_requested)
+    return EpisodeSummary(mode="dry-run", bus=arm.bus.stats(), stopped_by=arm.stop_requested)
 
 
 def run_episode(
     run: RunConfig, arm: ArxR5, source: ActionSource, obs_source: ArmObservationSource, sim: Any | None
-) -> EpisodeResult:
+) -> EpisodeSummary:
     """Stream the policy's actions at ``run.hz`` until the source ends, success, time-out or a stop."""
     obs_config = ObsConfig(run.obs_type, run.cameras, run.image_size, run.image_size)
     period_s = 1.0 / run.hz
@@ -337,7 +338,7 @@ def run_episode(
         next_s += period_s
         time.sleep(max(0.0, min(next_s, end_s) - time.monotonic()))  # never sleep past --max-seconds
     metrics = sim.task_metrics() if sim is not None else None
-    return EpisodeResult(
+    return EpisodeSummary(
         mode="policy", steps=steps, seconds=round(time.monotonic() - t0, 2), end=reason,
         success=None if metrics is None else metrics.is_success,
         progress=None if metrics is None else metrics.progress,
@@ -398,7 +399,7 @@ def prepare_source(run: RunConfig) -> ActionSource | None:
     return load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
 
 
-def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeResult:
+def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeSummary:
     """Set everything up (`robot_loop.session.open_session`), run, and tear down in the safe order."""
     pixels = source is not None and "pixels" in run.obs_type
     spec = SessionSpec(can=run.can, camera=run.camera, needs_camera=pixels, task=run.task, randomized=run.randomized,
@@ -409,12 +410,12 @@ def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeRes
 
 def _drive_started(
     run: RunConfig, config: ArmConfig, arm: ArxR5, source: ActionSource | None, sim: Any, camera: Any, out
-) -> EpisodeResult:
+) -> EpisodeSummary:
     if run.dry_run:
         return dry_run(arm, run.max_seconds, out)
     check_start_pose(arm, run.home)
     if source is None:
-        return EpisodeResult(mode="home", q_rad=np.round(arm.state().q_rad, 3).tolist())
+        return EpisodeSummary(mode="home", q_rad=np.round(arm.state().q_rad, 3).tolist())
     result = run_episode(run, arm, source, ArmObservationSource(arm, sim, camera), sim)
     stats = arm.loop_stats()
     periods = stats.periods_s if stats.periods_s.size else np.array([np.nan])
@@ -442,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_command("run_arm", body, scene_context="simulated scene: ")
 
 
-def run_episodes(run: RunConfig) -> list[EpisodeResult]:
+def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
     """Run ``run.episodes`` episodes (seeds seed, seed+1, ...) and print each summary."""
     source = prepare_source(run)
     warmup_s = None if source is None else round(warm_up(source, run), 3)
@@ -467,12 +468,12 @@ def run_episodes(run: RunConfig) -> list[EpisodeResult]:
     return results
 
 
-def _has_task_metric(results: list[EpisodeResult]) -> bool:
+def _has_task_metric(results: list[EpisodeSummary]) -> bool:
     return any(r.get("success") is not None for r in results)
 
 
 def write_results_json(
-    run: RunConfig, results: list[EpisodeResult], successes: int, warmup_s: float | None = None
+    run: RunConfig, results: list[EpisodeSummary], successes: int, warmup_s: float | None = None
 ) -> None:
     """Episode summaries and success rate (percent, like meco_policy.evaluate), written atomically.
 

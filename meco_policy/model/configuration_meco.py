@@ -374,7 +374,7 @@ class StateHeadConfig:
     """Training-only head that reads the final-layer f0 video tokens and predicts the cube poses.
 
     Like the 4D expert it exists only in training and is pruned at deployment; it is built when
-    ``loss.state`` > 0. Targets: `meco_policy.state_targets.state_head_targets` of the frame's
+    ``loss.state`` > 0. Targets: `meco_policy.model.state_targets.state_head_targets` of the frame's
     ``environment_state``.
 
     Attributes:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from meco_policy.configuration_meco import FlowMatchingConfig
+from meco_policy.model.configuration_meco import FlowMatchingConfig
 
 
 def shift_time(t: torch.Tensor, shift: float) -> torch.Tensor:
@@ -75,3 +75,11 @@ class FlowMatching:
 def flow_matching_loss(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean squared error over every element (batch, tokens, features) of the future slots."""
     return torch.mean((prediction - target) ** 2)
+
+
+def noise_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Standard normal noise shaped like `x`, on its device and dtype, drawn from `generator` (any device)."""
+    if generator is None or generator.device == x.device:
+        return torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+    return torch.randn(x.shape, generator=generator, device=generator.device, dtype=x.dtype).to(x.device)
+

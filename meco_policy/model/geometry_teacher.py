@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meco_policy.configuration_meco import MecoConfig, TeacherConfig
 from meco_policy.errors import ShapeError, TeacherUnavailableError, expect_shape
+from meco_policy.model.configuration_meco import MecoConfig, TeacherConfig
 
 VGGT_INSTALL_HINT = (
     "install the package with `pip install git+https://github.com/facebookresearch/vggt` and download the "

@@ -12,8 +12,8 @@ import re
 import torch
 from torch import nn
 
-from meco_policy.configuration_meco import LanguageConfig
 from meco_policy.errors import ShapeError
+from meco_policy.model.configuration_meco import LanguageConfig
 
 PAD_ID = 0
 _WORD = re.compile(r"[a-z0-9]+")

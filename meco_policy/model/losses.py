@@ -25,8 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meco_policy.configuration_meco import DistillConfig, LossWeights
 from meco_policy.errors import ShapeError, expect_shape
+from meco_policy.model.configuration_meco import DistillConfig, LossWeights
 
 
 # ---------------------------------------------------------------------------------------------- relations

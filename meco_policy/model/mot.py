@@ -21,8 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from meco_policy.configuration_meco import TransformerConfig
 from meco_policy.errors import ShapeError
+from meco_policy.model.configuration_meco import TransformerConfig
 
 # Modulation rows of one block: attention (shift, scale, gate), FFN (shift, scale, gate).
 _SHIFT1, _SCALE1, _GATE1, _SHIFT2, _SCALE2, _GATE2 = range(6)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from meco_policy.configuration_meco import ReadScheduleConfig
 from meco_policy.errors import ConfigError
+from meco_policy.model.configuration_meco import ReadScheduleConfig
 
 
 def read_prob(step: int, config: ReadScheduleConfig) -> float:

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import torch
 
-from meco_policy.configuration_meco import MecoConfig
 from meco_policy.errors import ConfigError
+from meco_policy.model.configuration_meco import MecoConfig
 
 EXPERTS = ("video", "action", "geo")
 _PREFIX = {"video": "f", "action": "a", "geo": "g"}

@@ -2,8 +2,8 @@
 
 Per cube: x, y, z (m, world = arm base frame) and sin / cos of 4 * yaw. A cube
 looks the same every quarter turn, so 4 * yaw has no wrap-around. Used by the
-privileged-state baseline (`meco_policy.privileged`) as inputs and by the
-training-only state head of MECo-WAM (`meco_policy.modeling_meco`) as targets.
+privileged-state baseline (`meco_policy.pipeline.privileged`) as inputs and by the
+training-only state head of MECo-WAM (`meco_policy.model.modeling_meco`) as targets.
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from meco_policy.configuration_meco import TokenizerConfig
 from meco_policy.errors import CheckpointError, ShapeError
+from meco_policy.model.configuration_meco import TokenizerConfig
 
 WEIGHTS_FILE, CONFIG_FILE = "tokenizer.safetensors", "tokenizer.json"
 

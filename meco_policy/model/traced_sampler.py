@@ -20,7 +20,8 @@ import warnings
 import torch
 from torch import nn
 
-from meco_policy.modeling_meco import DeployedMecoWAM, _noise_like
+from meco_policy.model.deployed import DeployedMecoWAM
+from meco_policy.model.flow_matching import noise_like
 
 
 class _ChunkGraph(nn.Module):
@@ -33,7 +34,7 @@ class _ChunkGraph(nn.Module):
     def forward(self, frame_tokens: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
                 noise: torch.Tensor) -> torch.Tensor:
         cache = self.deployed.prefill(frame_tokens, state, instruction_ids)
-        return self.deployed._cached_action_solve(cache, noise, self.sigmas)
+        return self.deployed.cached_action_solve(cache, noise, self.sigmas)
 
 
 class TracedActionSampler:
@@ -70,5 +71,5 @@ class TracedActionSampler:
         frame = self.deployed.frame_tokens(frame_latents_or_tokens)
         n = self.deployed.config.flow.num_inference_steps if num_steps is None else num_steps
         slots = self.deployed.config.slots
-        noise = _noise_like(frame.new_empty((frame.shape[0], slots.horizon, slots.action_dim)), generator)
+        noise = noise_like(frame.new_empty((frame.shape[0], slots.horizon, slots.action_dim)), generator)
         return self.graph(frame, state, instruction_ids, noise, n)(frame, state, instruction_ids, noise)

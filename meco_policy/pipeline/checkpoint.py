@@ -22,15 +22,17 @@ import json
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from meco_policy.errors import CheckpointError
+from meco_policy.pipeline.atomic import atomic_write_bytes
 
 
 FORMAT_VERSION = 1
@@ -76,27 +78,6 @@ class Checkpoint:
     normalization: dict
     state_dict: dict[str, torch.Tensor]
     training_state: dict | None
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` via a temp file in the same folder and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    """Write `obj` as indented JSON atomically."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def non_finite_tensors(tensors: Mapping[str, torch.Tensor]) -> list[str]:
@@ -324,8 +305,6 @@ def load_resumable(run_dir: Path) -> Checkpoint | None:
         CheckpointNotFound: `run_dir` is not a run folder (no ``checkpoints/`` and no ``train_config.json``).
         CheckpointMismatch: the newest intact checkpoint cannot be resumed (no training state, other format).
     """
-    import warnings
-
     run_dir = Path(run_dir)
     folder = run_dir / CHECKPOINTS_DIR
     if not folder.is_dir() and not (run_dir / "train_config.json").is_file():

@@ -1,20 +1,17 @@
-"""Configs of the policy wrapper, training, and evaluation. Every default lives here, once.
+"""Configs of the policy wrapper, training, evaluation and the ablation sweep. Every default lives here, once.
 
 The CLIs (`python -m meco_policy.train`, `.evaluate`) build their argparse options from these
-dataclasses (`add_dataclass_args`), so a default is never repeated on the command line side.
+dataclasses (`meco_policy.cli.add_dataclass_args`), so a default is never repeated on the command line side.
+Invalid values raise `ConfigError`.
 """
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import json
 import math
 from dataclasses import dataclass
-from typing import Any, NoReturn, Sequence, Type, TypeVar
+from typing import Any
 
 from meco_policy.errors import ConfigError
-
-T = TypeVar("T")
 
 
 def _require(name: str, ok: bool, expected: str, got: Any) -> None:
@@ -199,78 +196,49 @@ class EvalConfig:
             raise ConfigError(f"videos: expected >= 0, got {self.videos}")
 
 
-def field_docs(cls: Type) -> dict[str, str]:
-    """Field name -> description, read from the ``Attributes:`` section of `cls`'s docstring (lines joined)."""
-    import inspect
-    import re
+@dataclass
+class AblateConfig:
+    """One ablation sweep (defaults are a small CPU sweep; the paper's budget is far larger).
 
-    docs: dict[str, str] = {}
-    lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
-    if "Attributes:" not in lines:
-        return docs
-    name = None
-    for line in lines[lines.index("Attributes:") + 1:]:
-        if line and not line.startswith(" "):
-            break  # the next section
-        head = re.match(r"^    (\w+): ?(.*)$", line)
-        if head:
-            name, docs[head.group(1)] = head.group(1), head.group(2).strip()
-        elif name is not None and line.strip():
-            docs[name] += " " + line.strip()
-    return docs
-
-
-def add_dataclass_args(parser: argparse.ArgumentParser, cls: Type, skip: tuple[str, ...] = ()) -> None:
-    """Add one `--field-name` option per dataclass field, with the dataclass default.
-
-    Each option's help is the field's description from the class docstring plus its default, so
-    ``--help`` lists what every flag does, its unit and its default without repeating either here.
+    Attributes:
+        variants: comma-separated variant names.
+        seeds: comma-separated training seeds.
+        env: clean env id (training data and the "Clean" column).
+        random_env: randomized env id for the "Random" column; "" derives `<env minus -v0>Randomized-v0`.
+        dataset: dataset folder (collected when missing); default `data/<env>`.
+        steps, batch_size, time_budget_min, lr, model_overrides, tokenizer_steps: training budget,
+            identical for every run (see TrainConfig).
+        eval_episodes: closed-loop episodes per env per run.
+        eval_workers: parallel envs during evaluation.
+        eval_max_steps: per-episode step cap; None = the env's limit.
+        windows: held-out windows for the video/action metrics.
+        num_threads: torch CPU threads of the training runs; 0 means all cores.
+        out: sweep folder; runs go to `<out>/<variant>/s<seed>`.
     """
-    docs = field_docs(cls)
-    for f in dataclasses.fields(cls):
-        if f.name in skip:
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-        doc = docs.get(f.name, "").replace("%", "%%")
-        help_text = f"{doc} (default: %(default)s)" if doc else "(default: %(default)s)"
-        if kind == "bool":
-            parser.add_argument(flag, action="store_true", default=default, help=help_text)
-        elif kind.startswith("int"):
-            parser.add_argument(flag, type=_number(int, "None" in kind), default=default, help=help_text)
-        elif kind.startswith("float"):
-            parser.add_argument(flag, type=_number(float, "None" in kind), default=default, help=help_text)
-        else:
-            parser.add_argument(flag, type=str, default=default, help=help_text)
 
+    variants: str = "fastwam,+4d,+read,+geo,+tem,full-uniform,meco"
+    seeds: str = "0,1,2"
+    env: str = "MecoStackCubes-v0"
+    random_env: str = ""
+    dataset: str | None = None
+    steps: int = 3000
+    batch_size: int = 32
+    time_budget_min: float | None = None
+    lr: float | None = None
+    model_overrides: str = "{}"
+    tokenizer_steps: int | None = None
+    eval_episodes: int = 20
+    eval_workers: int = 2
+    eval_max_steps: int | None = None
+    windows: int = 64
+    num_threads: int = 0
+    out: str = "runs/ablation"
 
-def _number(conv, optional: bool):
-    """An argparse type: `conv`, and "none" -> None when the field is optional."""
-    def parse(text: str):
-        return None if optional and text.lower() == "none" else conv(text)
-    parse.__name__ = conv.__name__
-    return parse
+    def variant_list(self) -> list[str]:
+        return [v.strip() for v in self.variants.split(",") if v.strip()]
 
+    def seed_list(self) -> list[int]:
+        return [int(s) for s in self.seeds.split(",") if s.strip()]
 
-def parse_config(parser: argparse.ArgumentParser, cls: Type[T], argv: Sequence[str] | None = None,
-                 **extra: Any) -> T:
-    """Parse `argv` into a `cls` config; an invalid value exits with one ``prog: error: ...`` line, code 2."""
-    ns = parser.parse_args(argv)
-    try:
-        return from_namespace(cls, ns, **extra)
-    except ConfigError as exc:
-        exit_with_error(parser, str(exc))
-
-
-def exit_with_error(parser: argparse.ArgumentParser, message: str) -> NoReturn:
-    """Print ``prog: error: message`` (one line, without argparse's usage block) and exit with code 2."""
-    parser.exit(2, f"{parser.prog}: error: {message}\n")
-
-
-def from_namespace(cls: Type[T], ns: argparse.Namespace, **extra: Any) -> T:
-    """Build a config dataclass from parsed args (fields not present keep their defaults)."""
-    kwargs = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
-    kwargs.update(extra)
-    return cls(**kwargs)
-
+    def random_env_id(self) -> str:
+        return self.random_env or self.env.replace("-v0", "Randomized-v0")

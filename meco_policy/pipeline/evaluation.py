@@ -1,113 +1,31 @@
-"""Closed-loop evaluation with the paper's real-world metrics, in (vector) gymnasium envs.
-
-    python -m meco_policy.evaluate --ckpt RUN --env MecoStackCubes-v0 --episodes 20 [--seed S] [--workers K]
-
-Metrics, per episode and aggregated (keys of results.json):
-    success_rate     SR, % of episodes with `info["is_success"]` at the end.
-    progress_rate    PR, mean final `info["progress"]` (fraction of sub-goals reached), in %.
-    corrections      CR, mean final `info["corrections"]` (re-grasps/drops beyond the minimum), count.
-    completion_time  CT, mean seconds to success over the successful episodes (None if none).
+"""Closed-loop evaluation in (vector) gymnasium envs: rollouts, results.json and a few mp4 videos.
 
 Episode i runs with env seed `seed + i`, so two checkpoints evaluated with the same arguments face
-the same initial scenes.
+the same initial scenes. The metrics are those of `episode_metrics`; the command line is
+`python -m meco_policy.evaluate`.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
+import cv2
+import gymnasium as gym
 import numpy as np
+from tqdm import tqdm
 
-from meco_policy.checkpoint import atomic_write_json
-from meco_policy.configuration_policy import EvalConfig, add_dataclass_args, parse_config
-
-METRIC_KEYS = ("success_rate", "progress_rate", "corrections", "completion_time")
-
-
-@dataclass(frozen=True)
-class EpisodeResult:
-    """Outcome of one rollout.
-
-    Attributes:
-        seed: env seed of the episode.
-        success: task solved at the end of the episode.
-        progress: fraction of sub-goals reached, in [0, 1].
-        corrections: re-grasps/drops beyond the minimum, count.
-        completion_time: sim seconds to success, or None if not solved.
-        steps: env steps taken.
-    """
-
-    seed: int
-    success: bool
-    progress: float
-    corrections: float
-    completion_time: float | None
-    steps: int
-
-
-def aggregate(episodes: Sequence[EpisodeResult]) -> dict:
-    """Aggregate episodes into the four metrics with means and per-episode values.
-
-    CT is averaged over successful episodes only: an unsolved episode has no completion time.
-    """
-    if not episodes:
-        raise ValueError("episodes: expected at least one EpisodeResult, got none")
-    times = [e.completion_time for e in episodes if e.success and e.completion_time is not None]
-    per = {
-        "success_rate": [100.0 * float(e.success) for e in episodes],
-        "progress_rate": [100.0 * float(e.progress) for e in episodes],
-        "corrections": [float(e.corrections) for e in episodes],
-        "completion_time": [e.completion_time if e.success else None for e in episodes],
-    }
-    means = {
-        "success_rate": float(np.mean(per["success_rate"])),
-        "progress_rate": float(np.mean(per["progress_rate"])),
-        "corrections": float(np.mean(per["corrections"])),
-        "completion_time": float(np.mean(times)) if times else None,
-    }
-    return {k: {"mean": means[k], "per_episode": per[k]} for k in METRIC_KEYS}
-
-
-def _cell(value: float | None, digits: int) -> str:
-    return "--" if value is None else f"{value:.{digits}f}"
-
-
-def format_table(rows: dict[str, dict], task: str, max_tests: int = 3) -> str:
-    """Markdown table in the layout of the paper's real-world table (SR/PR/CR/CT, tests then Avg).
-
-    Args:
-        rows: method name -> results dict (as returned by `aggregate` / stored in results.json).
-        task: instruction shown as the section header.
-        max_tests: per-episode columns shown before the average (the rest only enter the average).
-    """
-    n = min(max_tests, min(len(r["success_rate"]["per_episode"]) for r in rows.values()))
-    tests = [f"T{i + 1}" for i in range(n)]
-    groups = (("SR (%) ↑", "success_rate", 0, 1), ("PR (%) ↑", "progress_rate", 0, 1),
-              ("CR (#) ↓", "corrections", 0, 2), ("CT (s) ↓", "completion_time", 2, 2))
-    header = ["Method"] + [f"{g[0]} {t}" for g in groups for t in tests + ["Avg"]]
-    lines = [f"*{task}*", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for name, res in rows.items():
-        solved = [v > 0 for v in res["success_rate"]["per_episode"]]
-        cells = [name]
-        for _, key, d_test, d_avg in groups:
-            per = res[key]["per_episode"]
-            # As in the paper, CR and CT of a failed test are shown as "--".
-            hide = key in ("corrections", "completion_time")
-            cells += ["--" if hide and not solved[i] else _cell(per[i], d_test) for i in range(n)]
-            cells.append(_cell(res[key]["mean"], d_avg))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+import meco_envs  # noqa: F401  (registers the env ids with gymnasium)
+from meco_policy.pipeline.atomic import atomic_write_json
+from meco_policy.pipeline.configuration_policy import EvalConfig
+from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate, format_table
+from meco_policy.pipeline.modeling_policy import load_policy
 
 
 def write_video(path: Path, frames: Sequence[np.ndarray], fps: float = 10.0, min_size: int = 256) -> None:
     """Write RGB uint8 frames (H, W, 3) to an mp4 with OpenCV, upscaled to at least `min_size` px."""
-    import cv2
-
     if not frames:
         raise ValueError("frames: expected at least one frame")
     h, w = frames[0].shape[:2]
@@ -226,11 +144,9 @@ def run_rollouts(
     return results, videos
 
 
-def _make_vec_factory(env_id: str, max_steps: int | None, camera: str, **env_kwargs):
-    import gymnasium as gym
-
-    import meco_envs  # noqa: F401  (registers the ids)
-
+def make_vec_factory(env_id: str, max_steps: int | None, camera: str,
+                     **env_kwargs: Any) -> Callable[[int], gym.vector.VectorEnv]:
+    """A function num_envs -> vector env of `env_id` (sync for one sub-env, spawned async workers otherwise)."""
     def make(num_envs: int):
         kwargs = dict(env_kwargs) if max_steps is None else {"max_episode_steps": max_steps, **env_kwargs}
         if num_envs == 1:
@@ -242,11 +158,8 @@ def _make_vec_factory(env_id: str, max_steps: int | None, camera: str, **env_kwa
     return make
 
 
-def _registered_max_steps(env_id: str) -> int:
-    import gymnasium as gym
-
-    import meco_envs  # noqa: F401
-
+def registered_max_steps(env_id: str) -> int:
+    """The step limit `env_id` is registered with (300 when it has none)."""
     spec = gym.spec(env_id)
     return int(spec.max_episode_steps or 300)
 
@@ -257,20 +170,16 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     Returns:
         The results dict that was written (metrics, per-episode values, config, timing).
     """
-    from tqdm import tqdm
-
-    from meco_policy.modeling_policy import load_policy
-
     if policy is None:
         policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps, ensemble_decay=cfg.ensemble_decay)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
-    max_steps = cfg.max_steps or _registered_max_steps(cfg.env)
+    max_steps = cfg.max_steps or registered_max_steps(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)
     t0 = time.monotonic()
     episodes, videos = run_rollouts(
-        _make_vec_factory(cfg.env, cfg.max_steps, camera), policy, seeds, cfg.workers, max_steps,
+        make_vec_factory(cfg.env, cfg.max_steps, camera), policy, seeds, cfg.workers, max_steps,
         video_episodes=cfg.videos, camera=camera, progress=lambda n: bar.update(n - bar.n))
     bar.close()
     results = aggregate(episodes)
@@ -287,18 +196,3 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
         print(format_table({results["label"]: results}, task=cfg.env))
         print(f"wrote {out / 'results.json'}")
     return results
-
-
-def main(argv: Sequence[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m meco_policy.evaluate", description=__doc__.split("\n")[0])
-    add_dataclass_args(parser, EvalConfig)
-    cfg = parse_config(parser, EvalConfig, argv)  # a bad value: one `prog: error:` line, exit 2
-    if not cfg.ckpt:
-        parser.error("--ckpt RUN is required")
-    return evaluate(cfg)
-
-
-if __name__ == "__main__":
-    from meco_policy.cli import run_cli
-
-    run_cli("python -m meco_policy.evaluate", main)

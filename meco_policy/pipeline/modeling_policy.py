@@ -27,11 +27,14 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from meco_policy.configuration_policy import PolicyConfig
 from meco_policy.errors import ShapeError
-from meco_policy.normalization import Normalizer
-from meco_policy.temporal_ensemble import ensembled_action
-from meco_policy.traced_sampler import TracedActionSampler
+from meco_policy.model.deployed import DeployedMecoWAM
+from meco_policy.model.traced_sampler import TracedActionSampler
+from meco_policy.pipeline.checkpoint import load_checkpoint
+from meco_policy.pipeline.configuration_policy import PolicyConfig
+from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.restore import load_run_encoders, rebuild_model
+from meco_policy.pipeline.temporal_ensemble import ensembled_action
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +71,7 @@ class MecoPolicy:
 
     def __init__(
         self,
-        deployed: torch.nn.Module,
+        deployed: DeployedMecoWAM,
         encode_frames: Callable[[np.ndarray], torch.Tensor],
         tokenize: Callable[[str], torch.Tensor],
         normalizer: Normalizer,
@@ -214,12 +217,9 @@ def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> Meco
         **overrides: `PolicyConfig` fields to override (e.g. n_action_steps=4); None values are ignored.
 
     Raises:
-        CheckpointNotFound, CheckpointCorrupt, CheckpointMismatch: see checkpoint.py (NaN/inf weights are
+        CheckpointNotFound, CheckpointCorrupt, CheckpointMismatch: see `checkpoint` (NaN/inf weights are
             `NonFiniteWeights`, a `CheckpointCorrupt`).
     """
-    from meco_policy.checkpoint import load_checkpoint
-    from meco_policy.precompute import load_run_encoders, rebuild_model
-
     ckpt = load_checkpoint(path)
     model, model_cfg = rebuild_model(ckpt)
     policy_fields = dict(ckpt.config.get("policy", {}))

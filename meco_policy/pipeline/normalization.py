@@ -12,7 +12,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from meco_policy.checkpoint import CheckpointError
+from meco_policy.errors import CheckpointError
 
 ArrayLike = np.ndarray | torch.Tensor
 

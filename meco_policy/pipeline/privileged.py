@@ -33,8 +33,9 @@ from tqdm import tqdm
 
 from meco_envs.dataset import LowDimEpisode
 from meco_envs.tasks import parse_stack_instruction
-from meco_policy.state_targets import CUBE_FEATURE_DIM, cube_features
-from meco_policy.temporal_ensemble import ensembled_action
+from meco_policy.errors import ConfigError
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM, cube_features
+from meco_policy.pipeline.temporal_ensemble import ensembled_action
 
 STATE_DIM = 7
 FEATURE_DIM = STATE_DIM + CUBE_FEATURE_DIM
@@ -78,11 +79,11 @@ class PrivilegedConfig:
     def __post_init__(self) -> None:
         for name in ("horizon", "n_action_steps", "hidden", "layers", "batch_size", "steps"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if self.n_action_steps > self.horizon:
-            raise ValueError(f"n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})")
+            raise ConfigError(f"n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})")
         if not (np.isfinite(self.lr) and self.lr > 0) or not self.time_budget_s > 0:
-            raise ValueError(f"lr and time_budget_s must be finite and > 0, got {self.lr}, {self.time_budget_s}")
+            raise ConfigError(f"lr and time_budget_s must be finite and > 0, got {self.lr}, {self.time_budget_s}")
 
 
 def role_order(task: str, instruction: str) -> tuple[int, int, int]:

@@ -1,18 +1,15 @@
 """Representation probing (the paper's depth probe): does 4D co-training put depth into the deployed tokens?
 
-    python -m meco_policy.depth_probe --runs runs/fastwam runs/meco [--dataset DIR] [--steps 600] [--out FILE]
-
 For each run the deployed video-action model is frozen. Its hidden states of the current-frame
 video tokens f0 from the last (up to) four layers are concatenated per patch, and a small head
 (LayerNorm -> MLP) is trained to predict the patch's depth map at 1/4 image resolution from them.
 Train frames come from the run's training episodes, test frames from its held-out episodes, so the
 head is scored on scenes it never saw. Reported: AbsRel and RMSE (m) on pixels with valid depth,
-for every run, plus a constant-depth baseline (the train-set mean) for scale.
+for every run, plus a constant-depth baseline (the train-set mean) for scale. The command line is
+`python -m meco_policy.depth_probe`.
 """
 from __future__ import annotations
 
-import argparse
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -23,7 +20,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from meco_envs.dataset import episode_filename, episode_info, list_episodes, read_episode
-from meco_policy.checkpoint import atomic_write_json
+from meco_policy.errors import ConfigError
+from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.pipeline.checkpoint import load_checkpoint
+from meco_policy.pipeline.configuration_policy import TrainConfig
+from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.restore import load_run_encoders, rebuild_model
 
 DEPTH_DOWNSAMPLE = 4  # target depth resolution is image / 4 (24 x 24 for 96 x 96 frames)
 
@@ -113,16 +115,12 @@ def fit_probe(features: torch.Tensor, data: ProbeData, grid: tuple[int, int], st
 
 
 @torch.no_grad()
-def probe_features(run_dir: Path, data: ProbeData, last_layers: int = 4, batch_size: int = 64) -> tuple[torch.Tensor, object]:
+def probe_features(run_dir: Path, data: ProbeData, last_layers: int = 4, batch_size: int = 64) -> tuple[torch.Tensor, MecoConfig]:
     """Frozen deployed f0 hidden states of the last `last_layers` layers, concatenated: (N, N_patch, L d_v)."""
-    from meco_policy import precompute
-    from meco_policy.checkpoint import load_checkpoint
-    from meco_policy.normalization import Normalizer
-
     ckpt = load_checkpoint(run_dir)
-    model, model_cfg = precompute.rebuild_model(ckpt)
+    model, model_cfg = rebuild_model(ckpt)
     deployed = model.deploy().requires_grad_(False)
-    enc = precompute.load_run_encoders(ckpt, model_cfg)
+    enc = load_run_encoders(ckpt, model_cfg)
     norm = Normalizer.from_dict(ckpt.normalization)
     feats = []
     for s in range(0, len(data.frames), batch_size):
@@ -135,11 +133,9 @@ def probe_features(run_dir: Path, data: ProbeData, last_layers: int = 4, batch_s
 
 
 def _split_files(run_dir: Path, dataset_dir: Path) -> tuple[list[Path], list[Path]]:
-    from meco_policy.checkpoint import load_checkpoint
-
     held = set(load_checkpoint(run_dir).config["held_out_episode_index"])
     if not held:
-        raise ValueError(f"{run_dir}: no held-out episodes to score the probe on (train with --holdout-episodes > 0)")
+        raise ConfigError(f"{run_dir}: no held-out episodes to score the probe on (train with --holdout-episodes > 0)")
     files = list_episodes(dataset_dir)
     held_files = [Path(dataset_dir) / episode_filename(i) for i in sorted(held)]
     return [f for f in files if f not in held_files], held_files
@@ -147,8 +143,6 @@ def _split_files(run_dir: Path, dataset_dir: Path) -> tuple[list[Path], list[Pat
 
 def probe_run(run_dir: Path, dataset_dir: Path, steps: int, every: int, seed: int) -> dict:
     """Train and score the depth head of one run; returns its metrics and the constant baseline's."""
-    from meco_policy.checkpoint import load_checkpoint
-
     cfg = load_checkpoint(run_dir).config
     camera, max_depth = cfg["policy"]["camera"], cfg["model"]["teacher"]["max_depth_m"]
     train_files, test_files = _split_files(run_dir, dataset_dir)
@@ -167,6 +161,7 @@ def probe_run(run_dir: Path, dataset_dir: Path, steps: int, every: int, seed: in
 
 
 def probe_table(rows: Sequence[dict]) -> str:
+    """Markdown: AbsRel and RMSE of every run's probe next to the constant-depth baseline."""
     lines = ["### Depth probe (frozen deployed model, last-4-layer f0 tokens -> depth)", "",
              "| Run | Variant | Test frames | AbsRel ↓ | RMSE (m) ↓ | Const. AbsRel | Const. RMSE (m) |",
              "|---|---|---|---|---|---|---|"]
@@ -176,29 +171,10 @@ def probe_table(rows: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m meco_policy.depth_probe", description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", nargs="+", required=True, help="run folders (e.g. a fastwam and a meco run)")
-    parser.add_argument("--dataset", default=None, help="dataset folder; default: the one each run trained on")
-    parser.add_argument("--steps", type=int, default=600, help="probe-head optimisation steps")
-    parser.add_argument("--every", type=int, default=4, help="use every n-th frame")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="runs/depth_probe.json")
-    args = parser.parse_args(argv)
-    from meco_policy.checkpoint import load_checkpoint
-    from meco_policy.configuration_policy import TrainConfig
-
+def probe_runs(run_dirs: Sequence[Path], dataset_dir: Path | None, steps: int, every: int, seed: int) -> dict:
+    """Probe every run (on `dataset_dir`, default the dataset each run trained on): per-run rows and their table."""
     rows = []
-    for run in args.runs:
+    for run in run_dirs:
         train_cfg = TrainConfig(**load_checkpoint(run).config["train"])
-        rows.append(probe_run(Path(run), Path(args.dataset or train_cfg.dataset_dir()), args.steps, args.every, args.seed))
-    result = {"runs": rows, "table_markdown": probe_table(rows)}
-    atomic_write_json(Path(args.out), result)
-    print(result["table_markdown"])
-    return result
-
-
-if __name__ == "__main__":
-    from meco_policy.cli import run_cli
-
-    run_cli("python -m meco_policy.depth_probe", main)
+        rows.append(probe_run(Path(run), Path(dataset_dir or train_cfg.dataset_dir()), steps, every, seed))
+    return {"runs": rows, "table_markdown": probe_table(rows)}

@@ -1,83 +1,37 @@
-"""Results tables and plots, generated from results.json files and never typed by hand.
+"""Results tables in markdown, generated from a run's files and never typed by hand.
 
-    python -m meco_policy.report --runs runs/A runs/B [--readme README.md] [--out report.md]
-
-For every run folder it reads `RUN/eval/<env>/results.json` (written by `meco_policy.evaluate`)
-and `RUN/train_config.json` + `RUN/metrics.jsonl` (training budget). It prints one table per env
-in the paper's real-world layout, plus a compact summary, and with `--readme` replaces the block
-between `<!-- meco-results:start -->` and `<!-- meco-results:end -->` (appended if absent).
-`--ablation FILE` and `--depth-probe FILE` add the tables written by `ablate` and `depth_probe`.
-`RUN/can_sim/*.json` files (from `drivers.run_arm --can sim --policy RUN --results-json ...`) add a
-table of the CAN-path success rate next to the Gym success rate on the same task. `--can-replay FILE...` adds
-the tables of `benchmarks/can_replay_parity.py` (demonstrations replayed open loop in the env and on the CAN
-path).
+Each table reads what the commands wrote: `RUN/eval/<env>/results.json` (evaluation), `RUN/train_config.json` +
+`RUN/metrics.jsonl` (training budget), `RUN/can_sim/*.json` (`drivers.run_arm --can sim`), the ablation sweep's
+runs, and the JSON files of `benchmarks/learnability.py` and `benchmarks/can_replay_parity.py`. `build_report`
+joins them into the README's results section; `python -m meco_policy.report` (`meco_policy/report.py`) prints it
+and writes it into the README.
 """
 from __future__ import annotations
 
-import argparse
+from __future__ import annotations
+
 import json
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Sequence
 
-START_MARK = "<!-- meco-results:start -->"
-END_MARK = "<!-- meco-results:end -->"
-LEARNABILITY_MARKS = ("<!-- meco-learnability:start -->", "<!-- meco-learnability:end -->")
-RECIPE_MARKS = ("<!-- meco-recipe:start -->", "<!-- meco-recipe:end -->")
+from meco_envs import ENV_IDS
+from meco_policy.pipeline.confidence import mean_ci95
+from meco_policy.pipeline.configuration_policy import AblateConfig
+from meco_policy.pipeline.episode_metrics import format_table
+from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
+
 # Train-config fields that name a run rather than change its recipe.
 _NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
 _EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "env")
 
 
-def read_metrics(path: Path) -> list[dict]:
-    """Records of a metrics.jsonl file (empty list if missing)."""
-    if not Path(path).is_file():
-        return []
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
-
-
-def plot_loss_curve(metrics_path: Path, png_path: Path) -> Path | None:
-    """Plot every loss component of a metrics.jsonl against step (log y) into a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records = read_metrics(metrics_path)
-    if not records:
-        return None
-    steps = [r["step"] for r in records]
-    keys = sorted(k for k in records[0] if k == "loss" or k.startswith("loss_") or k.startswith("l_"))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for k in keys:
-        vals = [r.get(k) for r in records]
-        if all(v is not None and v > 0 for v in vals):
-            axes[0].plot(steps, vals, label=k, lw=1.5 if k == "loss" else 1.0)
-    axes[0].set_yscale("log")
-    axes[0].set_xlabel("step")
-    axes[0].set_ylabel("loss")
-    axes[0].legend(fontsize=7)
-    for k in ("read_prob", "lr"):
-        if k in records[0]:
-            vals = [r[k] for r in records]
-            top = max(vals) or 1.0
-            axes[1].plot(steps, [v / top for v in vals], label=f"{k} (max {top:.3g})")
-    axes[1].set_xlabel("step")
-    axes[1].set_ylabel("relative value")
-    axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png_path, dpi=110)
-    plt.close(fig)
-    return png_path
-
-
 def run_summary(run_dir: Path) -> dict:
     """Training budget of a run: variant, preset, steps, wall-clock minutes, final loss."""
     run_dir = Path(run_dir)
     cfg = json.loads((run_dir / "train_config.json").read_text()) if (run_dir / "train_config.json").is_file() else {}
-    metrics = read_metrics(run_dir / "metrics.jsonl")
+    metrics = read_metrics(run_dir / METRICS_FILE)
     last = metrics[-1] if metrics else {}
     return {
         "run": run_dir.name, "variant": cfg.get("variant"), "preset": cfg.get("preset"), "env": cfg.get("env"),
@@ -127,8 +81,6 @@ def budget_table(run_dirs: Sequence[Path]) -> str:
 
 def _env_id(task: str, randomized: bool) -> str:
     """The registered env id of a task variant (from the registration table, not a rebuilt name)."""
-    from meco_envs import ENV_IDS
-
     return next(env for env, kw in ENV_IDS.items() if kw == {"task": task, "randomized": randomized})
 
 
@@ -186,11 +138,41 @@ def can_replay_table(docs: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+ABLATION_COLUMNS = (("video_psnr", "PSNR ↑", 2), ("video_ssim", "SSIM ↑", 3),
+                    ("action_mse_x10", "MSE (x10) ↓", 3),
+                    ("sr_clean", "SR clean (%) ↑", 1), ("sr_random", "SR random (%) ↑", 1), ("sr_avg", "SR avg (%) ↑", 1))
+
+
+def ablation_table(runs: Sequence[dict], variants: Sequence[str]) -> str:
+    """Markdown table: one row per variant, mean ± 95% CI over its seeds for every column."""
+    lines = ["| Variant | Seeds | " + " | ".join(c[1] for c in ABLATION_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(ABLATION_COLUMNS)]
+    for v in variants:
+        mine = [r for r in runs if r["variant"] == v]
+        if not mine:
+            continue
+        cells = []
+        for key, _, digits in ABLATION_COLUMNS:
+            m, h = mean_ci95([r[key] for r in mine])
+            # One seed has no interval: show the value alone rather than a misleading "± 0".
+            cells.append(f"{m:.{digits}f}" if len(mine) == 1 else f"{m:.{digits}f} ± {h:.{digits}f}")
+        lines.append(f"| {v} | {len(mine)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def ablation_markdown(cfg: AblateConfig, runs: Sequence[dict]) -> str:
+    """The ablation section: the budget behind the runs, then the table."""
+    budget = (f"Budget per run: {cfg.steps} steps x batch {cfg.batch_size}"
+              + (f", at most {cfg.time_budget_min} min" if cfg.time_budget_min else "")
+              + f"; SR over {cfg.eval_episodes} episodes on {cfg.env} / {cfg.random_env_id()}; "
+              f"video/action metrics on {cfg.windows} held-out windows; ± is the 95% CI over seeds"
+              + (" (one seed: no interval)." if len(cfg.seed_list()) == 1 else "."))
+    return "### Ablation\n\n" + budget + "\n\n" + ablation_table(runs, cfg.variant_list())
+
+
 def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None,
                  can_replay: Sequence[Path] = ()) -> str:
     """The full markdown results section."""
-    from meco_policy.evaluate import format_table
-
     table = collect_eval_results(run_dirs)
     parts = ["### Closed-loop results (generated by `python -m meco_policy.report`)", "", summary_table(table), ""]
     for env, rows in table.items():
@@ -207,8 +189,6 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
                   "poses (`benchmarks/can_replay_parity.py`):", "",
                   can_replay_table([json.loads(Path(p).read_text()) for p in can_replay]), ""]
     if ablation is not None:
-        from meco_policy.ablate import AblateConfig, ablation_markdown
-
         sweep = json.loads(Path(ablation).read_text())
         parts += [ablation_markdown(AblateConfig(**sweep["config"]), sweep["runs"]), ""]
     if depth_probe is not None:
@@ -273,60 +253,3 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
                      f"{res['success_rate']['mean']:.0f} | {res['progress_rate']['mean']:.0f} | "
                      f"{res['corrections']['mean']:.2f} |")
     return "\n".join(lines)
-
-
-def replace_block(text: str, block: str, marks: tuple[str, str] = (START_MARK, END_MARK)) -> str:
-    """Replace the block between `marks` in `text` (append it when the markers are absent)."""
-    start, end = marks
-    body = f"{start}\n{block.rstrip()}\n{end}"
-    if start in text and end in text:
-        head, rest = text.split(start, 1)
-        _, tail = rest.split(end, 1)
-        return head + body + tail
-    return text.rstrip() + "\n\n" + body + "\n"
-
-
-def main(argv: Sequence[str] | None = None) -> str:
-    parser = argparse.ArgumentParser(prog="python -m meco_policy.report", description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", nargs="*", default=(), help="run folders with eval/<env>/results.json")
-    parser.add_argument("--learnability", nargs="*", default=(),
-                        help="JSON files of benchmarks/learnability.py (their table goes in its own README block)")
-    parser.add_argument("--ablation", default=None, help="ablation results.json from meco_policy.ablate")
-    parser.add_argument("--depth-probe", default=None, help="results.json from meco_policy.depth_probe")
-    parser.add_argument("--can-replay", nargs="*", default=(), help="JSON files from benchmarks/can_replay_parity.py")
-    parser.add_argument("--recipe", nargs="*", default=(),
-                        help="run folders for the recipe table, first = the reference row (own README block)")
-    parser.add_argument("--readme", default=None, help="markdown file whose marked block is replaced")
-    parser.add_argument("--out", default=None, help="also write the report to this markdown file")
-    args = parser.parse_args(argv)
-    if not args.runs and not args.learnability and not args.recipe:
-        parser.error("give --runs, --learnability and/or --recipe")
-    report = ""
-    if args.runs:
-        report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe, args.can_replay)
-        print(report)
-        if args.out:
-            Path(args.out).write_text(report + "\n")
-    if args.learnability:
-        ladder = learnability_table([json.loads(Path(p).read_text()) for p in args.learnability])
-        print(ladder)
-    if args.recipe:
-        recipe = recipe_table([Path(r) for r in args.recipe])
-        print(recipe)
-    if args.readme:
-        path = Path(args.readme)
-        text = path.read_text() if path.is_file() else ""
-        if args.runs:
-            text = replace_block(text, report)
-        if args.learnability:
-            text = replace_block(text, ladder, LEARNABILITY_MARKS)
-        if args.recipe:
-            text = replace_block(text, recipe, RECIPE_MARKS)
-        path.write_text(text)
-    return report
-
-
-if __name__ == "__main__":
-    from meco_policy.cli import run_cli
-
-    run_cli("python -m meco_policy.report", main)

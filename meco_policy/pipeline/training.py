@@ -1,50 +1,43 @@
-"""Train MECo-WAM: `python -m meco_policy.train` (single process) or under `torchrun` (DDP).
+"""The training loop of MECo-WAM: data-parallel setup, optimiser and schedule, checkpoints, resume, metrics.
 
-With no arguments this is the embedded default: it collects demonstrations for MecoStackCubes-v0
-if the dataset is missing, trains the video tokenizer if that is missing, encodes every frame once
-(frozen tokenizer latents + geometry-teacher tokens, cached next to the dataset), trains the `tiny`
-preset of the `meco` variant on the CPU and writes a run folder:
-
-    RUN/train_config.json    the TrainConfig of the run
-    RUN/metrics.jsonl        one JSON line per `log_every` steps: losses, read probability, lr, speed
-    RUN/loss_curve.png       loss components against step
-    RUN/checkpoints/step_XXXXXX/  see checkpoint.py;  RUN/checkpoints/latest names the newest
-
-Optimiser (the paper's): AdamW, weight decay 0.01, linear warm-up then cosine decay to 0 over
-`--steps`, global grad-norm clip 1.0, bf16 autocast on CUDA devices that support it (fp32 on CPU).
-`--resume` restores weights, optimizer, scheduler, every rank's RNG states, the read-decay step and
-the sampler position, so a resumed run takes exactly the steps the uninterrupted run would have.
-
-Multi-GPU / multi-node: `torchrun --nproc_per_node N -m meco_policy.train ...` (NCCL on GPU, gloo on
-CPU). `--batch-size` is per process; only rank 0 logs and writes checkpoints.
+`train(cfg)` prepares the run's assets (dataset, tokenizer, frame cache: `run_assets`), builds the model and
+optimiser, and runs the loop on rank 0 and any other torchrun ranks. Optimiser (the paper's): AdamW, weight decay
+0.01, linear warm-up then cosine decay to 0 over `steps`, global grad-norm clip 1.0, bf16 autocast on CUDA devices
+that support it (fp32 on CPU). A resumed run restores weights, optimizer, scheduler, every rank's RNG states, the
+read-decay step and the sampler position, so it takes exactly the steps the uninterrupted run would have.
+The command line is `python -m meco_policy.train` (`meco_policy/train.py`), which documents the run folder.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import os
 import random
-import shutil
 import signal
 import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 import torch.distributed as dist
+from tqdm import tqdm
 
-from meco_policy import checkpoint as ckpt_io
-from meco_policy.configuration_policy import EvalConfig, PolicyConfig, TrainConfig, add_dataclass_args, parse_config
-from meco_policy.data import ShardedSampler, WindowIndex, make_batch, split_episodes, window_index
-from meco_policy.normalization import Normalizer
-from meco_policy.precompute import FrameCache
+from meco_policy.errors import TrainingDiverged
+from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
+from meco_policy.pipeline import checkpoint as ckpt_io
+from meco_policy.pipeline import run_assets
+from meco_policy.pipeline.atomic import atomic_write_json
+from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig
+from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
+from meco_policy.pipeline.frame_cache import CacheError, FrameCache, file_hash
+from meco_policy.pipeline.loss_curve import plot_loss_curve
+from meco_policy.pipeline.metrics_log import METRICS_FILE, MetricsLog
+from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.windows import ShardedSampler, WindowIndex, make_batch, split_episodes, window_index
 
-METRICS_FILE = "metrics.jsonl"
 CURVE_FILE = "loss_curve.png"
 TRAIN_CONFIG_FILE = "train_config.json"
 
@@ -162,40 +155,6 @@ def _unpack_rng(state: dict) -> dict:
     return out
 
 
-# ------------------------------------------------------------------------------------------ metrics
-def _intact_lines(path: Path) -> list[str]:
-    """The lines of metrics file `path` that parse as a JSON record with a step; a line torn by a kill
-    mid-write (or otherwise damaged) is dropped with a warning."""
-    keep, torn = [], 0
-    for ln in path.read_text().splitlines():
-        try:
-            record = json.loads(ln) if ln.strip() else None
-        except json.JSONDecodeError:
-            record = None
-            torn += 1
-        if isinstance(record, dict) and isinstance(record.get("step"), int):
-            keep.append(ln)
-    if torn:
-        warnings.warn(f"{path}: dropped {torn} torn line(s)", ckpt_io.CheckpointWarning, stacklevel=3)
-    return keep
-
-
-class MetricsLog:
-    """Append-only JSONL metrics (rank 0); on resume, lines past the resumed step (and torn lines) are dropped."""
-
-    def __init__(self, path: Path, resume_step: int | None) -> None:
-        self.path = path
-        if resume_step is not None and path.is_file():
-            keep = [ln for ln in _intact_lines(path) if json.loads(ln)["step"] <= resume_step]
-            ckpt_io.atomic_write_bytes(path, ("\n".join(keep) + "\n" if keep else "").encode())
-        elif resume_step is None and path.is_file():
-            path.unlink()
-
-    def write(self, record: dict) -> None:
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
-
-
 # ------------------------------------------------------------------------------------------ the loop
 @dataclass(frozen=True)
 class TrainResult:
@@ -292,8 +251,6 @@ def _save(s: _Session, step: int, elapsed_s: float) -> Path:
     Raises:
         TrainingDiverged: the weights hold NaN/inf (identical on every rank, so every rank raises).
     """
-    from meco_policy.errors import TrainingDiverged
-
     bad = ckpt_io.non_finite_tensors(s.model.state_dict())
     if bad:
         raise TrainingDiverged(f"training diverged by step {step}: {len(bad)} weight tensors hold NaN or inf "
@@ -320,8 +277,6 @@ def _save(s: _Session, step: int, elapsed_s: float) -> Path:
 
 def _check_finite(s: _Session, step: int, loss: torch.Tensor, grad_norm: torch.Tensor) -> None:
     """Raise `TrainingDiverged` on every rank if any rank's loss or gradient norm at `step` is NaN/inf."""
-    from meco_policy.errors import TrainingDiverged
-
     loss_f, grad_f = float(loss.detach()), float(grad_norm)
     if _agree(not (math.isfinite(loss_f) and math.isfinite(grad_f)), s.info):
         raise TrainingDiverged(
@@ -331,8 +286,6 @@ def _check_finite(s: _Session, step: int, loss: torch.Tensor, grad_norm: torch.T
 
 
 def _run_loop(s: _Session, quiet: bool) -> TrainResult:
-    from tqdm import tqdm
-
     cfg, info = s.cfg, s.info
     metrics = MetricsLog(s.run_dir / METRICS_FILE, s.start_step if cfg.resume else None) if info.is_main else None
     bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True)
@@ -378,8 +331,6 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
         path = ckpt_io.resolve_checkpoint(s.run_dir)
     elapsed = s.elapsed_s + time.monotonic() - t_start
     if info.is_main:
-        from meco_policy.report import plot_loss_curve
-
         plot_loss_curve(s.run_dir / METRICS_FILE, s.run_dir / CURVE_FILE)
     return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed,
                        s.ema.module if s.ema is not None else s.model, interrupted)
@@ -390,7 +341,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
 class TrainingAssets:
     """Data-side objects shared by all ranks: the frame cache, splits, stats and encoder files."""
 
-    model_config: "MecoConfig"
+    model_config: MecoConfig
     cache: FrameCache
     normalizer: Normalizer
     train_episodes: list[int]
@@ -409,15 +360,11 @@ class TrainingAssets:
 
     def extra_files(self) -> dict[str, Path]:
         """The frozen tokenizer's files, copied into every checkpoint so it is self-contained."""
-        from meco_policy.precompute import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
-
         return {name: self.tokenizer_dir / name for name in (TOKENIZER_FILE, TOKENIZER_CONFIG_FILE)}
 
 
-def model_config_for(cfg: TrainConfig) -> "MecoConfig":
+def model_config_for(cfg: TrainConfig) -> MecoConfig:
     """The model config of a run: preset + variant + overrides; S_decay defaults to half the steps."""
-    from meco_policy.configuration_meco import MecoConfig
-
     overrides = cfg.overrides
     if not any(k == "read" or k.startswith("read.") for k in overrides):
         overrides["read.decay_steps"] = max(1, cfg.steps // 2)  # the paper's "first half of training"
@@ -426,23 +373,21 @@ def model_config_for(cfg: TrainConfig) -> "MecoConfig":
 
 def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> TrainingAssets:
     """Dataset, tokenizer and frame cache, built on rank 0 when missing and loaded on every rank."""
-    from meco_policy import precompute
-
     model_cfg = model_config_for(cfg)
     source = Path(cfg.dataset_dir())
-    dataset = precompute.episode_dir(source)  # a LeRobot v3 dataset trains from its converted copy
+    dataset = run_assets.episode_dir(source)  # a LeRobot v3 dataset trains from its converted copy
     camera = PolicyConfig().camera
     if info.is_main:
-        precompute.ensure_dataset(source, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
-        precompute.check_teacher_input(dataset, model_cfg, camera)  # before the tokenizer is trained
-        precompute.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
+        run_assets.ensure_dataset(source, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
+        run_assets.check_teacher_input(dataset, model_cfg, camera)  # before the tokenizer is trained
+        run_assets.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
-        precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
+        run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
     _barrier(info)
-    tok_dir = precompute.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
-    cache = precompute.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
+    tok_dir = run_assets.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
+    cache = run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
     if model_cfg.loss.state > 0 and cache.cube_targets.shape[1] == 0:
-        raise precompute.CacheError(
+        raise CacheError(
             f"{dataset}: the state head (loss.state > 0) needs obs/environment_state, which some episodes lack; "
             "re-collect with `python -m meco_envs.collect` or set loss.state to 0")
     train_eps, held_eps = split_episodes(cache.num_episodes, cfg.holdout_episodes, cfg.seed)
@@ -450,13 +395,11 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
                            for e in train_eps])
     normalizer = Normalizer.fit(cache.agent_pos[rows].numpy(), cache.action[rows].numpy())
     return TrainingAssets(model_cfg, cache, normalizer, train_eps, held_eps, tok_dir,
-                          precompute.file_hash(tok_dir / precompute.TOKENIZER_FILE), camera)
+                          file_hash(tok_dir / TOKENIZER_FILE), camera)
 
 
 def checkpoint_config(assets: TrainingAssets, cfg: TrainConfig, step: int) -> dict:
     """config.json of a checkpoint: enough to rebuild the model, tokenizer and policy."""
-    from meco_policy.precompute import TOKENIZER_FILE
-
     return {
         "model": assets.model_config.to_dict(),
         "policy": dataclasses.asdict(PolicyConfig(camera=assets.camera)),
@@ -467,7 +410,7 @@ def checkpoint_config(assets: TrainingAssets, cfg: TrainConfig, step: int) -> di
     }
 
 
-def model_step(model: torch.nn.Module, batch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
+def model_step(model: torch.nn.Module, batch: TrainBatch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
     """One forward pass: the total loss and the scalars to log (loss components, read probability)."""
     out = model(batch, step)
     return out.loss, {k: float(v) for k, v in out.components.items()}
@@ -483,8 +426,6 @@ def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
 
 
 def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
-    from meco_policy.modeling_meco import MecoWAM
-
     run_dir = Path(cfg.out_dir())
     if info.is_main:  # what a kill during a checkpoint write leaves behind
         for stale in ckpt_io.remove_stale_temporaries(run_dir):
@@ -536,7 +477,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
             find_unused_parameters=True)  # e.g. the read-edge path is idle on steps with gamma_s = 0
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        ckpt_io.atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
+        atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
     return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, sampler, train_index,
                     start_step, elapsed, ema)
 
@@ -552,49 +493,3 @@ def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
         print(f"{why}: {result.steps_done} steps in {result.elapsed_s / 60:.1f} min, "
               f"loss {result.final_loss:.4f}, checkpoint {result.checkpoint}")
     return result
-
-
-def _check_cli_paths(parser: argparse.ArgumentParser, cfg: TrainConfig, episodes_given: bool) -> None:
-    """Refuse (one error line, exit 2) an explicit --episodes the existing dataset cannot serve, and an --out
-    that cannot be created or written, before any collection, caching or training starts."""
-    from meco_envs.dataset import list_episodes
-    from meco_policy.configuration_policy import exit_with_error
-
-    dataset = Path(cfg.dataset_dir())
-    if episodes_given and dataset.is_dir():
-        present = len(list_episodes(dataset))
-        if 0 < present < cfg.episodes:
-            exit_with_error(parser, f"--episodes {cfg.episodes}: {dataset} holds only {present} episodes; top it "
-                            f"up with `python -m meco_envs.collect --env {cfg.env} --out {dataset} --episodes "
-                            f"{cfg.episodes} --resume` or pass --episodes {present}")
-    out = Path(cfg.out_dir())
-    existing = next(p for p in (out, *out.absolute().parents) if p.exists())  # nothing is created here
-    if not existing.is_dir():
-        exit_with_error(parser, f"--out {out}: cannot create it, {existing} is not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        exit_with_error(parser, f"--out {out}: {existing} is not writable")
-
-
-def main(argv: Sequence[str] | None = None) -> TrainResult:
-    parser = argparse.ArgumentParser(prog="python -m meco_policy.train", description=__doc__.split("\n")[0])
-    add_dataclass_args(parser, TrainConfig)
-    cfg = parse_config(parser, TrainConfig, argv)  # a bad value: one `prog: error:` line, exit 2
-    episodes_given = parser.parse_args(argv, namespace=argparse.Namespace(episodes=None)).episodes is not None
-    _check_cli_paths(parser, cfg, episodes_given)
-    try:
-        result = train(cfg)
-    finally:
-        if dist.is_initialized():
-            dist.destroy_process_group()
-    if cfg.eval_episodes > 0 and not result.interrupted and int(os.environ.get("RANK", "0")) == 0:
-        from meco_policy.evaluate import evaluate
-
-        evaluate(EvalConfig(ckpt=str(result.run_dir), env=cfg.env, episodes=cfg.eval_episodes,
-                            workers=max(1, min(2, os.cpu_count() or 1))))
-    return result
-
-
-if __name__ == "__main__":
-    from meco_policy.cli import run_cli
-
-    run_cli("python -m meco_policy.train", main)

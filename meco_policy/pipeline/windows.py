@@ -17,8 +17,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from meco_policy.normalization import Normalizer
-from meco_policy.precompute import FrameCache
+from meco_policy.errors import ConfigError
+from meco_policy.model.modeling_meco import TrainBatch
+from meco_policy.pipeline.frame_cache import FrameCache
+from meco_policy.pipeline.normalization import Normalizer
 
 
 @dataclass(frozen=True)
@@ -112,10 +114,8 @@ def make_batch(
     keyframe_offsets: Sequence[int],
     horizon: int,
     device: torch.device | str = "cpu",
-):
+) -> TrainBatch:
     """`window_tensors` packed into the model's `TrainBatch`, on `device`."""
-    from meco_policy.modeling_meco import TrainBatch
-
     fields = window_tensors(cache, index, rows, normalizer, keyframe_offsets, horizon)
     return TrainBatch(**{k: v.to(device) for k, v in fields.items()})
 
@@ -162,7 +162,7 @@ class ShardedSampler:
 
     def load_state_dict(self, state: dict) -> None:
         if state["num_items"] != self.num_items or state["world_size"] != self.world_size:
-            raise ValueError(
+            raise ConfigError(
                 f"sampler state: saved for {state['num_items']} windows x {state['world_size']} ranks, "
                 f"now {self.num_items} x {self.world_size}; cannot continue the same data order")
         self.epoch, self.cursor = int(state["epoch"]), int(state["cursor"])

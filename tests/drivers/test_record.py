@@ -243,7 +243,7 @@ def test_a_policy_trained_on_recorded_episodes_loads(recorded, tmp_path):
     from _policy_fixtures import small_train_config
 
     import meco_policy
-    from meco_policy.train import train
+    from meco_policy.pipeline.training import train
 
     cfg, _ = recorded
     config = small_train_config(cfg.out, tmp_path / "run", variant="fastwam", steps=4, ckpt_every=4,

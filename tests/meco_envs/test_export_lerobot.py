@@ -100,11 +100,12 @@ def test_missing_extra_names_the_install(monkeypatch) -> None:
 
 
 def test_training_takes_a_lerobot_dataset_without_depth(exported: Path) -> None:
-    from meco_policy import precompute
-    from meco_policy.configuration_meco import MecoConfig
+    from meco_policy.model.configuration_meco import MecoConfig
+    from meco_policy.pipeline import run_assets
+    from meco_policy.pipeline.frame_cache import CacheError
 
-    episodes = precompute.ensure_dataset(exported, "MecoStackCubes-v0", 2, 0, quiet=True)
-    assert episodes == precompute.episode_dir(exported) == ex.converted_folder(exported)
-    assert precompute.check_teacher_input(episodes, MecoConfig.create("tiny", "fastwam"), "front") is False
-    with pytest.raises(precompute.CacheError, match="--variant fastwam"):
-        precompute.check_teacher_input(episodes, MecoConfig.create("tiny", "meco"), "front")
+    episodes = run_assets.ensure_dataset(exported, "MecoStackCubes-v0", 2, 0, quiet=True)
+    assert episodes == run_assets.episode_dir(exported) == ex.converted_folder(exported)
+    assert run_assets.check_teacher_input(episodes, MecoConfig.create("tiny", "fastwam"), "front") is False
+    with pytest.raises(CacheError, match="--variant fastwam"):
+        run_assets.check_teacher_input(episodes, MecoConfig.create("tiny", "meco"), "front")

@@ -68,7 +68,7 @@ def small_train_config(dataset: Path, out: Path, **kw):
     """A TrainConfig for tests: small model, few steps, 1 thread."""
     import json
 
-    from meco_policy.configuration_policy import TrainConfig
+    from meco_policy.pipeline.configuration_policy import TrainConfig
 
     base = dict(dataset=str(dataset), out=str(out), steps=8, batch_size=4, log_every=2, ckpt_every=4,
                 keep_checkpoints=5, tokenizer_steps=4, num_threads=1, warmup_steps=2,

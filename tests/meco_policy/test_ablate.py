@@ -6,7 +6,10 @@ import pytest
 import torch
 
 from _policy_fixtures import SMALL_MODEL, write_synthetic_dataset
-from meco_policy.ablate import AblateConfig, ablate, mean_ci95, psnr, ssim
+from meco_policy.pipeline.ablation import ablate
+from meco_policy.pipeline.confidence import mean_ci95
+from meco_policy.pipeline.configuration_policy import AblateConfig
+from meco_policy.pipeline.image_metrics import psnr, ssim
 
 
 def test_psnr_ssim_and_ci_against_hand_values():

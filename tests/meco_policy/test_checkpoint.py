@@ -4,7 +4,7 @@ import json
 import pytest
 import torch
 
-from meco_policy.checkpoint import (
+from meco_policy.pipeline.checkpoint import (
     CheckpointCorrupt, CheckpointMismatch, CheckpointNotFound, load_checkpoint, load_weights_strict,
     prune_checkpoints, resolve_checkpoint, save_checkpoint, set_latest,
 )
@@ -109,7 +109,7 @@ def test_prune_keeps_newest_and_latest(tmp_path):
 def test_non_finite_weights_are_refused_on_save_and_on_load(tmp_path):
     from safetensors.torch import save_file
 
-    from meco_policy.checkpoint import MANIFEST_FILE, NonFiniteWeights, _sha256
+    from meco_policy.pipeline.checkpoint import MANIFEST_FILE, NonFiniteWeights, _sha256
 
     net = _net()
     with torch.no_grad():

@@ -2,8 +2,8 @@
 
 import pytest
 
-from meco_policy.configuration_meco import PRESETS, VARIANT_FLAGS, VARIANTS, MecoConfig
 from meco_policy.errors import ConfigError
+from meco_policy.model.configuration_meco import PRESETS, VARIANT_FLAGS, VARIANTS, MecoConfig
 
 
 @pytest.mark.parametrize("preset", PRESETS)

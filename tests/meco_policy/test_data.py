@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from _policy_fixtures import TASK, write_synthetic_dataset
-from meco_policy.data import ShardedSampler, split_episodes, window_index, window_tensors
-from meco_policy.normalization import Normalizer
-from meco_policy.precompute import get_or_build_cache
+from meco_policy.pipeline.frame_cache import get_or_build_cache
+from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.windows import ShardedSampler, split_episodes, window_index, window_tensors
 
 
 def _encode(frames):

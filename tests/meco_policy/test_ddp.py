@@ -21,7 +21,7 @@ def _worker(rank: int, world: int, port: int, dataset: str, out: str, weights: s
                       LOCAL_RANK=str(rank), LOCAL_WORLD_SIZE=str(world))
     import torch.distributed as dist
 
-    from meco_policy.train import train
+    from meco_policy.pipeline.training import train
 
     try:
         result = train(small_train_config(dataset, out, steps=4, ckpt_every=4), quiet=True)
@@ -32,8 +32,8 @@ def _worker(rank: int, world: int, port: int, dataset: str, out: str, weights: s
 
 @pytest.mark.timeout(180)
 def test_two_rank_gloo_training_keeps_weights_identical(tmp_path):
-    from meco_policy.checkpoint import load_checkpoint
-    from meco_policy.train import train
+    from meco_policy.pipeline.checkpoint import load_checkpoint
+    from meco_policy.pipeline.training import train
 
     dataset = write_synthetic_dataset(tmp_path / "ds", episodes=4, length=40)
     # Build dataset assets (tokenizer, cache) once in this process; both ranks then just load them.

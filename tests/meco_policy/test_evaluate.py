@@ -4,8 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from meco_policy.configuration_policy import EvalConfig, PolicyConfig
-from meco_policy.evaluate import EpisodeResult, aggregate, evaluate, format_table, run_rollouts, write_video
+from meco_policy.pipeline.configuration_policy import EvalConfig, PolicyConfig
+from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate, format_table
+from meco_policy.pipeline.evaluation import evaluate, run_rollouts, write_video
 
 
 def _eps():
@@ -79,7 +80,7 @@ def test_evaluate_cli_on_a_trained_checkpoint_writes_the_four_metrics(tmp_path):
     from _policy_fixtures import small_train_config, write_synthetic_dataset
 
     from meco_policy.evaluate import main
-    from meco_policy.train import train
+    from meco_policy.pipeline.training import train
 
     dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=40)
     run = train(small_train_config(dataset, tmp_path / "run", steps=4), quiet=True).run_dir

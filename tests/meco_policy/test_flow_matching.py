@@ -2,8 +2,8 @@
 
 import torch
 
-from meco_policy.configuration_meco import FlowMatchingConfig
-from meco_policy.flow_matching import FlowMatching, shift_time
+from meco_policy.model.configuration_meco import FlowMatchingConfig
+from meco_policy.model.flow_matching import FlowMatching, shift_time
 
 
 def test_interpolation_and_target_follow_the_paper():

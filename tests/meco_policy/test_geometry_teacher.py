@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch import nn
 
-from meco_policy.configuration_meco import MecoConfig, TeacherConfig
 from meco_policy.errors import ShapeError, TeacherUnavailableError
-from meco_policy.geometry_teacher import (
+from meco_policy.model.configuration_meco import MecoConfig, TeacherConfig
+from meco_policy.model.geometry_teacher import (
     SimGeometryTeacher, TeacherFrames, VGGTTeacher, backproject_to_world, build_teacher,
 )
 

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from meco_policy.configuration_meco import LanguageConfig
 from meco_policy.errors import ShapeError
-from meco_policy.language import LanguageEncoder, WordHashTokenizer
+from meco_policy.model.configuration_meco import LanguageConfig
+from meco_policy.model.language import LanguageEncoder, WordHashTokenizer
 
 
 def test_tokenizer_is_deterministic_case_insensitive_and_padded():

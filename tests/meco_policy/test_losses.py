@@ -5,8 +5,8 @@ import math
 import pytest
 import torch
 
-from meco_policy.configuration_meco import DistillConfig, LossWeights
-from meco_policy.losses import (
+from meco_policy.model.configuration_meco import DistillConfig, LossWeights
+from meco_policy.model.losses import (
     RelationalDistillation, action_aware_weights, four_d_loss, geo_loss, normalize_relations, pair_valid_mask,
     pair_weights, relation_change, relation_matrix, tem_loss, token_relevance, total_loss,
 )

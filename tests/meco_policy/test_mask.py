@@ -7,9 +7,9 @@ import sys
 import pytest
 import torch
 
-from meco_policy.configuration_meco import MecoConfig
-from meco_policy.mask import slot_mask, token_mask
-from meco_policy.slots import build_layout
+from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.mask import slot_mask, token_mask
+from meco_policy.model.slots import build_layout
 
 SLOTS = ["f0", "f1", "f2", "fh", "a0", "a1", "a2", "ah", "g0", "g1", "g2", "gh"]
 # Expected table for read edge on, future-4D reads on ('r' cells flip with the read edge).

@@ -5,9 +5,10 @@ import time
 import pytest
 import torch
 
-from meco_policy.configuration_meco import MecoConfig
 from meco_policy.errors import ShapeError
-from meco_policy.modeling_meco import MecoWAM, NetworkInputs, TrainBatch, build_model
+from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.modeling_meco import MecoWAM, TrainBatch, build_model
+from meco_policy.model.network import NetworkInputs
 
 B = 2
 
@@ -162,7 +163,7 @@ def test_cached_and_uncached_chunks_agree_and_accept_latent_maps(meco):
                                         generator=torch.Generator().manual_seed(1))
     assert cached.shape == (B, 32, 7)
     torch.testing.assert_close(cached, uncached, rtol=1e-4, atol=1e-4)
-    from meco_policy.tokenizer import unpatchify
+    from meco_policy.model.tokenizer import unpatchify
 
     latent_map = unpatchify(frame, meco.config.slots.patch_size, meco.config.latent_shape)
     again = deployed.predict_actions(latent_map, x.state, x.instruction_ids, num_steps=10,
@@ -270,7 +271,7 @@ def test_overfits_one_batch():
 
 
 def test_traced_sampler_gives_the_eager_chunk_and_keeps_one_graph_per_shape(meco):
-    from meco_policy.traced_sampler import TracedActionSampler
+    from meco_policy.model.traced_sampler import TracedActionSampler
 
     deployed = meco.deploy()
     x = _inputs(meco)

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from meco_policy.configuration_meco import TransformerConfig
 from meco_policy.errors import ShapeError
-from meco_policy.mot import MixtureOfTransformers, sinusoidal_embedding
+from meco_policy.model.configuration_meco import TransformerConfig
+from meco_policy.model.mot import MixtureOfTransformers, sinusoidal_embedding
 
 CFG = TransformerConfig(num_layers=2, num_heads=2, head_dim=8, video_width=16, action_width=12, geo_width=8,
                         cond_dim=10, time_freq_dim=8)

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from meco_policy.checkpoint import CheckpointError
-from meco_policy.normalization import STD_FLOOR, Normalizer
+from meco_policy.pipeline.checkpoint import CheckpointError
+from meco_policy.pipeline.normalization import STD_FLOOR, Normalizer
 
 
 def _fit(seed=0):

@@ -7,9 +7,9 @@ import torch
 import meco_envs  # noqa: F401  (registers the env ids)
 from _policy_fixtures import small_train_config, write_synthetic_dataset
 from meco_policy import load_policy
-from meco_policy.checkpoint import CheckpointCorrupt, CheckpointNotFound, resolve_checkpoint
 from meco_policy.errors import ShapeError
-from meco_policy.train import train
+from meco_policy.pipeline.checkpoint import CheckpointCorrupt, CheckpointNotFound, resolve_checkpoint
+from meco_policy.pipeline.training import train
 
 
 @pytest.fixture(scope="module")

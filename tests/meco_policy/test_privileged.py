@@ -5,7 +5,7 @@ import pytest
 
 from meco_envs.dataset import LowDimEpisode
 from meco_envs.tasks import stack_instruction
-from meco_policy.privileged import PrivilegedConfig, privileged_features, role_order, train_privileged
+from meco_policy.pipeline.privileged import PrivilegedConfig, privileged_features, role_order, train_privileged
 
 
 def _state(xyz: list[list[float]]) -> np.ndarray:
@@ -72,7 +72,7 @@ def test_temporal_ensemble_averages_the_chunks_predicted_for_this_step() -> None
             steps = torch.arange(3, dtype=torch.float32)[None, :, None]  # (1, 3, 1)
             return (10.0 * self.calls + steps).expand(feats.shape[0], 3, 7)
 
-    from meco_policy.privileged import PrivilegedPolicy
+    from meco_policy.pipeline.privileged import PrivilegedPolicy
 
     obs = {"agent_pos": np.zeros(7, np.float32), "environment_state": _state([[0.3, 0, 0.02]] * 3),
            "task": stack_instruction((1, 0, 2))}

@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from meco_policy.configuration_meco import ReadScheduleConfig
 from meco_policy.errors import ConfigError
-from meco_policy.read_schedule import read_prob, sample_read_edge
+from meco_policy.model.configuration_meco import ReadScheduleConfig
+from meco_policy.model.read_schedule import read_prob, sample_read_edge
 
 CFG = ReadScheduleConfig(p_start=1.0, p_end=0.0, decay_steps=1000)
 

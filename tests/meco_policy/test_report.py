@@ -1,7 +1,8 @@
 """Report pieces that need no trained run: the CAN-path table and the README block replacement."""
 import json
 
-from meco_policy.report import END_MARK, START_MARK, can_path_table, replace_block
+from meco_policy.pipeline.report_tables import can_path_table
+from meco_policy.report import END_MARK, START_MARK, replace_block
 
 
 def _write(path, doc):
@@ -40,7 +41,7 @@ def test_replace_block_keeps_the_text_around_the_markers():
 
 
 def test_can_replay_table_has_one_row_per_replay_file_with_the_gap():
-    from meco_policy.report import can_replay_table
+    from meco_policy.pipeline.report_tables import can_replay_table
 
     doc = {"env_id": "MecoStackCubes-v0", "gym_success_rate": 100.0, "can_success_rate": 75.0,
            "episodes": [{"can_end": "task success"}] * 3 + [{"can_end": "max-seconds"}]}
@@ -66,7 +67,7 @@ def _fake_run(root, name, overrides, sr, ensemble=None, lr=1e-3):
 
 
 def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
-    from meco_policy.report import recipe_table
+    from meco_policy.pipeline.report_tables import recipe_table
 
     base = _fake_run(tmp_path, "a", {}, sr=2)
     head = _fake_run(tmp_path, "b", {"loss.state": 1.0}, sr=5)

@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from meco_policy.errors import ShapeError
-from meco_policy.modeling_meco import TrainBatch, build_model
-from meco_policy.state_targets import CUBE_FEATURE_DIM, cube_features, state_head_targets
+from meco_policy.model.modeling_meco import TrainBatch, build_model
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM, cube_features, state_head_targets
 
 SMALL = {"transformer.num_layers": 2, "transformer.num_heads": 2, "transformer.head_dim": 8,
          "transformer.video_width": 32, "transformer.action_width": 32, "transformer.geo_width": 16,
@@ -51,7 +51,7 @@ def test_state_head_reads_only_the_current_frame() -> None:
 
 
 def _inputs_from(model, video: torch.Tensor):
-    from meco_policy.modeling_meco import NetworkInputs
+    from meco_policy.model.network import NetworkInputs
 
     b, config = video.shape[0], model.config
     g = torch.Generator().manual_seed(3)

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from meco_policy.configuration_meco import TokenizerConfig
 from meco_policy.errors import CheckpointError, ShapeError
-from meco_policy.tokenizer import ConvAutoencoderTokenizer, patchify, train_tokenizer, unpatchify
+from meco_policy.model.configuration_meco import TokenizerConfig
+from meco_policy.model.tokenizer import ConvAutoencoderTokenizer, patchify, train_tokenizer, unpatchify
 
 SMALL = TokenizerConfig(image_hw=(32, 32), latent_channels=4, hidden_channels=(8, 16))
 
@@ -73,7 +73,7 @@ def test_training_lowers_error_standardises_latents_and_freezes(tmp_path, one_th
 
 
 def test_foreground_mask_marks_what_moves_against_the_median_frame():
-    from meco_policy.tokenizer import _median_frame, foreground_mask, frames_to_tensor
+    from meco_policy.model.tokenizer import _median_frame, foreground_mask, frames_to_tensor
 
     frames = _frames(24)
     background = _median_frame(torch.as_tensor(frames))
@@ -85,7 +85,7 @@ def test_foreground_mask_marks_what_moves_against_the_median_frame():
 
 
 def test_pixels_tokenizer_is_a_lossless_latent_of_the_pooled_frame(tmp_path):
-    from meco_policy.tokenizer import load_tokenizer
+    from meco_policy.model.tokenizer import load_tokenizer
 
     cfg = TokenizerConfig(kind="pixels", image_hw=(32, 32), latent_channels=12, hidden_channels=(8, 16),
                           pixel_factor=2)  # downsample 4: pool 2, then 2x2 blocks -> (12, 8, 8)

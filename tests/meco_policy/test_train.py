@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from _policy_fixtures import small_train_config, write_synthetic_dataset
-from meco_policy.checkpoint import CheckpointMismatch, load_checkpoint, set_latest
-from meco_policy.train import lr_factor, main, train
+from meco_policy.pipeline.checkpoint import CheckpointMismatch, load_checkpoint, set_latest
+from meco_policy.pipeline.training import lr_factor, train
+from meco_policy.train import main
 
 
 @pytest.fixture(scope="module")
@@ -127,7 +128,7 @@ def test_sigterm_checkpoints_and_exits_cleanly(dataset, tmp_path):
 
 def test_a_non_finite_loss_ends_the_run_naming_the_step_and_keeps_the_last_good_checkpoint(
         dataset, tmp_path, monkeypatch, capsys):
-    from meco_policy import train as train_mod
+    from meco_policy.pipeline import training as train_mod
     from meco_policy.cli import run_cli
     from meco_policy.errors import TrainingDiverged
 
@@ -155,7 +156,7 @@ def test_a_non_finite_loss_ends_the_run_naming_the_step_and_keeps_the_last_good_
 
 
 def test_non_finite_weights_are_never_checkpointed(dataset, tmp_path, monkeypatch):
-    from meco_policy import train as train_mod
+    from meco_policy.pipeline import training as train_mod
     from meco_policy.errors import TrainingDiverged
 
     real_step = torch.optim.AdamW.step
@@ -183,7 +184,7 @@ def _tree_digest(folder):
 
 
 def test_resume_after_a_kill_during_the_first_checkpoint_write(dataset, tmp_path):
-    from meco_policy.checkpoint import CheckpointWarning
+    from meco_policy.pipeline.checkpoint import CheckpointWarning
 
     straight = train(small_train_config(dataset, tmp_path / "a", steps=4, ckpt_every=4), quiet=True)
     run = tmp_path / "b"
@@ -209,7 +210,7 @@ def test_resume_after_a_kill_during_the_first_checkpoint_write(dataset, tmp_path
 
 
 def test_resume_falls_back_past_a_corrupt_latest_and_tolerates_a_torn_metrics_line(dataset, tmp_path):
-    from meco_policy.checkpoint import CheckpointWarning
+    from meco_policy.pipeline.checkpoint import CheckpointWarning
 
     straight = train(small_train_config(dataset, tmp_path / "a"), quiet=True)  # checkpoints at 4 and 8
     run = tmp_path / "b"
@@ -257,8 +258,8 @@ def test_kill_9_at_a_random_moment_then_resume_finishes_and_keeps_complete_check
     import sys
     import time
 
-    from meco_policy.checkpoint import list_checkpoints, verify_checkpoint
     from meco_policy.errors import CheckpointError
+    from meco_policy.pipeline.checkpoint import list_checkpoints, verify_checkpoint
 
     kw = KILL_RUN
     cfg = small_train_config(dataset, tmp_path / "run", **kw)

@@ -1,0 +1,32 @@
+"""The paper's ablation: train every variant on the same data and budget over seeds, then measure.
+
+    python -m meco_policy.ablate --variants fastwam,+4d,+read,+geo,+tem,full-uniform,meco --seeds 0,1,2 \
+        --steps 3000 --time-budget-min 20 --episodes 20 --out runs/ablation
+
+Per (variant, seed) run, on the same dataset and training budget:
+    video PSNR / SSIM  of the predicted future keyframes f1, f2, fh, decoded by the frozen tokenizer,
+                       against the recorded frames of held-out windows;
+    action MSE (x10)   of the predicted 32-step chunk against the demonstrated one, in normalised
+                       units, on held-out windows (the paper's "MSE (x10)" column);
+    SR clean / random  closed-loop success on the clean env and its randomized twin.
+The table reports mean ± 95% confidence half-width (Student t over seeds). Everything is written to
+`<out>/ablation.json` (per-run values too) and `<out>/ablation.md`.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Sequence
+
+from meco_policy.cli import add_dataclass_args, from_namespace, run_cli
+from meco_policy.pipeline.ablation import ablate
+from meco_policy.pipeline.configuration_policy import AblateConfig
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m meco_policy.ablate", description=__doc__.split("\n")[0])
+    add_dataclass_args(parser, AblateConfig)
+    return ablate(from_namespace(AblateConfig, parser.parse_args(argv)), quiet=False)
+
+
+if __name__ == "__main__":
+    run_cli("python -m meco_policy.ablate", main)

@@ -1,0 +1,109 @@
+"""How a run's inputs are found or built: the dataset (collected or converted), the tokenizer and the frame cache.
+
+Everything here is idempotent: a dataset with episodes, a trained tokenizer or a cache with the right key is
+reused, so rank 0 of a training job builds what is missing and every rank then loads the same files.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from meco_envs.collect import CollectConfig, collect
+from meco_envs.dataset import episode_info, list_episodes, read_episode
+from meco_envs.export_lerobot import converted_folder, ensure_converted, is_lerobot_dataset
+from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.tokenizer import train_tokenizer
+from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE, make_encoders
+from meco_policy.pipeline.frame_cache import CACHE_DIR, CacheError, FrameCache, file_hash, get_or_build_cache
+
+TOKENIZER_MAX_FRAMES = 8000  # frames sampled for tokenizer training (bounds memory: 8000 x 96 x 96 x 3 B = 221 MB)
+
+
+def tokenizer_dir(dataset_dir: Path, model_cfg: MecoConfig, steps: int) -> Path:
+    """Where the dataset's tokenizer for this tokenizer config and training length lives."""
+    ident = json.dumps({"tokenizer": model_cfg.to_dict()["tokenizer"], "steps": steps}, sort_keys=True)
+    return Path(dataset_dir) / CACHE_DIR / f"tokenizer-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
+
+
+def episode_dir(dataset_dir: Path) -> Path:
+    """The episode folder training reads: `dataset_dir`, or for a LeRobot v3 dataset its converted copy."""
+    return converted_folder(dataset_dir) if is_lerobot_dataset(dataset_dir) else Path(dataset_dir)
+
+
+def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, quiet: bool = False) -> Path:
+    """Collect `episodes` expert demonstrations of `env_id` into `dataset_dir` unless it has episodes.
+
+    A LeRobot v3 dataset (``meta/info.json``) is converted once into `episode_dir` instead.
+    Returns the episode folder.
+    """
+    if is_lerobot_dataset(dataset_dir):
+        return ensure_converted(dataset_dir, quiet=quiet)
+    if Path(dataset_dir).is_dir() and list_episodes(dataset_dir):
+        return Path(dataset_dir)
+    if not quiet:
+        print(f"collecting {episodes} demonstrations of {env_id} into {dataset_dir}")
+    workers = max(1, min(2, os.cpu_count() or 1))
+    collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(dataset_dir), seed=seed, workers=workers))
+    return Path(dataset_dir)
+
+
+def _sample_frames(dataset_dir: Path, camera: str, max_frames: int, seed: int) -> np.ndarray:
+    files = list_episodes(dataset_dir)
+    lengths = [episode_info(p).length for p in files]
+    stride = max(1, int(np.ceil(sum(lengths) / max_frames)))
+    offset = int(np.random.default_rng(seed).integers(stride))
+    frames = [read_episode(p, ("pixels",), camera, steps=slice(offset, None, stride))["pixels"] for p in files]
+    return np.concatenate(frames)
+
+
+def ensure_tokenizer(dataset_dir: Path, model_cfg: MecoConfig, camera: str, steps: int, seed: int, batch_size: int = 16,
+                     quiet: bool = False) -> Path:
+    """Train and save the dataset's video tokenizer unless it exists; returns its folder."""
+    folder = tokenizer_dir(dataset_dir, model_cfg, steps)
+    if (folder / TOKENIZER_FILE).is_file() and (folder / TOKENIZER_CONFIG_FILE).is_file():
+        return folder
+    frames = _sample_frames(Path(dataset_dir), camera, TOKENIZER_MAX_FRAMES, seed)
+    if tuple(frames.shape[1:3]) != tuple(model_cfg.tokenizer.image_hw):
+        raise CacheError(f"dataset frames are {frames.shape[1:3]}, the tokenizer expects "
+                         f"{tuple(model_cfg.tokenizer.image_hw)} (set tokenizer.image_hw or re-collect)")
+    log = None if quiet else (lambda s, loss: print(f"tokenizer step {s}: mse {loss:.4f}"))
+    tok = train_tokenizer(frames, model_cfg.tokenizer, steps=steps, batch_size=batch_size, seed=seed, log=log)
+    tmp = folder.with_name(folder.name + ".tmp")
+    tok.save(tmp)
+    tmp.replace(folder)
+    return folder
+
+
+def dataset_cache(dataset_dir: Path, model_cfg: MecoConfig, camera: str, tokenizer_steps: int) -> FrameCache:
+    """The frame cache of a dataset for this model config's tokenizer and teacher (built if missing)."""
+    folder = tokenizer_dir(dataset_dir, model_cfg, tokenizer_steps)
+    has_depth = check_teacher_input(Path(dataset_dir), model_cfg, camera)
+    enc = make_encoders(model_cfg, folder, with_teacher=has_depth)
+    parts = {"tokenizer": file_hash(folder / TOKENIZER_FILE), "patch": model_cfg.slots.patch_size,
+             "teacher": model_cfg.to_dict()["teacher"], "language": model_cfg.to_dict()["language"]}
+    return get_or_build_cache(Path(dataset_dir), camera, enc.encode, enc.geometry if has_depth else None,
+                              enc.tokenize, parts)
+
+
+def check_teacher_input(dataset_dir: Path, model_cfg: MecoConfig, camera: str) -> bool:
+    """Whether the dataset has depth for `camera` (its first episode); the teacher runs exactly then.
+
+    Datasets with depth always get teacher tokens (one cache for every variant). One without depth (converted
+    from LeRobot) serves only variants without the 4D expert.
+
+    Raises:
+        CacheError: The variant has the 4D expert and the dataset has no depth.
+    """
+    files = list_episodes(dataset_dir)
+    if not files:
+        return True  # no episodes: the cache builder reports it
+    has_depth = camera in episode_info(files[0]).depth_cameras
+    if model_cfg.variant.geo_expert and not has_depth:
+        raise CacheError(f"{dataset_dir}: variant {model_cfg.variant.name!r} needs depth (/obs/depth/{camera}) for "
+                         "its geometry teacher and this dataset has none (a LeRobot dataset has no depth); "
+                         "train it with --variant fastwam")
+    return has_depth
