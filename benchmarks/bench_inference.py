@@ -4,7 +4,7 @@
 
 One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 action tokens, batch 1. Three modes
 per variant: ``traced`` (the policy's default: the cached graph traced into one TorchScript graph,
-`meco_policy.traced_sampler`), ``cached`` (the same graph in eager PyTorch) and ``uncached`` (f0 and a0
+`meco_policy.model.traced_sampler`), ``cached`` (the same graph in eager PyTorch) and ``uncached`` (f0 and a0
 recomputed at every Euler step). The six configurations are timed interleaved (round-robin), so background
 load hits them alike; the script prints the median and the minimum per configuration and the ratios measured
 in this run. ``--train-step`` also times one

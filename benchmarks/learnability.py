@@ -6,7 +6,7 @@ Usage: python benchmarks/learnability.py [--ids ID ...] [--demos 300 1000] [--ev
 For every env id: collect demonstrations with the scripted expert (reused when
 the folder already holds enough), then on held-out seeds (from `EVAL_SEED`,
 disjoint from the data's) report SR / PR / CR over `--eval-episodes` for the
-expert and for `meco_policy.privileged` trained on the first N demonstrations
+expert and for `meco_policy.pipeline.privileged` trained on the first N demonstrations
 for each N of `--demos`. Writes ``<out>/<id>.json`` per id, merged by
 `meco_policy.report` into the README, and ``<out>/sr_vs_demos.png``.
 """

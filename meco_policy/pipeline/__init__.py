@@ -16,7 +16,8 @@ Training and the deployable policy:
 
     metrics_log         metrics.jsonl: append, trim on resume, read
     loss_curve          loss_curve.png of a run
-    training            the training loop (DDP, AdamW + cosine, checkpoints, resume)
+    distributed         torchrun ranks, the loop's collectives, every rank's RNG state
+    training            the training loop (AdamW + cosine, checkpoints, resume)
     temporal_ensemble   ACT-style ensembling of overlapping action chunks
     modeling_policy     MecoPolicy and load_policy: the deployed graph as a closed-loop policy
     privileged          privileged-state MLP baseline (benchmarks only)

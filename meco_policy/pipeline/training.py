@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import random
 import signal
 import time
 import warnings
@@ -21,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from tqdm import tqdm
 
 from meco_policy.errors import TrainingDiverged
@@ -31,6 +29,10 @@ from meco_policy.pipeline import checkpoint as ckpt_io
 from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
 from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig
+from meco_policy.pipeline.distributed import (
+    DistInfo, agree, barrier, gather_rng_states, mean_logs, pack_rng, seed_process, set_rng_state, set_threads,
+    setup_distributed, unpack_rng,
+)
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
 from meco_policy.pipeline.frame_cache import CacheError, FrameCache, file_hash
 from meco_policy.pipeline.loss_curve import plot_loss_curve
@@ -40,47 +42,6 @@ from meco_policy.pipeline.windows import ShardedSampler, WindowIndex, make_batch
 
 CURVE_FILE = "loss_curve.png"
 TRAIN_CONFIG_FILE = "train_config.json"
-
-
-# ------------------------------------------------------------------------------------------ processes
-@dataclass(frozen=True)
-class DistInfo:
-    """Where this process sits in the job."""
-
-    rank: int
-    world_size: int
-    local_rank: int
-    device: torch.device
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device: str) -> DistInfo:
-    """Initialise torch.distributed from torchrun's environment (no-op for a single process)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
-    dev = torch.device(f"cuda:{local}" if use_cuda else "cpu")
-    if use_cuda:
-        torch.cuda.set_device(dev)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if use_cuda else "gloo", rank=rank, world_size=world)
-    return DistInfo(rank, world, local, dev)
-
-
-def set_threads(requested: int, local_world: int) -> int:
-    """Torch CPU threads per process: `requested`, or the cores split evenly across local processes."""
-    n = requested or max(1, (os.cpu_count() or 1) // max(1, local_world))
-    torch.set_num_threads(n)
-    return n
-
-
-def _barrier(info: DistInfo) -> None:
-    if info.world_size > 1:
-        dist.barrier()
 
 
 # ------------------------------------------------------------------------------------------ schedules
@@ -102,57 +63,6 @@ def build_optimizer(model: torch.nn.Module, cfg: TrainConfig):
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_steps))
     return opt, sched
-
-
-# ------------------------------------------------------------------------------------------ RNG state
-def rng_state() -> dict:
-    """Every RNG stream this process draws from."""
-    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(tuple(state["numpy"]))
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def seed_process(seed: int, rank: int) -> None:
-    """Per-rank streams, so ranks draw different flow times and noise."""
-    s = seed * 1000 + rank
-    torch.manual_seed(s)
-    np.random.seed(s % (2**32))
-    random.seed(s)
-
-
-def gather_rng_states(info: DistInfo) -> list[dict]:
-    """All ranks' RNG states (rank order) on every rank."""
-    mine = rng_state()
-    if info.world_size == 1:
-        return [mine]
-    out: list = [None] * info.world_size
-    dist.all_gather_object(out, mine)
-    return out
-
-
-def _pack_rng(state: dict) -> dict:
-    """RNG state in types `torch.load(weights_only=True)` accepts (numpy's key array -> tensor)."""
-    name, keys, pos, has_gauss, cached = state["numpy"]
-    out = dict(state)
-    out["numpy"] = [name, torch.from_numpy(np.asarray(keys, dtype=np.int64)), int(pos), int(has_gauss), float(cached)]
-    return out
-
-
-def _unpack_rng(state: dict) -> dict:
-    name, keys, pos, has_gauss, cached = state["numpy"]
-    out = dict(state)
-    out["numpy"] = (name, keys.numpy().astype(np.uint32), pos, has_gauss, cached)
-    return out
 
 
 # ------------------------------------------------------------------------------------------ the loop
@@ -203,24 +113,6 @@ def _autocast(device: torch.device):
     return torch.autocast("cpu", enabled=False)
 
 
-def _agree(flag: bool, info: DistInfo) -> bool:
-    """True on every rank if any rank raised the flag."""
-    if info.world_size == 1:
-        return flag
-    t = torch.tensor([1.0 if flag else 0.0], device=info.device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return bool(t.item() > 0)
-
-
-def _mean_logs(logs: dict[str, float], info: DistInfo) -> dict[str, float]:
-    if info.world_size == 1 or not logs:
-        return logs
-    keys = sorted(logs)
-    t = torch.tensor([logs[k] for k in keys], dtype=torch.float64, device=info.device)
-    dist.all_reduce(t)
-    return {k: float(v) / info.world_size for k, v in zip(keys, t.tolist())}
-
-
 @dataclass
 class _Session:
     """Objects the loop works on, built by `_setup`."""
@@ -255,7 +147,7 @@ def _save(s: _Session, step: int, elapsed_s: float) -> Path:
     if bad:
         raise TrainingDiverged(f"training diverged by step {step}: {len(bad)} weight tensors hold NaN or inf "
                                f"(e.g. {bad[:3]}); no checkpoint was written. Lower --lr (now {s.cfg.lr})")
-    rngs = [_pack_rng(r) for r in gather_rng_states(s.info)]
+    rngs = [pack_rng(r) for r in gather_rng_states(s.info)]
     path = s.run_dir / ckpt_io.CHECKPOINTS_DIR / f"step_{step:06d}"
     if s.info.is_main:
         state = {
@@ -271,14 +163,14 @@ def _save(s: _Session, step: int, elapsed_s: float) -> Path:
                                 extra_files=s.assets.extra_files())
         ckpt_io.set_latest(s.run_dir, path)
         ckpt_io.prune_checkpoints(s.run_dir, s.cfg.keep_checkpoints)
-    _barrier(s.info)
+    barrier(s.info)
     return path
 
 
 def _check_finite(s: _Session, step: int, loss: torch.Tensor, grad_norm: torch.Tensor) -> None:
     """Raise `TrainingDiverged` on every rank if any rank's loss or gradient norm at `step` is NaN/inf."""
     loss_f, grad_f = float(loss.detach()), float(grad_norm)
-    if _agree(not (math.isfinite(loss_f) and math.isfinite(grad_f)), s.info):
+    if agree(not (math.isfinite(loss_f) and math.isfinite(grad_f)), s.info):
         raise TrainingDiverged(
             f"training diverged at step {step} of {s.cfg.steps}: loss {loss_f}, grad norm {grad_f}; no checkpoint "
             f"was written from these weights (checkpoints already in {s.run_dir / ckpt_io.CHECKPOINTS_DIR} are "
@@ -310,9 +202,9 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
             loss_value = float(loss.detach())
             window_logs.append({**logs, "loss": loss_value, "grad_norm": float(grad_norm)})
             elapsed = s.elapsed_s + time.monotonic() - t_start
-            stop = _agree(flag.set or (budget_s is not None and elapsed >= budget_s), info)
+            stop = agree(flag.set or (budget_s is not None and elapsed >= budget_s), info)
             if step % cfg.log_every == 0 or step == cfg.steps or stop:
-                mean = _mean_logs({k: float(np.mean([w[k] for w in window_logs])) for k in window_logs[0]}, info)
+                mean = mean_logs({k: float(np.mean([w[k] for w in window_logs])) for k in window_logs[0]}, info)
                 now = time.monotonic()
                 record = {"step": step, "lr": s.scheduler.get_last_lr()[0], "elapsed_s": elapsed,
                           "steps_per_s": len(window_logs) / max(1e-9, now - window_t), **mean}
@@ -383,7 +275,7 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
         run_assets.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
         run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
-    _barrier(info)
+    barrier(info)
     tok_dir = run_assets.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
     cache = run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
     if model_cfg.loss.state > 0 and cache.cube_targets.shape[1] == 0:
@@ -431,7 +323,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
         for stale in ckpt_io.remove_stale_temporaries(run_dir):
             warnings.warn(f"removed {stale}, left by a checkpoint write that did not finish",
                           ckpt_io.CheckpointWarning, stacklevel=2)
-    _barrier(info)
+    barrier(info)
     resume = ckpt_io.load_resumable(run_dir) if cfg.resume else None
     if cfg.resume and resume is None:
         warnings.warn(f"{run_dir} holds no intact checkpoint; --resume starts from step 0",
@@ -467,7 +359,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
         sampler.load_state_dict(ts["sampler"])
         if ts["world_size"] != info.world_size:
             raise ckpt_io.CheckpointMismatch(f"saved with {ts['world_size']} processes, now {info.world_size}")
-        set_rng_state(_unpack_rng(ts["rng"][info.rank]))
+        set_rng_state(unpack_rng(ts["rng"][info.rank]))
         start_step, elapsed = int(ts["step"]), float(ts["elapsed_s"])
         assets.normalizer = Normalizer.from_dict(resume.normalization)  # exactly the stats trained with
     wrapped = model
