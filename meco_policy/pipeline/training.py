@@ -38,7 +38,9 @@ from meco_policy.pipeline.frame_cache import CacheError, FrameCache, file_hash
 from meco_policy.pipeline.loss_curve import plot_loss_curve
 from meco_policy.pipeline.metrics_log import METRICS_FILE, MetricsLog
 from meco_policy.pipeline.normalization import Normalizer
-from meco_policy.pipeline.windows import ShardedSampler, WindowIndex, make_batch, split_episodes, window_index
+from meco_policy.pipeline.windows import (
+    ShardedSampler, WindowIndex, as_train_batch, split_episodes, window_index, window_tensors,
+)
 
 CURVE_FILE = "loss_curve.png"
 TRAIN_CONFIG_FILE = "train_config.json"
@@ -186,8 +188,9 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     budget_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
     with _StopFlag() as flag, bar:  # the bar closes (ends its line) before an error message is printed
         while step < cfg.steps:
-            batch = make_batch(s.assets.cache, s.train_index, s.sampler.next_rows(), s.assets.normalizer,
-                               s.assets.keyframe_offsets, s.assets.horizon, info.device)
+            rows = s.sampler.next_rows()
+            batch = as_train_batch(window_tensors(s.assets.cache, s.train_index, rows, s.assets.normalizer,
+                                                  s.assets.keyframe_offsets, s.assets.horizon), info.device)
             with _autocast(info.device):
                 loss, logs = model_step(s.wrapped, batch, step)
             s.optimizer.zero_grad(set_to_none=True)

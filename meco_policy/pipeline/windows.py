@@ -1,6 +1,6 @@
 """Training windows from the precomputed frame cache, and a resumable, sharded sampler.
 
-A window starting at step t of an episode of length L yields (see `make_batch`):
+A window starting at step t of an episode of length L yields (see `window_tensors`):
     video_latents    frames t + o for the keyframe offsets o (default 0, 8, 16, 32)
     geometry_tokens  the teacher's tokens of the same frames (+ validity mask)
     state            agent_pos[t], normalised
@@ -106,17 +106,8 @@ def window_tensors(
     }
 
 
-def make_batch(
-    cache: FrameCache,
-    index: WindowIndex,
-    rows: np.ndarray,
-    normalizer: Normalizer,
-    keyframe_offsets: Sequence[int],
-    horizon: int,
-    device: torch.device | str = "cpu",
-) -> TrainBatch:
-    """`window_tensors` packed into the model's `TrainBatch`, on `device`."""
-    fields = window_tensors(cache, index, rows, normalizer, keyframe_offsets, horizon)
+def as_train_batch(fields: dict[str, torch.Tensor], device: torch.device | str = "cpu") -> TrainBatch:
+    """`window_tensors` fields packed into the model's `TrainBatch`, on `device`."""
     return TrainBatch(**{k: v.to(device) for k, v in fields.items()})
 
 
