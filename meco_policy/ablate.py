@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 from typing import Sequence
 
-from meco_policy.cli import add_dataclass_args, from_namespace, run_cli
+from meco_policy.cli import add_dataclass_args, parse_config, run_cli
 from meco_policy.pipeline.ablation import ablate
 from meco_policy.pipeline.configuration_policy import AblateConfig
 
@@ -25,7 +25,7 @@ from meco_policy.pipeline.configuration_policy import AblateConfig
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.ablate", description=__doc__.split("\n")[0])
     add_dataclass_args(parser, AblateConfig)
-    return ablate(from_namespace(AblateConfig, parser.parse_args(argv)), quiet=False)
+    return ablate(parse_config(parser, AblateConfig, argv), quiet=False)
 
 
 if __name__ == "__main__":
