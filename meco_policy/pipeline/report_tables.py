@@ -1,0 +1,255 @@
+"""Results tables in markdown, generated from a run's files and never typed by hand.
+
+Each table reads what the commands wrote: `RUN/eval/<env>/results.json` (evaluation), `RUN/train_config.json` +
+`RUN/metrics.jsonl` (training budget), `RUN/can_sim/*.json` (`drivers.run_arm --can sim`), the ablation sweep's
+runs, and the JSON files of `benchmarks/learnability.py` and `benchmarks/can_replay_parity.py`. `build_report`
+joins them into the README's results section; `python -m meco_policy.report` (`meco_policy/report.py`) prints it
+and writes it into the README.
+"""
+from __future__ import annotations
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import Iterable, Sequence
+
+from meco_envs import ENV_IDS
+from meco_policy.pipeline.confidence import mean_ci95
+from meco_policy.pipeline.configuration_policy import AblateConfig
+from meco_policy.pipeline.episode_metrics import format_table
+from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
+
+# Train-config fields that name a run rather than change its recipe.
+_NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device"})
+# Eval-config fields that change how a checkpoint is run in closed loop.
+_EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "env")
+
+
+def run_summary(run_dir: Path) -> dict:
+    """Training budget of a run: variant, preset, steps, wall-clock minutes, final loss."""
+    run_dir = Path(run_dir)
+    cfg = json.loads((run_dir / "train_config.json").read_text()) if (run_dir / "train_config.json").is_file() else {}
+    metrics = read_metrics(run_dir / METRICS_FILE)
+    last = metrics[-1] if metrics else {}
+    return {
+        "run": run_dir.name, "variant": cfg.get("variant"), "preset": cfg.get("preset"), "env": cfg.get("env"),
+        "seed": cfg.get("seed"), "threads": cfg.get("num_threads"), "steps": last.get("step"),
+        "train_minutes": (last.get("elapsed_s") or 0) / 60.0,
+        "final_loss": last.get("loss"),
+    }
+
+
+def collect_eval_results(run_dirs: Sequence[Path]) -> dict[str, dict[str, dict]]:
+    """env id -> method label -> results dict, from RUN/eval/*/results.json."""
+    table: dict[str, dict[str, dict]] = {}
+    for run in run_dirs:
+        for res_path in sorted(Path(run).glob("eval/*/results.json")):
+            res = json.loads(res_path.read_text())
+            summary = run_summary(Path(run))
+            label = f"{summary['variant'] or Path(run).name} (train {summary['env']})"
+            table.setdefault(res["env"], {})[label] = res
+    return table
+
+
+def summary_table(table: dict[str, dict[str, dict]]) -> str:
+    """Compact markdown: one row per (env, method) with SR/PR/CR/CT means and episode count."""
+    lines = ["| Eval env | Method | Episodes | SR (%) | PR (%) | CR (#) | CT (s) |", "|---|---|---|---|---|---|---|"]
+    for env, rows in table.items():
+        for label, res in rows.items():
+            n = len(res["success_rate"]["per_episode"])
+            ct = res["completion_time"]["mean"]
+            lines.append(f"| {env} | {label} | {n} | {res['success_rate']['mean']:.1f} | "
+                         f"{res['progress_rate']['mean']:.1f} | {res['corrections']['mean']:.2f} | "
+                         f"{'--' if ct is None else f'{ct:.2f}'} |")
+    return "\n".join(lines)
+
+
+def budget_table(run_dirs: Sequence[Path]) -> str:
+    """Markdown: the training budget behind each run."""
+    lines = ["| Run | Variant | Preset | Train env | Steps | Torch threads | Wall minutes | Final loss |",
+             "|---|---|---|---|---|---|---|---|"]
+    for run in run_dirs:
+        s = run_summary(Path(run))
+        loss = "--" if s["final_loss"] is None else f"{s['final_loss']:.4f}"
+        threads = "all cores" if not s["threads"] else s["threads"]
+        lines.append(f"| {s['run']} | {s['variant']} | {s['preset']} | {s['env']} | {s['steps']} | {threads} | "
+                     f"{s['train_minutes']:.1f} | {loss} |")
+    return "\n".join(lines)
+
+
+def _env_id(task: str, randomized: bool) -> str:
+    """The registered env id of a task variant (from the registration table, not a rebuilt name)."""
+    return next(env for env, kw in ENV_IDS.items() if kw == {"task": task, "randomized": randomized})
+
+
+def _ended_by(reasons: Iterable[object]) -> str:
+    """How episodes ended, most common first ("9x max-seconds, 1x task success"); details after " for " dropped."""
+    counts = Counter(str(reason).split(" for ")[0] for reason in reasons)
+    return ", ".join(f"{n}x {why}" for why, n in counts.most_common())
+
+
+def _loop_summary(episodes: Sequence[dict]) -> str:
+    """Control-loop figures over a CAN-path run's episodes: mean rate, worst p99 period error, missed feedback."""
+    loops = [e for e in episodes if e.get("loop_cycles")]
+    if not loops:
+        return "--"
+    hz = sum(e["loop_hz"] for e in loops) / len(loops)
+    p99 = max(e["loop_p99_period_error_ms"] for e in loops)
+    missed = sum(e["missed_feedback_cycles"] for e in loops)
+    cycles = sum(e["loop_cycles"] for e in loops)
+    return f"{hz:.0f} Hz, p99 error <= {p99:.2f} ms, missed feedback {missed} of {cycles} cycles"
+
+
+def can_path_table(run_dirs: Sequence[Path]) -> str | None:
+    """Markdown: SR and PR through drivers.run_arm on the virtual arm next to the Gym ones, or None without data."""
+    lines = ["| Run | Task env | Gym episodes | Gym SR (%) | Gym PR (%) | CAN-path episodes | CAN-path SR (%) | "
+             "CAN-path PR (%) | SR gap (points) | CAN-path episodes ended by | Control loop |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for run in run_dirs:
+        for path in sorted(Path(run).glob("can_sim/*.json")):
+            doc = json.loads(path.read_text())
+            env = _env_id(doc["task"], bool(doc["randomized"]))
+            gym_path = Path(run) / "eval" / env / "results.json"
+            gym = json.loads(gym_path.read_text()) if gym_path.is_file() else None
+            gym_sr = None if gym is None else gym["success_rate"]["mean"]
+            gym_pr = "--" if gym is None else f"{gym['progress_rate']['mean']:.1f}"
+            gym_n = "--" if gym is None else len(gym["success_rate"]["per_episode"])
+            gap = "--" if gym_sr is None else f"{doc['success_rate'] - gym_sr:+.1f}"
+            progress = [e["progress"] for e in doc["episodes"] if e.get("progress") is not None]
+            can_pr = f"{100.0 * sum(progress) / len(progress):.1f}" if progress else "--"
+            ended = _ended_by(e.get("end", "?") for e in doc["episodes"])
+            lines.append(f"| {Path(run).name} | {env} | {gym_n} | {'--' if gym_sr is None else f'{gym_sr:.1f}'} | "
+                         f"{gym_pr} | {len(doc['episodes'])} | {doc['success_rate']:.1f} | {can_pr} | {gap} | {ended} | "
+                         f"{_loop_summary(doc['episodes'])} |")
+    return "\n".join(lines) if len(lines) > 2 else None
+
+
+def can_replay_table(docs: Sequence[dict]) -> str:
+    """Markdown: Gym and CAN-path success of open-loop demonstration replays (benchmarks/can_replay_parity.py)."""
+    lines = ["| Demonstrations | Episodes | Gym replay SR (%) | CAN-path replay SR (%) | Gap (points) | "
+             "CAN-path episodes ended by |", "|---|---|---|---|---|---|"]
+    for doc in docs:
+        ended = _ended_by(e["can_end"] for e in doc["episodes"])
+        gap = doc["can_success_rate"] - doc["gym_success_rate"]
+        lines.append(f"| {doc['env_id']} | {len(doc['episodes'])} | {doc['gym_success_rate']:.0f} | "
+                     f"{doc['can_success_rate']:.0f} | {gap:+.0f} | {ended} |")
+    return "\n".join(lines)
+
+
+ABLATION_COLUMNS = (("video_psnr", "PSNR ↑", 2), ("video_ssim", "SSIM ↑", 3),
+                    ("action_mse_x10", "MSE (x10) ↓", 3),
+                    ("sr_clean", "SR clean (%) ↑", 1), ("sr_random", "SR random (%) ↑", 1), ("sr_avg", "SR avg (%) ↑", 1))
+
+
+def ablation_table(runs: Sequence[dict], variants: Sequence[str]) -> str:
+    """Markdown table: one row per variant, mean ± 95% CI over its seeds for every column."""
+    lines = ["| Variant | Seeds | " + " | ".join(c[1] for c in ABLATION_COLUMNS) + " |",
+             "|---|---|" + "---|" * len(ABLATION_COLUMNS)]
+    for v in variants:
+        mine = [r for r in runs if r["variant"] == v]
+        if not mine:
+            continue
+        cells = []
+        for key, _, digits in ABLATION_COLUMNS:
+            m, h = mean_ci95([r[key] for r in mine])
+            # One seed has no interval: show the value alone rather than a misleading "± 0".
+            cells.append(f"{m:.{digits}f}" if len(mine) == 1 else f"{m:.{digits}f} ± {h:.{digits}f}")
+        lines.append(f"| {v} | {len(mine)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def ablation_markdown(cfg: AblateConfig, runs: Sequence[dict]) -> str:
+    """The ablation section: the budget behind the runs, then the table."""
+    budget = (f"Budget per run: {cfg.steps} steps x batch {cfg.batch_size}"
+              + (f", at most {cfg.time_budget_min} min" if cfg.time_budget_min else "")
+              + f"; SR over {cfg.eval_episodes} episodes on {cfg.env} / {cfg.random_env_id()}; "
+              f"video/action metrics on {cfg.windows} held-out windows; ± is the 95% CI over seeds"
+              + (" (one seed: no interval)." if len(cfg.seed_list()) == 1 else "."))
+    return "### Ablation\n\n" + budget + "\n\n" + ablation_table(runs, cfg.variant_list())
+
+
+def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None,
+                 can_replay: Sequence[Path] = ()) -> str:
+    """The full markdown results section."""
+    table = collect_eval_results(run_dirs)
+    parts = ["### Closed-loop results (generated by `python -m meco_policy.report`)", "", summary_table(table), ""]
+    for env, rows in table.items():
+        n = min(len(r["success_rate"]["per_episode"]) for r in rows.values())
+        parts += [format_table(rows, task=env), "",
+                  f"T1-T3 are the first three evaluation episodes, as the paper lists its tests; Avg is over all {n}.", ""]
+    parts += ["Training budgets:", "", budget_table(run_dirs), ""]
+    can = can_path_table(run_dirs)
+    if can is not None:
+        parts += ["Same policies through the CAN stack (`drivers.run_arm --can sim`, virtual arm on python-can):", "",
+                  can, ""]
+    if can_replay:
+        parts += ["The CAN path itself, without a policy: demonstrations replayed open loop from their seeds' start "
+                  "poses (`benchmarks/can_replay_parity.py`):", "",
+                  can_replay_table([json.loads(Path(p).read_text()) for p in can_replay]), ""]
+    if ablation is not None:
+        sweep = json.loads(Path(ablation).read_text())
+        parts += [ablation_markdown(AblateConfig(**sweep["config"]), sweep["runs"]), ""]
+    if depth_probe is not None:
+        parts += [json.loads(Path(depth_probe).read_text())["table_markdown"], ""]
+    return "\n".join(parts)
+
+
+def learnability_table(docs: Sequence[dict]) -> str:
+    """The ladder of `benchmarks/learnability.py`: expert and privileged baseline per env id and data size."""
+    lines = ["| env id | policy | demos | data noise | SR % | PR % | CR | train steps | train min |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for doc in docs:
+        for name, row in doc["rows"].items():
+            policy = "expert" if name == "expert" else "privileged MLP"
+            steps = "--" if row.get("train_steps") is None else str(row["train_steps"])
+            minutes = "--" if row.get("train_s") is None else f"{row['train_s'] / 60:.1f}"
+            demos = "--" if row.get("demos") is None else str(row["demos"])
+            noise = "--" if name == "expert" else f"{row.get('noise', 0.0):g}"
+            lines.append(f"| {doc['env_id']} | {policy} | {demos} | {noise} | {row['success_rate']:.0f} | "
+                         f"{row['progress_rate']:.0f} | {row['corrections']:.2f} | {steps} | {minutes} |")
+    n = sorted({doc["episodes"] for doc in docs})
+    seeds = sorted({tuple(doc["eval_seeds"]) for doc in docs})
+    lines += ["", f"{'/'.join(map(str, n))} held-out episodes per row, seeds {seeds[0][0]}..{seeds[0][1]} "
+              "(the data's seeds start at 0)."]
+    return "\n".join(lines)
+
+
+def _recipe_changes(base: dict, cfg: dict) -> str:
+    """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked."""
+    def flat(c: dict) -> dict:
+        out = {k: v for k, v in c.items() if k not in _NOT_RECIPE and k != "model_overrides"}
+        out.update(json.loads(c.get("model_overrides") or "{}"))
+        return out
+    a, b = flat(base), flat(cfg)
+    diffs = [f"{k}={b.get(k)}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return ", ".join(diffs) or "baseline"
+
+
+def recipe_table(run_dirs: Sequence[Path]) -> str:
+    """One row per (run, evaluation): what differs from the first row's recipe, the budget, and SR / PR / CR.
+
+    The "change" column is computed from `train_config.json` and the evaluation's config, so the table says
+    exactly which lever each row moved.
+    """
+    rows: list[tuple[dict, dict, dict, dict]] = []
+    for run in run_dirs:
+        run = Path(run)
+        cfg, summary = json.loads((run / "train_config.json").read_text()), run_summary(run)
+        for res_path in sorted(run.glob("eval/*/results.json")):
+            res = json.loads(res_path.read_text())
+            ecfg = {k: res.get("config", {}).get(k) for k in _EVAL_RECIPE}
+            rows.append((cfg, ecfg, res, summary))
+    if not rows:
+        return "(no evaluated runs)"
+    base_cfg, base_eval, _, _ = rows[0]
+    lines = ["| run | change vs first row | steps | train min | eval episodes | SR % | PR % | CR |",
+             "|---|---|---|---|---|---|---|---|"]
+    for cfg, ecfg, res, s in rows:
+        change = _recipe_changes(base_cfg | base_eval, cfg | ecfg)
+        n = len(res["success_rate"]["per_episode"])
+        lines.append(f"| {s['run']} | {change} | {s['steps']} | {s['train_minutes']:.1f} | {n} | "
+                     f"{res['success_rate']['mean']:.0f} | {res['progress_rate']['mean']:.0f} | "
+                     f"{res['corrections']['mean']:.2f} |")
+    return "\n".join(lines)
