@@ -1,0 +1,303 @@
+"""Localisation from pixels: how exactly the plan needs the cube poses, and how exactly a CNN reads them.
+
+Three measurements on one dataset (held-out seeds from `EVAL_SEED`, disjoint from the data's):
+
+1. the privileged baseline with Gaussian noise of sigma mm added to every cube position it reads, drawn
+   afresh each step: the localisation accuracy the demonstrations' plan needs;
+2. `PoseNet`, a small CNN with a spatial soft-argmax, trained for ``--pose-minutes`` on one core to read
+   the cube features (x, y, z, sin / cos of 4 yaw, `meco_policy.state_targets`) from the 96x96 front
+   image: its error on held-out episodes (mm);
+3. the privileged baseline reading PoseNet's poses instead of the simulator's: a pixel policy with a pose
+   bottleneck (it sees the image and the joints, never ``environment_state``), SR over the held-out seeds.
+
+It places the pixel gap: if (3) is near the privileged bound, localisation is learnable from these images
+on this budget and the world model's recipe is what is missing; if (2) is far above the accuracy (1) needs,
+the images (or the localiser) are.
+
+Usage: python benchmarks/pose_from_pixels.py --data data/pix/stack [--env MecoStackCubes-v0]
+       [--sigmas-mm 0 2 5 10] [--pose-minutes 10] [--eval-episodes 50] [--out benchmarks/results/pose]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import meco_envs  # noqa: E402
+from meco_envs.dataset import LowDimEpisode, list_episodes, load_low_dim, read_episode  # noqa: E402
+from meco_policy.model.state_targets import (  # noqa: E402
+    CUBE_FIELDS,
+    FEATURES_PER_CUBE,
+    WORKSPACE_CENTER_M,
+    WORKSPACE_SCALE_M,
+    state_head_targets,
+)
+from meco_policy.pipeline.episode_metrics import aggregate  # noqa: E402
+from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # noqa: E402
+from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402
+
+EVAL_SEED = 1_000_000
+"""First held-out seed (as in benchmarks/learnability.py)."""
+POSITION_SLICES = [slice(i * CUBE_FIELDS, i * CUBE_FIELDS + 3) for i in range(3)]
+"""Where each cube's x, y, z sit in ``environment_state``."""
+
+
+class PoseNet(nn.Module):
+    """96x96 RGB -> (15,) cube features (positions in workspace units), by conv features and soft-argmax."""
+
+    def __init__(self, channels: int = 32, keypoints: int = 32) -> None:
+        super().__init__()
+        c = channels
+        self.conv = nn.Sequential(  # 12 M multiply-adds per image; no norm layers (they cost 30 % on CPU)
+            nn.Conv2d(5, c // 2, 3, stride=2, padding=1), nn.ReLU(),  # 48 x 48
+            nn.Conv2d(c // 2, c, 3, stride=2, padding=1), nn.ReLU(),  # 24 x 24
+            nn.Conv2d(c, c, 3, stride=1, padding=1), nn.ReLU(),
+            nn.Conv2d(c, keypoints, 3, stride=1, padding=1),
+        )
+        self.head = nn.Sequential(nn.Linear(3 * keypoints, 256), nn.GELU(), nn.Linear(256, 3 * FEATURES_PER_CUBE))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, 96, 96) float in [0, 1] -> (B, 15)."""
+        b, _, h, w = images.shape
+        ys = torch.linspace(-1, 1, h).view(1, 1, h, 1).expand(b, 1, h, w)
+        xs = torch.linspace(-1, 1, w).view(1, 1, 1, w).expand(b, 1, h, w)
+        maps = self.conv(torch.cat([images, xs, ys], dim=1))  # (B, K, 24, 24)
+        k, gh, gw = maps.shape[1:]
+        attn = torch.softmax(maps.flatten(2), dim=-1).view(b, k, gh, gw)
+        gy = torch.linspace(-1, 1, gh).view(1, 1, gh, 1)
+        gx = torch.linspace(-1, 1, gw).view(1, 1, 1, gw)
+        kx, ky = (attn * gx).sum((2, 3)), (attn * gy).sum((2, 3))
+        peak = maps.flatten(2).max(-1).values  # how present each keypoint's feature is
+        return self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
+
+
+def to_input(pixels: np.ndarray) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(pixels)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def features_to_state(features: np.ndarray) -> np.ndarray:
+    """(B, 15) PoseNet output -> (B, 24) ``environment_state`` with the same positions and yaws (edge 0)."""
+    f = features.reshape(len(features), 3, FEATURES_PER_CUBE)
+    pos = f[..., :3] * np.array(WORKSPACE_SCALE_M) + np.array(WORKSPACE_CENTER_M)
+    yaw = np.arctan2(f[..., 3], f[..., 4]) / 4.0
+    state = np.zeros((len(features), 3, CUBE_FIELDS), dtype=np.float32)
+    state[..., :3] = pos
+    state[..., 3], state[..., 6] = np.cos(yaw / 2), np.sin(yaw / 2)  # yaw about z
+    return state.reshape(len(features), 3 * CUBE_FIELDS)
+
+
+def load_frames(paths: list[Path], every: int) -> tuple[np.ndarray, np.ndarray]:
+    """Front images uint8 (N, 96, 96, 3) and targets (N, 15) of every `every`-th step of `paths`."""
+    images, targets = [], []
+    for path in tqdm(paths, desc="load frames", unit="ep", mininterval=5):
+        a = read_episode(path, ("pixels", "environment_state"), steps=slice(None, None, every))
+        images.append(a["pixels"])
+        targets.append(state_head_targets(a["environment_state"]).numpy())
+    return np.concatenate(images), np.concatenate(targets)
+
+
+def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict:
+    """Per-cube Euclidean position error (mm) statistics between two (N, 15) feature arrays."""
+    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
+    p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    err = np.linalg.norm(p - t, axis=-1)
+    return {"mean": float(err.mean()), "median": float(np.median(err)), "p90": float(np.percentile(err, 90))}
+
+
+def train_posenet(train: tuple[np.ndarray, np.ndarray], val: tuple[np.ndarray, np.ndarray], minutes: float,
+                  batch_size: int, seed: int) -> tuple[PoseNet, dict]:
+    """Fit PoseNet for `minutes` of wall time; returns it and a log with the held-out error curve."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = PoseNet()
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
+    images, targets = train
+    t0, step, curve = time.perf_counter(), 0, []
+    budget_s = minutes * 60.0
+    bar = tqdm(desc="posenet", unit="step", mininterval=5)
+    while (elapsed := time.perf_counter() - t0) < budget_s:
+        for group in opt.param_groups:  # cosine over the wall-time budget
+            group["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
+        idx = rng.integers(0, len(images), batch_size)
+        loss = (net(to_input(images[idx])) - torch.from_numpy(targets[idx])).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update()
+        if step % 500 == 0:
+            curve.append({"step": step, "s": elapsed, "val_mm": evaluate_posenet(net, val)["mean"]})
+            bar.set_postfix(loss=f"{loss.item():.4f}", val_mm=f"{curve[-1]['val_mm']:.1f}")
+    bar.close()
+    net.eval()
+    return net, {"steps": step, "train_s": time.perf_counter() - t0, "curve": curve, "val_mm": evaluate_posenet(net, val)}
+
+
+@torch.no_grad()
+def evaluate_posenet(net: PoseNet, val: tuple[np.ndarray, np.ndarray]) -> dict:
+    """Held-out position error (mm) of `net`."""
+    was_training = net.training
+    net.eval()
+    pred = np.concatenate([net(to_input(val[0][i:i + 256])).numpy() for i in range(0, len(val[0]), 256)])
+    net.train(was_training)
+    return position_error_mm(pred, val[1])
+
+
+class NoisyStatePolicy:
+    """The privileged policy reading cube positions with Gaussian noise (sigma m) drawn each step."""
+
+    def __init__(self, inner, sigma_m: float, seed: int = 0) -> None:
+        self.inner, self.sigma_m = inner, sigma_m
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def select_action(self, obs: dict) -> np.ndarray:
+        state = np.array(obs["environment_state"], dtype=np.float32, copy=True)
+        for s in POSITION_SLICES:
+            state[..., s] += self._rng.normal(0.0, self.sigma_m, state[..., s].shape)
+        return self.inner.select_action({**obs, "environment_state": state})
+
+
+class PoseBottleneckPolicy:
+    """Pixels and joints -> PoseNet's cube poses -> the privileged policy (never reads the simulator's state)."""
+
+    def __init__(self, net: PoseNet, inner, camera: str = "front") -> None:
+        self.net, self.inner, self.camera = net, inner, camera
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    @torch.no_grad()
+    def select_action(self, obs: dict) -> np.ndarray:
+        pixels = np.asarray(obs["pixels"][self.camera])
+        state = features_to_state(self.net(to_input(pixels.reshape(-1, *pixels.shape[-3:]))).numpy())
+        return self.inner.select_action({"agent_pos": obs["agent_pos"], "environment_state": state,
+                                         "task": obs["task"]})
+
+
+def with_position_noise(episodes: list[LowDimEpisode], sigma_m: float, copies: int, seed: int) -> list[LowDimEpisode]:
+    """`copies` versions of every episode with Gaussian noise (sigma m) on each step's cube positions."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(copies):
+        for ep in episodes:
+            state = ep.environment_state.copy()
+            for s in POSITION_SLICES:
+                state[:, s] += rng.normal(0.0, sigma_m, state[:, s].shape).astype(state.dtype)
+            out.append(ep._replace(environment_state=state))
+    return out
+
+
+def _summary(results) -> dict:
+    m = aggregate(results)
+    return {k: m[k]["mean"] for k in ("success_rate", "progress_rate", "corrections", "completion_time")}
+
+
+def results_table(paths: list[Path]) -> str:
+    """Markdown table of the rows of several pose_from_pixels.json files."""
+    lines = ["| privileged trained on | policy reads | PoseNet error mean / p90 (mm) | SR % | PR % |",
+             "|---|---|---|---|---|"]
+    for path in paths:
+        res = json.loads(Path(path).read_text())
+        noise = res.get("privileged_train", {}).get("position_noise_mm", 0.0)
+        trained = "exact poses" if not noise else f"poses + {noise:g} mm noise"
+        err = res.get("posenet", {}).get("val_mm")
+        for name, row in res["rows"].items():
+            reads = name.replace("privileged, ", "").replace("position noise", "exact poses + noise")
+            e = f"{err['mean']:.1f} / {err['p90']:.1f}" if err and "PoseNet" in name else ""
+            lines.append(f"| {trained} | {reads} | {e} | {row['success_rate']:.0f} | {row['progress_rate']:.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--table", nargs="*", default=None,
+                   help="print the markdown table of these pose_from_pixels.json files and exit")
+    p.add_argument("--data", default=None, help="dataset folder with front pixels and environment_state")
+    p.add_argument("--env", default="MecoStackCubes-v0", help="env id of the evaluation")
+    p.add_argument("--demos", type=int, default=1000, help="episodes of the dataset to use")
+    p.add_argument("--val-episodes", type=int, default=50, help="last episodes held out for PoseNet's error")
+    p.add_argument("--sigmas-mm", type=float, nargs="*", default=[0.0, 2.0, 5.0, 10.0])
+    p.add_argument("--pose-minutes", type=float, default=10.0, help="PoseNet training wall time (min)")
+    p.add_argument("--frame-every", type=int, default=2, help="train PoseNet on every n-th step")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--privileged-steps", type=int, default=PrivilegedConfig.steps)
+    p.add_argument("--train-noise-mm", type=float, default=0.0,
+                   help="train the privileged policy on copies of the data with this position noise (mm)")
+    p.add_argument("--train-noise-copies", type=int, default=4, help="noisy copies of each episode")
+    p.add_argument("--no-pixels", action="store_true", help="only the noise rows (no PoseNet)")
+    p.add_argument("--posenet", default=None, help="a posenet.pt from an earlier run: reuse it instead of training")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="benchmarks/results/pose", help="results folder")
+    args = p.parse_args()
+    if args.table is not None:
+        print(results_table([Path(t) for t in args.table]))
+        return
+    if args.data is None:
+        p.error("--data is required (unless --table)")
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    task = meco_envs.ENV_IDS[args.env]["task"]
+    seeds = list(range(EVAL_SEED, EVAL_SEED + args.eval_episodes))
+    result: dict = {"env_id": args.env, "dataset": args.data, "eval_seeds": [seeds[0], seeds[-1]], "rows": {}}
+
+    def save() -> None:
+        (out / "pose_from_pixels.json").write_text(json.dumps(result, indent=2))
+
+    episodes = load_low_dim(args.data, limit=args.demos)
+    if args.train_noise_mm > 0:
+        episodes = with_position_noise(episodes, args.train_noise_mm / 1000.0, args.train_noise_copies, args.seed)
+    policy, log = train_privileged(episodes, task, PrivilegedConfig(steps=args.privileged_steps, seed=args.seed))
+    result["privileged_train"] = {**{k: log[k] for k in ("steps", "train_s", "loss", "episodes")},
+                                  "position_noise_mm": args.train_noise_mm}
+    state_env = make_vec_factory(args.env, None, "front", obs_type="state")
+    for sigma_mm in args.sigmas_mm:
+        results, _ = run_rollouts(state_env, NoisyStatePolicy(policy, sigma_mm / 1000.0, args.seed), seeds,
+                                  workers=1, max_steps=10_000)
+        result["rows"][f"privileged, position noise {sigma_mm:g} mm"] = _summary(results)
+        print(f"noise {sigma_mm:g} mm: {result['rows'][f'privileged, position noise {sigma_mm:g} mm']}", flush=True)
+        save()
+
+    if args.no_pixels:
+        return
+    paths = list_episodes(args.data)[:args.demos]
+    val = load_frames(paths[-args.val_episodes:], 5)
+    if args.posenet:
+        net = PoseNet()
+        net.load_state_dict(torch.load(args.posenet))
+        net.eval()
+        pose_log = {"steps": None, "train_s": None, "from": args.posenet, "val_mm": evaluate_posenet(net, val)}
+        result["posenet"] = {**pose_log, "val_frames": len(val[0])}
+    else:
+        train = load_frames(paths[:-args.val_episodes], args.frame_every)
+        net, pose_log = train_posenet(train, val, args.pose_minutes, args.batch_size, args.seed)
+        torch.save(net.state_dict(), out / "posenet.pt")
+        result["posenet"] = {**pose_log, "train_frames": len(train[0]), "val_frames": len(val[0])}
+    print(f"posenet: {pose_log['steps']} steps, held-out error {pose_log['val_mm']} mm", flush=True)
+    save()
+    pixel_env = make_vec_factory(args.env, None, "front", obs_type="pixels_agent_pos")
+    results, _ = run_rollouts(pixel_env, PoseBottleneckPolicy(net, policy), seeds, workers=1, max_steps=10_000)
+    result["rows"]["pixels -> PoseNet -> privileged"] = _summary(results)
+    print(f"pose bottleneck: {result['rows']['pixels -> PoseNet -> privileged']}", flush=True)
+    save()
+
+
+
+if __name__ == "__main__":
+    main()
