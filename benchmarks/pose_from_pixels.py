@@ -16,6 +16,8 @@ the images (or the localiser) are.
 
 Usage: python benchmarks/pose_from_pixels.py --data data/pix/stack [--env MecoStackCubes-v0]
        [--sigmas-mm 0 2 5 10] [--pose-minutes 10] [--eval-episodes 50] [--out benchmarks/results/pose]
+       [--train-noise-mm 3] [--posenet benchmarks/results/pose/posenet.safetensors] [--no-pixels]
+       python benchmarks/pose_from_pixels.py --table RESULTS.json ... [--readme README.md]
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from safetensors.torch import load_file, save_file  # noqa: E402
 from torch import nn  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -45,7 +48,10 @@ from meco_policy.model.state_targets import (  # noqa: E402
 from meco_policy.pipeline.episode_metrics import aggregate  # noqa: E402
 from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # noqa: E402
 from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402
+from meco_policy.report import replace_block  # noqa: E402
 
+POSE_MARKS = ("<!-- meco-pose:start -->", "<!-- meco-pose:end -->")
+"""The README block `--table ... --readme README.md` rewrites."""
 EVAL_SEED = 1_000_000
 """First held-out seed (as in benchmarks/learnability.py)."""
 POSITION_SLICES = [slice(i * CUBE_FIELDS, i * CUBE_FIELDS + 3) for i in range(3)]
@@ -209,17 +215,23 @@ def _summary(results) -> dict:
 
 def results_table(paths: list[Path]) -> str:
     """Markdown table of the rows of several pose_from_pixels.json files."""
-    lines = ["| privileged trained on | policy reads | PoseNet error mean / p90 (mm) | SR % | PR % |",
-             "|---|---|---|---|---|"]
+    lines = ["| privileged MLP trained on | it reads | PoseNet training | PoseNet error mean / p90 (mm) | SR % | PR % |",
+             "|---|---|---|---|---|---|"]
     for path in paths:
         res = json.loads(Path(path).read_text())
         noise = res.get("privileged_train", {}).get("position_noise_mm", 0.0)
         trained = "exact poses" if not noise else f"poses + {noise:g} mm noise"
-        err = res.get("posenet", {}).get("val_mm")
+        pose = res.get("posenet", {})
+        err = pose.get("val_mm")
         for name, row in res["rows"].items():
-            reads = name.replace("privileged, ", "").replace("position noise", "exact poses + noise")
-            e = f"{err['mean']:.1f} / {err['p90']:.1f}" if err and "PoseNet" in name else ""
-            lines.append(f"| {trained} | {reads} | {e} | {row['success_rate']:.0f} | {row['progress_rate']:.0f} |")
+            reads = name.replace("privileged, position noise", "exact poses + noise")
+            via_net = "PoseNet" in name
+            e = f"{err['mean']:.1f} / {err['p90']:.1f}" if err and via_net else ""
+            how = ""
+            if via_net:
+                how = f"{pose['train_s'] / 60:.0f} min, {pose['steps']} steps" if pose.get("train_s") else \
+                    f"reused ({Path(pose['from']).parent.name})"
+            lines.append(f"| {trained} | {reads} | {how} | {e} | {row['success_rate']:.0f} | {row['progress_rate']:.0f} |")
     return "\n".join(lines)
 
 
@@ -227,6 +239,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--table", nargs="*", default=None,
                    help="print the markdown table of these pose_from_pixels.json files and exit")
+    p.add_argument("--readme", default=None, help="with --table: write the table into this file's pose block")
     p.add_argument("--data", default=None, help="dataset folder with front pixels and environment_state")
     p.add_argument("--env", default="MecoStackCubes-v0", help="env id of the evaluation")
     p.add_argument("--demos", type=int, default=1000, help="episodes of the dataset to use")
@@ -241,12 +254,16 @@ def main() -> None:
                    help="train the privileged policy on copies of the data with this position noise (mm)")
     p.add_argument("--train-noise-copies", type=int, default=4, help="noisy copies of each episode")
     p.add_argument("--no-pixels", action="store_true", help="only the noise rows (no PoseNet)")
-    p.add_argument("--posenet", default=None, help="a posenet.pt from an earlier run: reuse it instead of training")
+    p.add_argument("--posenet", default=None, help="a posenet.safetensors from an earlier run: reuse it instead of training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmarks/results/pose", help="results folder")
     args = p.parse_args()
     if args.table is not None:
-        print(results_table([Path(t) for t in args.table]))
+        table = results_table([Path(t) for t in args.table])
+        print(table)
+        if args.readme:
+            readme = Path(args.readme)
+            readme.write_text(replace_block(readme.read_text(), table, POSE_MARKS))
         return
     if args.data is None:
         p.error("--data is required (unless --table)")
@@ -280,14 +297,14 @@ def main() -> None:
     val = load_frames(paths[-args.val_episodes:], 5)
     if args.posenet:
         net = PoseNet()
-        net.load_state_dict(torch.load(args.posenet))
+        net.load_state_dict(load_file(args.posenet))
         net.eval()
         pose_log = {"steps": None, "train_s": None, "from": args.posenet, "val_mm": evaluate_posenet(net, val)}
         result["posenet"] = {**pose_log, "val_frames": len(val[0])}
     else:
         train = load_frames(paths[:-args.val_episodes], args.frame_every)
         net, pose_log = train_posenet(train, val, args.pose_minutes, args.batch_size, args.seed)
-        torch.save(net.state_dict(), out / "posenet.pt")
+        save_file(net.state_dict(), out / "posenet.safetensors")
         result["posenet"] = {**pose_log, "train_frames": len(train[0]), "val_frames": len(val[0])}
     print(f"posenet: {pose_log['steps']} steps, held-out error {pose_log['val_mm']} mm", flush=True)
     save()
