@@ -10,7 +10,7 @@ refuses implausible first feedback. Nothing here sends a frame or changes a mode
 from __future__ import annotations
 
 import logging
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -131,11 +131,9 @@ class FaultRules:
     def _check_position_jumps(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         readings = {m: (snap[m].count, snap[m].feedback.position_rad, snap[m].stamp_s) for m in ALL_MOTOR_IDS}
         jumped = self._jumps.update(readings)
-        if not jumped:
-            return None
-        text = motor_list(jumped, lambda m: f"{jumped[m][0]:.3f} rad > {jumped[m][1]:.3f} rad")
-        message = f"position reading jumped farther than the motor can move between two readings: {text}"
-        return Fault(FaultRule.POSITION_JUMP, message, tuple(jumped), now_s)
+        return _motor_fault(FaultRule.POSITION_JUMP,
+                            "position reading jumped farther than the motor can move between two readings",
+                            jumped, lambda m: f"{jumped[m][0]:.3f} rad > {jumped[m][1]:.3f} rad", now_s)
 
     def _check_temperatures(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         temps = {m: (snap[m].feedback.temp_mos_c, snap[m].feedback.temp_rotor_c) for m in ALL_MOTOR_IDS}
@@ -145,21 +143,24 @@ class FaultRules:
                 "motor %d (%s) at %.0f deg C (MOS %d, rotor %d): above the warning line %.0f deg C, damping at %.0f",
                 m, MOTOR_NAMES[m], t, *temps[m], self.config.temp_warn_c, self.config.temp_damp_c,
             )
-        if not hot:
-            return None
-        text = motor_list(hot, lambda m: f"MOS {temps[m][0]} / rotor {temps[m][1]} deg C")
-        message = f"motor temperature at or above {self.config.temp_damp_c:.0f} deg C: {text}"
-        return Fault(FaultRule.TEMPERATURE, message, tuple(hot), now_s)
+        return _motor_fault(FaultRule.TEMPERATURE, f"motor temperature at or above {self.config.temp_damp_c:.0f} deg C",
+                            hot, lambda m: f"MOS {temps[m][0]} / rotor {temps[m][1]} deg C", now_s)
 
     def _check_over_current(self, now_s: float, snap: Mapping[int, TimedFeedback]) -> Fault | None:
         tripped = self._overcurrent.update({m: snap[m].feedback.torque_nm for m in ALL_MOTOR_IDS})
-        if not tripped:
-            return None
-        text = motor_list(
-            tripped, lambda m: f"{snap[m].feedback.torque_nm:.2f} N m > {self._overcurrent.limits_nm[m]:.2f}"
+        return _motor_fault(
+            FaultRule.OVER_CURRENT, f"over-current for {self.config.overcurrent_cycles} cycles", tripped,
+            lambda m: f"{snap[m].feedback.torque_nm:.2f} N m > {self._overcurrent.limits_nm[m]:.2f}", now_s,
         )
-        message = f"over-current for {self.config.overcurrent_cycles} cycles: {text}"
-        return Fault(FaultRule.OVER_CURRENT, message, tuple(tripped), now_s)
+
+
+def _motor_fault(
+    rule: FaultRule, what: str, motors: Mapping[int, object], describe: Callable[[int], str], now_s: float
+) -> Fault | None:
+    """A fault naming each motor in `motors` (``"<what>: 4 (joint3): <describe(4)>, ..."``), None when empty."""
+    if not motors:
+        return None
+    return Fault(rule, f"{what}: {motor_list(motors, describe)}", tuple(motors), now_s)
 
 
 __all__ = ["FaultRules"]

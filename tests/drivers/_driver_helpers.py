@@ -10,8 +10,10 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from drivers.arm import ArxR5, load_gravity_model
+from drivers.arm import ALL_MOTOR_IDS, ArxR5, load_gravity_model
+from drivers.bus import CanBus
 from drivers.config import ArmConfig, BusConfig
+from drivers.motors import DAMIAO_FACTORY_RANGES
 from drivers.virtual_arm import VirtualArm, VirtualArmConfig
 from robots.arx_r5 import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 
@@ -38,6 +40,11 @@ FAST_TIMINGS = dict(
 )
 SIM_COMM_TIMEOUT_S = 0.5
 
+J4310 = DAMIAO_FACTORY_RANGES["DM-J4310"]
+J4340 = DAMIAO_FACTORY_RANGES["DM-J4340"]
+RANGES = {m: J4310 if m >= 5 else J4340 for m in ALL_MOTOR_IDS}
+"""Factory MIT ranges of each motor of the arm (joints 4-6 and the gripper are DM-J4310s)."""
+
 
 @pytest.fixture(scope="session")
 def gravity_model():
@@ -59,6 +66,20 @@ def arm_config(channel: str, **overrides) -> ArmConfig:
 def sim(channel):
     with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=SIM_COMM_TIMEOUT_S)) as virtual_arm:
         yield virtual_arm
+
+
+@pytest.fixture
+def fast_timeout_sim(channel):
+    """A virtual arm whose motors time out after 50 ms without commands."""
+    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=0.05)) as virtual_arm:
+        yield virtual_arm
+
+
+@pytest.fixture
+def raw_bus(channel):
+    """The driver's bus layer alone on the test channel (no arm driver), normal scheduling."""
+    with CanBus(BusConfig(interface="virtual", channel=channel, receive_priority=None), RANGES) as bus:
+        yield bus
 
 
 @pytest.fixture

@@ -1,3 +1,3 @@
 """Fixtures of the driver tests (defined in `_driver_helpers`)."""
 
-from _driver_helpers import arm, channel, gravity_model, limits, sim  # noqa: F401
+from _driver_helpers import arm, channel, fast_timeout_sim, gravity_model, limits, raw_bus, sim  # noqa: F401

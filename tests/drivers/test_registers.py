@@ -10,8 +10,6 @@ import numpy as np
 import pytest
 
 from drivers.arm import ALL_MOTOR_IDS, ArxR5, ControlMode
-from drivers.bus import CanBus
-from drivers.config import BusConfig
 from drivers.damiao import (
     REGISTER_ARBITRATION_ID,
     CtrlMode,
@@ -27,14 +25,11 @@ from drivers.damiao import (
     register_reply_of,
 )
 from drivers.errors import CodecError, RegisterError, StartupError
-from drivers.motors import DAMIAO_FACTORY_RANGES, MitRanges
+from drivers.motors import MitRanges
 from drivers.virtual_arm import VirtualArm, VirtualArmConfig
 
-from _driver_helpers import SIM_COMM_TIMEOUT_S, arm_config, wait_for
+from _driver_helpers import J4310, J4340, RANGES, SIM_COMM_TIMEOUT_S, arm_config, wait_for
 
-J4310 = DAMIAO_FACTORY_RANGES["DM-J4310"]
-J4340 = DAMIAO_FACTORY_RANGES["DM-J4340"]
-RANGES = {m: J4310 if m >= 5 else J4340 for m in ALL_MOTOR_IDS}
 
 
 # -- codec ---------------------------------------------------------------------------
@@ -66,15 +61,13 @@ def test_a_register_reply_is_told_apart_from_a_feedback_frame():
 
 
 @pytest.fixture
-def sim(channel):
-    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=0.05)) as virtual_arm:
-        yield virtual_arm
+def sim(fast_timeout_sim):
+    return fast_timeout_sim
 
 
 @pytest.fixture
-def bus(channel):
-    with CanBus(BusConfig(interface="virtual", channel=channel, receive_priority=None), RANGES) as raw:
-        yield raw
+def bus(raw_bus):
+    return raw_bus
 
 
 def test_reads_are_answered_on_the_feedback_id_with_the_register_value(sim, channel):

@@ -7,29 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from drivers.bus import CanBus
-from drivers.config import BusConfig
 from drivers.damiao import REGISTER_ARBITRATION_ID, MotorError, SpecialCommand, encode_mit, encode_refresh, encode_special
-from drivers.motors import DAMIAO_FACTORY_RANGES
 from drivers.virtual_arm import GRIPPER_RAD_PER_M, VirtualArm, VirtualArmConfig
 
-from _driver_helpers import wait_for
+from _driver_helpers import J4310, J4340, RANGES, wait_for
 
-J4310 = DAMIAO_FACTORY_RANGES["DM-J4310"]
-J4340 = DAMIAO_FACTORY_RANGES["DM-J4340"]
-RANGES = {m: J4310 if m >= 5 else J4340 for m in (1, 2, 4, 5, 6, 7, 8)}
-
-
-@pytest.fixture
-def fast_timeout_sim(channel):
-    with VirtualArm(VirtualArmConfig(channel=channel, comm_timeout_s=0.05)) as sim:
-        yield sim
-
-
-@pytest.fixture
-def raw_bus(channel):
-    with CanBus(BusConfig(interface="virtual", channel=channel), RANGES) as bus:
-        yield bus
 
 
 def fresh_feedback(bus, motor_id):
