@@ -188,27 +188,27 @@ class ArmObservationSource:
 # -- the run -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RunConfig:
-    """Parsed command line (defaults live in `build_parser`)."""
+    """One run of the robot-side loop; `build_parser` takes its command-line defaults from these."""
 
-    can: str
-    interface: str
-    bitrate: int
-    policy: str | None
-    trajectory: Path | None
-    camera: int | None
-    task: str | None
-    randomized: bool
-    seed: int
-    hz: float
-    max_seconds: float
-    dry_run: bool
-    home: bool
-    obs_type: str
-    cameras: tuple[str, ...]
-    image_size: int
-    shutdown_damping_s: float | None
-    watchdog_damp_s: float | None
-    episodes: int
+    can: str = "can0"
+    interface: str = "socketcan"
+    bitrate: int = 1_000_000
+    policy: str | None = None
+    trajectory: Path | None = None
+    camera: int | None = None
+    task: str | None = None
+    randomized: bool = False
+    seed: int = 0
+    hz: float = 10.0
+    max_seconds: float = 30.0
+    dry_run: bool = False
+    home: bool = False
+    obs_type: str = "pixels_agent_pos"
+    cameras: tuple[str, ...] = ("front",)
+    image_size: int = 96
+    shutdown_damping_s: float | None = None
+    watchdog_damp_s: float | None = None
+    episodes: int = 1
     results_json: Path | None = None
     rt_priority: int | None = REALTIME_PRIORITY
 
@@ -220,36 +220,37 @@ class EpisodeSummary(dict):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineErrorParser(prog="python -m drivers.run_arm", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--can", default="can0", help="CAN channel (e.g. can0), or 'sim' for the virtual arm")
-    parser.add_argument("--interface", default="socketcan", help="python-can interface for a real bus")
-    parser.add_argument("--bitrate", type=int, default=1_000_000)
-    parser.add_argument("--policy", default=None, help="run folder, or scripted:home-wave")
-    parser.add_argument("--trajectory", type=Path, default=None, help="(T, 7) .npy of actions to replay")
-    parser.add_argument("--camera", type=int, default=None, help="OpenCV camera index (default 0; sim renders)")
-    parser.add_argument("--task", choices=("stack", "sort"), default=None)
+    d = RunConfig
+    parser.add_argument("--can", default=d.can, help="CAN channel (e.g. can0), or 'sim' for the virtual arm")
+    parser.add_argument("--interface", default=d.interface, help="python-can interface for a real bus")
+    parser.add_argument("--bitrate", type=int, default=d.bitrate)
+    parser.add_argument("--policy", default=d.policy, help="run folder, or scripted:home-wave")
+    parser.add_argument("--trajectory", type=Path, default=d.trajectory, help="(T, 7) .npy of actions to replay")
+    parser.add_argument("--camera", type=int, default=d.camera, help="OpenCV camera index (default 0; sim renders)")
+    parser.add_argument("--task", choices=("stack", "sort"), default=d.task)
     parser.add_argument("--randomized", action="store_true", help="sim: randomized task scene")
-    parser.add_argument("--seed", type=int, default=0, help="sim: cube start poses / randomization")
-    parser.add_argument("--episodes", type=int, default=1, help="sim: episodes with seeds seed, seed+1, ...")
-    parser.add_argument("--results-json", type=Path, default=None,
+    parser.add_argument("--seed", type=int, default=d.seed, help="sim: cube start poses / randomization")
+    parser.add_argument("--episodes", type=int, default=d.episodes, help="sim: episodes with seeds seed, seed+1, ...")
+    parser.add_argument("--results-json", type=Path, default=d.results_json,
                         help="also write the episodes' summaries and success rate to this JSON file")
     parser.add_argument(
-        "--hz", default=10.0, help="policy rate (Hz); the envs run at 10 Hz",
+        "--hz", default=d.hz, help="policy rate (Hz); the envs run at 10 Hz",
         type=bounded_float(*HZ_RANGE, "at 1 Hz the 1 s target watchdog damps between targets, above 100 Hz "
                                       "the render-and-infer loop cannot keep up"),
     )
     parser.add_argument(
-        "--max-seconds", default=30.0, help="length of one episode (s)",
+        "--max-seconds", default=d.max_seconds, help="length of one episode (s)",
         type=bounded_float(*MAX_SECONDS_RANGE, "one episode is at most an hour; use --episodes for longer runs"),
     )
     parser.add_argument("--dry-run", action="store_true", help="read and print state; motors stay disabled")
     parser.add_argument("--home", action="store_true", help="move slowly to the home pose first")
-    parser.add_argument("--obs-type", default="pixels_agent_pos")
-    parser.add_argument("--cameras", default="front", help="comma-separated camera names of the observation")
-    parser.add_argument("--image-size", type=int, default=96)
-    parser.add_argument("--shutdown-damping-s", type=float, default=None, help="override the 2 s shutdown damping")
-    parser.add_argument("--watchdog-damp-s", type=float, default=None,
+    parser.add_argument("--obs-type", default=d.obs_type)
+    parser.add_argument("--cameras", default=",".join(d.cameras), help="comma-separated camera names of the observation")
+    parser.add_argument("--image-size", type=int, default=d.image_size)
+    parser.add_argument("--shutdown-damping-s", type=float, default=d.shutdown_damping_s, help="override the 2 s shutdown damping")
+    parser.add_argument("--watchdog-damp-s", type=float, default=d.watchdog_damp_s,
                         help="override the target age (s) after which the arm goes to damping (slow policies)")
-    parser.add_argument("--rt-priority", type=int, default=REALTIME_PRIORITY,
+    parser.add_argument("--rt-priority", type=int, default=d.rt_priority,
                         help="SCHED_FIFO priority of the control and CAN receive threads; 0 = normal scheduling")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
