@@ -14,7 +14,7 @@ It places the pixel gap: if (3) is near the privileged bound, localisation is le
 on this budget and the world model's recipe is what is missing; if (2) is far above the accuracy (1) needs,
 the images (or the localiser) are.
 
-Usage: python benchmarks/pose_from_pixels.py --data data/pix/stack [--env MecoStackCubes-v0]
+Usage: python benchmarks/pose_from_pixels.py [--data data/pix/stack] [--env MecoStackCubes-v0]
        [--sigmas-mm 0 2 5 10] [--pose-minutes 10] [--eval-episodes 50] [--out benchmarks/results/pose]
        [--train-noise-mm 3] [--posenet benchmarks/results/pose/posenet.safetensors] [--no-pixels]
        python benchmarks/pose_from_pixels.py --table RESULTS.json ... [--readme README.md]
@@ -37,6 +37,7 @@ from torch import nn  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 import meco_envs  # noqa: E402
+from meco_envs.collect import CollectConfig, collect  # noqa: E402
 from meco_envs.dataset import LowDimEpisode, list_episodes, load_low_dim, read_episode  # noqa: E402
 from meco_policy.model.state_targets import (  # noqa: E402
     CUBE_FIELDS,
@@ -240,7 +241,9 @@ def main() -> None:
     p.add_argument("--table", nargs="*", default=None,
                    help="print the markdown table of these pose_from_pixels.json files and exit")
     p.add_argument("--readme", default=None, help="with --table: write the table into this file's pose block")
-    p.add_argument("--data", default=None, help="dataset folder with front pixels and environment_state")
+    p.add_argument("--data", default="data/pix/stack",
+                   help="dataset folder with front pixels and environment_state; collected when it holds too few")
+    p.add_argument("--workers", type=int, default=2, help="collection workers")
     p.add_argument("--env", default="MecoStackCubes-v0", help="env id of the evaluation")
     p.add_argument("--demos", type=int, default=1000, help="episodes of the dataset to use")
     p.add_argument("--val-episodes", type=int, default=50, help="last episodes held out for PoseNet's error")
@@ -265,8 +268,6 @@ def main() -> None:
             readme = Path(args.readme)
             readme.write_text(replace_block(readme.read_text(), table, POSE_MARKS))
         return
-    if args.data is None:
-        p.error("--data is required (unless --table)")
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -277,6 +278,9 @@ def main() -> None:
     def save() -> None:
         (out / "pose_from_pixels.json").write_text(json.dumps(result, indent=2))
 
+    if len(list_episodes(args.data)) < args.demos:
+        collect(CollectConfig(env_id=args.env, episodes=args.demos, out=args.data, workers=args.workers,
+                              image_size=96, resume=Path(args.data).exists()))
     episodes = load_low_dim(args.data, limit=args.demos)
     if args.train_noise_mm > 0:
         episodes = with_position_noise(episodes, args.train_noise_mm / 1000.0, args.train_noise_copies, args.seed)
