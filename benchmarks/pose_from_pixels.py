@@ -216,8 +216,8 @@ def _summary(results) -> dict:
 
 def results_table(paths: list[Path]) -> str:
     """Markdown table of the rows of several pose_from_pixels.json files."""
-    lines = ["| privileged MLP trained on | it reads | PoseNet training | PoseNet error mean / p90 (mm) | SR % | PR % |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| env | privileged MLP trained on | it reads | PoseNet training | PoseNet error mean / p90 (mm) | SR % | PR % |",
+             "|---|---|---|---|---|---|---|"]
     for path in paths:
         res = json.loads(Path(path).read_text())
         noise = res.get("privileged_train", {}).get("position_noise_mm", 0.0)
@@ -232,7 +232,7 @@ def results_table(paths: list[Path]) -> str:
             if via_net:
                 how = f"{pose['train_s'] / 60:.0f} min, {pose['steps']} steps" if pose.get("train_s") else \
                     f"reused ({Path(pose['from']).parent.name})"
-            lines.append(f"| {trained} | {reads} | {how} | {e} | {row['success_rate']:.0f} | {row['progress_rate']:.0f} |")
+            lines.append(f"| {res['env_id']} | {trained} | {reads} | {how} | {e} | {row['success_rate']:.0f} | {row['progress_rate']:.0f} |")
     return "\n".join(lines)
 
 
