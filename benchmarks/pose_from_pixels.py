@@ -5,7 +5,7 @@ Three measurements on one dataset (held-out seeds from `EVAL_SEED`, disjoint fro
 1. the privileged baseline with Gaussian noise of sigma mm added to every cube position it reads, drawn
    afresh each step: the localisation accuracy the demonstrations' plan needs;
 2. `PoseNet`, a small CNN with a spatial soft-argmax, trained for ``--pose-minutes`` on one core to read
-   the cube features (x, y, z, sin / cos of 4 yaw, `meco_policy.state_targets`) from the 96x96 front
+   the cube features (x, y, z, sin / cos of 4 yaw, `meco_policy.model.state_targets`) from the 96x96 front
    image: its error on held-out episodes (mm);
 3. the privileged baseline reading PoseNet's poses instead of the simulator's: a pixel policy with a pose
    bottleneck (it sees the image and the joints, never ``environment_state``), SR over the held-out seeds.
@@ -15,7 +15,7 @@ on this budget and the world model's recipe is what is missing; if (2) is far ab
 the images (or the localiser) are.
 
 Usage: python benchmarks/pose_from_pixels.py [--data data/pix/stack] [--env MecoStackCubes-v0]
-       [--sigmas-mm 0 2 5 10] [--pose-minutes 10] [--eval-episodes 50] [--out benchmarks/results/pose]
+       [--sigmas-mm 0 2 5 10] [--pose-minutes 15] [--eval-episodes 50] [--out benchmarks/results/pose]
        [--train-noise-mm 3] [--posenet benchmarks/results/pose/posenet.safetensors] [--no-pixels]
        python benchmarks/pose_from_pixels.py --table RESULTS.json ... [--readme README.md]
 """
@@ -248,7 +248,7 @@ def main() -> None:
     p.add_argument("--demos", type=int, default=1000, help="episodes of the dataset to use")
     p.add_argument("--val-episodes", type=int, default=50, help="last episodes held out for PoseNet's error")
     p.add_argument("--sigmas-mm", type=float, nargs="*", default=[0.0, 2.0, 5.0, 10.0])
-    p.add_argument("--pose-minutes", type=float, default=10.0, help="PoseNet training wall time (min)")
+    p.add_argument("--pose-minutes", type=float, default=15.0, help="PoseNet training wall time (min)")
     p.add_argument("--frame-every", type=int, default=2, help="train PoseNet on every n-th step")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--eval-episodes", type=int, default=50)
@@ -278,7 +278,7 @@ def main() -> None:
     def save() -> None:
         (out / "pose_from_pixels.json").write_text(json.dumps(result, indent=2))
 
-    if len(list_episodes(args.data)) < args.demos:
+    if not Path(args.data).exists() or len(list_episodes(args.data)) < args.demos:
         collect(CollectConfig(env_id=args.env, episodes=args.demos, out=args.data, workers=args.workers,
                               image_size=96, resume=Path(args.data).exists()))
     episodes = load_low_dim(args.data, limit=args.demos)
