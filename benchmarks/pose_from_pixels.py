@@ -59,6 +59,14 @@ POSITION_SLICES = [slice(i * CUBE_FIELDS, i * CUBE_FIELDS + 3) for i in range(3)
 """Where each cube's x, y, z sit in ``environment_state``."""
 
 
+def add_position_noise(environment_state: np.ndarray, sigma_m: float, rng: np.random.Generator) -> np.ndarray:
+    """A float32 copy of ``(..., 24)`` environment_state with Gaussian noise (sigma m) on every cube position."""
+    state = np.array(environment_state, dtype=np.float32, copy=True)
+    for s in POSITION_SLICES:
+        state[..., s] += rng.normal(0.0, sigma_m, state[..., s].shape)
+    return state
+
+
 class PoseNet(nn.Module):
     """96x96 RGB -> (15,) cube features (positions in workspace units), by conv features and soft-argmax."""
 
@@ -173,9 +181,7 @@ class NoisyStatePolicy:
         self.inner.reset()
 
     def select_action(self, obs: dict) -> np.ndarray:
-        state = np.array(obs["environment_state"], dtype=np.float32, copy=True)
-        for s in POSITION_SLICES:
-            state[..., s] += self._rng.normal(0.0, self.sigma_m, state[..., s].shape)
+        state = add_position_noise(obs["environment_state"], self.sigma_m, self._rng)
         return self.inner.select_action({**obs, "environment_state": state})
 
 
@@ -202,10 +208,7 @@ def with_position_noise(episodes: list[LowDimEpisode], sigma_m: float, copies: i
     out = []
     for _ in range(copies):
         for ep in episodes:
-            state = ep.environment_state.copy()
-            for s in POSITION_SLICES:
-                state[:, s] += rng.normal(0.0, sigma_m, state[:, s].shape).astype(state.dtype)
-            out.append(ep._replace(environment_state=state))
+            out.append(ep._replace(environment_state=add_position_noise(ep.environment_state, sigma_m, rng)))
     return out
 
 
