@@ -40,7 +40,7 @@ def _deployed(preset: str, variant: str, seed: int):
 def _chunk_inputs(config: MecoConfig, seed: int):
     g = torch.Generator().manual_seed(seed)
     frame = torch.randn(1, config.tokens_per_frame, config.latent_token_dim, generator=g)
-    state = torch.randn(1, config.slots.state_dim, generator=g)
+    state = torch.randn(1, config.anchor_dim, generator=g)
     ids = torch.randint(2, config.language.vocab_size, (1, config.language.max_tokens), generator=g)
     return frame, state, ids
 

@@ -4,7 +4,7 @@ Three measurements on one dataset (held-out seeds from `EVAL_SEED`, disjoint fro
 
 1. the privileged baseline with Gaussian noise of sigma mm added to every cube position it reads, drawn
    afresh each step: the localisation accuracy the demonstrations' plan needs;
-2. `PoseNet`, a small CNN with a spatial soft-argmax, trained for ``--pose-minutes`` on one core to read
+2. `meco_policy.model.localiser.CubeLocaliser` (here called PoseNet), a small CNN with a spatial soft-argmax, trained for ``--pose-minutes`` on one core to read
    the cube features (x, y, z, sin / cos of 4 yaw, `meco_policy.model.state_targets`) from the 96x96 front
    image: its error on held-out episodes (mm);
 3. the privileged baseline reading PoseNet's poses instead of the simulator's: a pixel policy with a pose
@@ -32,22 +32,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from safetensors.torch import load_file, save_file  # noqa: E402
-from torch import nn  # noqa: E402
-from tqdm import tqdm  # noqa: E402
 
 import meco_envs  # noqa: E402
 from meco_envs.collect import CollectConfig, collect  # noqa: E402
-from meco_envs.dataset import LowDimEpisode, list_episodes, load_low_dim, read_episode  # noqa: E402
+from meco_envs.dataset import LowDimEpisode, list_episodes, load_low_dim  # noqa: E402
+from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
+from meco_policy.model.localiser import CubeLocaliser, load_localiser, save_localiser  # noqa: E402
 from meco_policy.model.state_targets import (  # noqa: E402
     CUBE_FIELDS,
     FEATURES_PER_CUBE,
     WORKSPACE_CENTER_M,
     WORKSPACE_SCALE_M,
-    state_head_targets,
 )
 from meco_policy.pipeline.episode_metrics import aggregate  # noqa: E402
 from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # noqa: E402
+from meco_policy.pipeline.localiser_training import (  # noqa: E402
+    evaluate_localiser,
+    load_localiser_frames,
+    position_error_mm,
+    train_localiser,
+)
 from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402
 from meco_policy.report import replace_block  # noqa: E402
 
@@ -67,40 +71,6 @@ def add_position_noise(environment_state: np.ndarray, sigma_m: float, rng: np.ra
     return state
 
 
-class PoseNet(nn.Module):
-    """96x96 RGB -> (15,) cube features (positions in workspace units), by conv features and soft-argmax."""
-
-    def __init__(self, channels: int = 32, keypoints: int = 32) -> None:
-        super().__init__()
-        c = channels
-        self.conv = nn.Sequential(  # 12 M multiply-adds per image; no norm layers (they cost 30 % on CPU)
-            nn.Conv2d(5, c // 2, 3, stride=2, padding=1), nn.ReLU(),  # 48 x 48
-            nn.Conv2d(c // 2, c, 3, stride=2, padding=1), nn.ReLU(),  # 24 x 24
-            nn.Conv2d(c, c, 3, stride=1, padding=1), nn.ReLU(),
-            nn.Conv2d(c, keypoints, 3, stride=1, padding=1),
-        )
-        self.head = nn.Sequential(nn.Linear(3 * keypoints, 256), nn.GELU(), nn.Linear(256, 3 * FEATURES_PER_CUBE))
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, 96, 96) float in [0, 1] -> (B, 15)."""
-        b, _, h, w = images.shape
-        ys = torch.linspace(-1, 1, h).view(1, 1, h, 1).expand(b, 1, h, w)
-        xs = torch.linspace(-1, 1, w).view(1, 1, 1, w).expand(b, 1, h, w)
-        maps = self.conv(torch.cat([images, xs, ys], dim=1))  # (B, K, 24, 24)
-        k, gh, gw = maps.shape[1:]
-        attn = torch.softmax(maps.flatten(2), dim=-1).view(b, k, gh, gw)
-        gy = torch.linspace(-1, 1, gh).view(1, 1, gh, 1)
-        gx = torch.linspace(-1, 1, gw).view(1, 1, 1, gw)
-        kx, ky = (attn * gx).sum((2, 3)), (attn * gy).sum((2, 3))
-        peak = maps.flatten(2).max(-1).values  # how present each keypoint's feature is
-        return self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
-
-
-def to_input(pixels: np.ndarray) -> torch.Tensor:
-    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(pixels)).permute(0, 3, 1, 2).float() / 255.0
-
-
 def features_to_state(features: np.ndarray) -> np.ndarray:
     """(B, 15) PoseNet output -> (B, 24) ``environment_state`` with the same positions and yaws (edge 0)."""
     f = features.reshape(len(features), 3, FEATURES_PER_CUBE)
@@ -110,64 +80,6 @@ def features_to_state(features: np.ndarray) -> np.ndarray:
     state[..., :3] = pos
     state[..., 3], state[..., 6] = np.cos(yaw / 2), np.sin(yaw / 2)  # yaw about z
     return state.reshape(len(features), 3 * CUBE_FIELDS)
-
-
-def load_frames(paths: list[Path], every: int) -> tuple[np.ndarray, np.ndarray]:
-    """Front images uint8 (N, 96, 96, 3) and targets (N, 15) of every `every`-th step of `paths`."""
-    images, targets = [], []
-    for path in tqdm(paths, desc="load frames", unit="ep", mininterval=5):
-        a = read_episode(path, ("pixels", "environment_state"), steps=slice(None, None, every))
-        images.append(a["pixels"])
-        targets.append(state_head_targets(a["environment_state"]).numpy())
-    return np.concatenate(images), np.concatenate(targets)
-
-
-def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict:
-    """Per-cube Euclidean position error (mm) statistics between two (N, 15) feature arrays."""
-    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
-    p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    err = np.linalg.norm(p - t, axis=-1)
-    return {"mean": float(err.mean()), "median": float(np.median(err)), "p90": float(np.percentile(err, 90))}
-
-
-def train_posenet(train: tuple[np.ndarray, np.ndarray], val: tuple[np.ndarray, np.ndarray], minutes: float,
-                  batch_size: int, seed: int) -> tuple[PoseNet, dict]:
-    """Fit PoseNet for `minutes` of wall time; returns it and a log with the held-out error curve."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    net = PoseNet()
-    opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
-    images, targets = train
-    t0, step, curve = time.perf_counter(), 0, []
-    budget_s = minutes * 60.0
-    bar = tqdm(desc="posenet", unit="step", mininterval=5)
-    while (elapsed := time.perf_counter() - t0) < budget_s:
-        for group in opt.param_groups:  # cosine over the wall-time budget
-            group["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
-        idx = rng.integers(0, len(images), batch_size)
-        loss = (net(to_input(images[idx])) - torch.from_numpy(targets[idx])).abs().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        bar.update()
-        if step % 500 == 0:
-            curve.append({"step": step, "s": elapsed, "val_mm": evaluate_posenet(net, val)["mean"]})
-            bar.set_postfix(loss=f"{loss.item():.4f}", val_mm=f"{curve[-1]['val_mm']:.1f}")
-    bar.close()
-    net.eval()
-    return net, {"steps": step, "train_s": time.perf_counter() - t0, "curve": curve, "val_mm": evaluate_posenet(net, val)}
-
-
-@torch.no_grad()
-def evaluate_posenet(net: PoseNet, val: tuple[np.ndarray, np.ndarray]) -> dict:
-    """Held-out position error (mm) of `net`."""
-    was_training = net.training
-    net.eval()
-    pred = np.concatenate([net(to_input(val[0][i:i + 256])).numpy() for i in range(0, len(val[0]), 256)])
-    net.train(was_training)
-    return position_error_mm(pred, val[1])
 
 
 class NoisyStatePolicy:
@@ -188,7 +100,7 @@ class NoisyStatePolicy:
 class PoseBottleneckPolicy:
     """Pixels and joints -> PoseNet's cube poses -> the privileged policy (never reads the simulator's state)."""
 
-    def __init__(self, net: PoseNet, inner, camera: str = "front") -> None:
+    def __init__(self, net: CubeLocaliser, inner, camera: str = "front") -> None:
         self.net, self.inner, self.camera = net, inner, camera
 
     def reset(self) -> None:
@@ -197,7 +109,7 @@ class PoseBottleneckPolicy:
     @torch.no_grad()
     def select_action(self, obs: dict) -> np.ndarray:
         pixels = np.asarray(obs["pixels"][self.camera])
-        state = features_to_state(self.net(to_input(pixels.reshape(-1, *pixels.shape[-3:]))).numpy())
+        state = features_to_state(self.net.locate(pixels.reshape(-1, *pixels.shape[-3:])).numpy())
         return self.inner.select_action({"agent_pos": obs["agent_pos"], "environment_state": state,
                                          "task": obs["task"]})
 
@@ -301,17 +213,17 @@ def main() -> None:
     if args.no_pixels:
         return
     paths = list_episodes(args.data)[:args.demos]
-    val = load_frames(paths[-args.val_episodes:], 5)
+    val = load_localiser_frames(paths[-args.val_episodes:], "front", 5)
     if args.posenet:
-        net = PoseNet()
-        net.load_state_dict(load_file(args.posenet))
-        net.eval()
-        pose_log = {"steps": None, "train_s": None, "from": args.posenet, "val_mm": evaluate_posenet(net, val)}
+        net = load_localiser(Path(args.posenet), LocaliserConfig())
+        pose_log = {"steps": None, "train_s": None, "from": args.posenet, "val_mm": evaluate_localiser(net, *val)}
         result["posenet"] = {**pose_log, "val_frames": len(val[0])}
     else:
-        train = load_frames(paths[:-args.val_episodes], args.frame_every)
-        net, pose_log = train_posenet(train, val, args.pose_minutes, args.batch_size, args.seed)
-        save_file(net.state_dict(), out / "posenet.safetensors")
+        train = load_localiser_frames(paths[:-args.val_episodes], "front", args.frame_every)
+        cfg = LocaliserConfig(train_minutes=args.pose_minutes, batch_size=args.batch_size)
+        net, pose_log = train_localiser(train, val, cfg, args.seed)
+        pose_log["val_mm"] = pose_log.pop("held_out_mm")
+        save_localiser(net, out / "posenet.safetensors")
         result["posenet"] = {**pose_log, "train_frames": len(train[0]), "val_frames": len(val[0])}
     print(f"posenet: {pose_log['steps']} steps, held-out error {pose_log['val_mm']} mm", flush=True)
     save()

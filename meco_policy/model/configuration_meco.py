@@ -13,6 +13,7 @@ The tree::
     ├── read         ReadScheduleConfig   decayed g0 read edge, p(s) linear from p_start to p_end over S_decay
     ├── distill      DistillConfig        P_align, relations, action-aware weights (tau, eta), selected keyframes
     ├── state_head   StateHeadConfig      training-only f0 -> cube poses head (simulator supervision, pruned)
+    ├── localiser    LocaliserConfig      pixels -> cube poses CNN whose output joins the state anchor a0
     └── loss         LossWeights          lambda_video, lambda_action, lambda_4d, alpha_geo, alpha_tem, lambda_state
 
 ``MecoConfig.create(preset, variant, **overrides)`` builds a preset (``tiny``, ``base``, ``paper``) with the flags
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from meco_policy.errors import ConfigError
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM
 
 PRESETS = ("tiny", "base", "paper")
 
@@ -388,6 +390,47 @@ class StateHeadConfig:
 
 
 @dataclass
+class LocaliserConfig:
+    """Cube localiser: a small CNN with a spatial soft-argmax that reads the current frame and gives the cube
+    features (`state_targets.state_head_targets`) that join the proprioception on the state anchor a0.
+
+    It is trained before the WAM, on the dataset's frames against the simulator's cube poses, and then frozen,
+    like the video tokenizer. The WAM trains on the simulator's features with Gaussian position noise (so it
+    tolerates the localiser's error); at deployment it reads the localiser's. Not in the paper: the paper's
+    tokens come from a 5B-parameter model at 16x the resolution; the 16 coarse tokens of the ``tiny`` preset
+    place a 5-pixel cube only to about a token (24 pixels).
+
+    Attributes:
+        enabled: Build the localiser and the object features on a0 (off: a0 is the proprioception alone).
+        channels: Width of the conv stages.
+        keypoints: Soft-argmax keypoint maps.
+        train_minutes: Wall-time budget of its training (cosine learning rate over the budget).
+        batch_size: Frames per step.
+        lr: Peak AdamW learning rate.
+        frame_stride: Train on every `frame_stride`-th step of each episode.
+        position_noise_m: Std of the Gaussian noise added to the cube positions the WAM trains on (m).
+    """
+
+    enabled: bool = False
+    channels: int = 32
+    keypoints: int = 32
+    train_minutes: float = 15.0
+    batch_size: int = 64
+    lr: float = 2e-3
+    frame_stride: int = 2
+    position_noise_m: float = 0.003
+
+    def __post_init__(self) -> None:
+        for name in ("channels", "keypoints", "batch_size", "frame_stride"):
+            _check(getattr(self, name) >= 1, f"localiser.{name}: expected >= 1, got {getattr(self, name)}")
+        for name in ("train_minutes", "lr"):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and value > 0, f"localiser.{name}: expected finite > 0, got {value}")
+        _check(math.isfinite(self.position_noise_m) and self.position_noise_m >= 0,
+               f"localiser.position_noise_m: expected finite >= 0, got {self.position_noise_m}")
+
+
+@dataclass
 class MecoConfig:
     """Full model configuration; see the module docstring for the tree."""
 
@@ -402,6 +445,7 @@ class MecoConfig:
     read: ReadScheduleConfig = field(default_factory=ReadScheduleConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     state_head: StateHeadConfig = field(default_factory=StateHeadConfig)
+    localiser: LocaliserConfig = field(default_factory=LocaliserConfig)
     loss: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
@@ -428,6 +472,11 @@ class MecoConfig:
         """N_patch, tokens per frame."""
         rows, cols = self.patch_grid
         return rows * cols
+
+    @property
+    def anchor_dim(self) -> int:
+        """Input size of the state anchor a0: proprioception, plus the cube features with the localiser."""
+        return self.slots.state_dim + (CUBE_FEATURE_DIM if self.localiser.enabled else 0)
 
     @property
     def latent_token_dim(self) -> int:

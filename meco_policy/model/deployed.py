@@ -85,7 +85,7 @@ class DeployedMecoWAM(nn.Module):
 
         Args:
             frame_tokens: (B, N_patch, D_lat) or (B, C, h, w) current-frame latents.
-            state: (B, state_dim) normalised agent_pos.
+            state: (B, anchor_dim) normalised agent_pos (+ cube features with the localiser).
             instruction_ids: (B, L) int64.
             return_hidden: Keep every layer's anchor tokens (depth probe).
 
@@ -93,7 +93,7 @@ class DeployedMecoWAM(nn.Module):
             :class:`PrefillCache`.
         """
         net, frame = self.network, self.frame_tokens(frame_tokens)
-        expect_shape("state", tuple(state.shape), (frame.shape[0], self.config.slots.state_dim))
+        expect_shape("state", tuple(state.shape), (frame.shape[0], self.config.anchor_dim))
         language = net.language(instruction_ids)
         cond = net.flow_condition(torch.zeros(frame.shape[0], device=frame.device), language)  # (B, 1, cond)
         tokens = {"video": net.embed_video(frame.unsqueeze(1), 0), "action": net.embed_state(state)}
@@ -179,7 +179,7 @@ class DeployedMecoWAM(nn.Module):
 
         Args:
             frame_latents_or_tokens: (B, N_patch, D_lat) tokens or (B, C, h, w) latents of the current frame.
-            state: (B, state_dim) normalised agent_pos.
+            state: (B, anchor_dim) normalised agent_pos (+ cube features with the localiser).
             instruction_ids: (B, L) int64.
             num_steps: Euler steps N.
             generator: Source of the initial noise.
@@ -222,7 +222,7 @@ class DeployedMecoWAM(nn.Module):
             One (B, N_patch, d_v) tensor per layer, first to last.
         """
         frame = self.frame_tokens(frame_latents_or_tokens)
-        state = frame.new_zeros(frame.shape[0], self.config.slots.state_dim) if state is None else state
+        state = frame.new_zeros(frame.shape[0], self.config.anchor_dim) if state is None else state
         cache = self.prefill(frame, state, instruction_ids, return_hidden=True)
         return tuple(layer["video"] for layer in cache.hidden)
 

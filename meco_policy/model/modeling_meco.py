@@ -41,7 +41,7 @@ class TrainBatch:
         video_latents: (B, F, N_patch, D_lat) frozen-tokenizer latent tokens.
         geometry_tokens: (B, F, N_patch, D_geo) frozen-teacher tokens; may be None for ``fastwam``.
         geometry_valid: (B, F, N_patch) bool teacher validity; may be None for ``fastwam``.
-        state: (B, state_dim) normalised proprioception at step 0 (agent_pos).
+        state: (B, anchor_dim) normalised proprioception at step 0 (agent_pos), + cube features with the localiser.
         actions: (B, H, action_dim) normalised actions of steps 1..H.
         instruction_ids: (B, L) int64 word ids (``language.WordHashTokenizer``).
         cube_targets: (B, 15) privileged cube features of frame f0 (`state_targets.state_head_targets`),
@@ -72,7 +72,7 @@ def validate_batch(batch: TrainBatch, config: MecoConfig) -> None:
     b, f = batch.batch_size, 1 + len(config.slots.keyframes)
     n = config.tokens_per_frame
     expect_shape("video_latents", tuple(batch.video_latents.shape), (b, f, n, config.latent_token_dim))
-    expect_shape("state", tuple(batch.state.shape), (b, config.slots.state_dim))
+    expect_shape("state", tuple(batch.state.shape), (b, config.anchor_dim))
     expect_shape("actions", tuple(batch.actions.shape), (b, config.slots.horizon, config.slots.action_dim))
     expect_shape("instruction_ids", tuple(batch.instruction_ids.shape), (b, None))
     if config.loss.state > 0:

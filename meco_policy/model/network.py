@@ -26,7 +26,7 @@ class NetworkInputs:
 
     Attributes:
         video: (B, F, N_patch, D_lat): f0 clean, f1..fh noisy.
-        state: (B, state_dim) clean a0.
+        state: (B, anchor_dim) clean a0: normalised agent_pos (+ cube features with the localiser).
         actions: (B, H, action_dim) noisy a1..ah.
         instruction_ids: (B, L) int64.
         r: (B,) flow time of the noisy slots.
@@ -109,7 +109,7 @@ class WAMNetwork(nn.Module):
         self.language = LanguageEncoder(config.language, t.cond_dim)
         self.video_in = nn.Linear(config.latent_token_dim, t.video_width)
         self.video_frame_pos, self.video_patch_pos = _param(n_frames, t.video_width), _param(n_patch, t.video_width)
-        self.state_in = nn.Linear(s.state_dim, t.action_width)
+        self.state_in = nn.Linear(config.anchor_dim, t.action_width)
         self.action_in = nn.Linear(s.action_dim, t.action_width)
         self.action_step_pos = _param(s.horizon + 1, t.action_width)  # step 0 = a0
         self.mot = MixtureOfTransformers(t, widths)
@@ -139,7 +139,7 @@ class WAMNetwork(nn.Module):
         return (x + self.geo_patch_pos).flatten(1, 2)
 
     def embed_state(self, state: torch.Tensor) -> torch.Tensor:
-        """(B, state_dim) -> (B, 1, d_a), the a0 token."""
+        """(B, anchor_dim) -> (B, 1, d_a), the a0 token."""
         return (self.state_in(state) + self.action_step_pos[0]).unsqueeze(1)
 
     def embed_actions(self, actions: torch.Tensor) -> torch.Tensor:

@@ -36,6 +36,9 @@ class PolicyConfig:
         ensemble_decay: ACT-style temporal ensembling: predict a chunk at every step and execute the
             weighted mean of every live chunk's action for this step, weights exp(-decay * i) with the
             oldest chunk at i = 0; None (default) executes `n_action_steps` of each chunk instead.
+        object_source: where a model with the localiser gets the cube features of a0: ``pixels`` (its
+            localiser, on the policy camera's image) or ``privileged`` (the simulator's
+            ``obs["environment_state"]``; a diagnostic upper bound, not a pixel policy).
     """
 
     n_action_steps: int = 8
@@ -44,8 +47,11 @@ class PolicyConfig:
     device: str = "cpu"
     traced: bool = True
     ensemble_decay: float | None = None
+    object_source: str = "pixels"
 
     def __post_init__(self) -> None:
+        if self.object_source not in ("pixels", "privileged"):
+            raise ConfigError(f"object_source: expected 'pixels' or 'privileged', got {self.object_source!r}")
         if self.n_action_steps < 1:
             raise ConfigError(f"n_action_steps: expected >= 1, got {self.n_action_steps}")
         if self.num_inference_steps < 1:
@@ -174,6 +180,8 @@ class EvalConfig:
         n_action_steps: override the checkpoint's re-planning interval.
         ensemble_decay: temporal ensembling of the executed actions (see `PolicyConfig.ensemble_decay`);
             None keeps the checkpoint's setting.
+        object_source: for a model with the localiser, ``pixels`` (default) or ``privileged`` (the
+            simulator's cube poses; see `PolicyConfig.object_source`).
         label: method name in the printed table.
     """
 
@@ -187,6 +195,7 @@ class EvalConfig:
     out: str | None = None
     n_action_steps: int | None = None
     ensemble_decay: float | None = None
+    object_source: str | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:

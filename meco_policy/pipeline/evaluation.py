@@ -171,7 +171,8 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
         The results dict that was written (metrics, per-episode values, config, timing).
     """
     if policy is None:
-        policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps, ensemble_decay=cfg.ensemble_decay)
+        policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps, ensemble_decay=cfg.ensemble_decay,
+                             object_source=cfg.object_source)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)

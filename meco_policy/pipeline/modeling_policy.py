@@ -27,13 +27,15 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from meco_policy.errors import ShapeError
+from meco_policy.errors import ConfigError, ShapeError
 from meco_policy.model.deployed import DeployedMecoWAM
+from meco_policy.model.state_targets import CUBE_FIELDS, state_head_targets
 from meco_policy.model.traced_sampler import TracedActionSampler
 from meco_policy.pipeline.checkpoint import load_checkpoint
 from meco_policy.pipeline.configuration_policy import PolicyConfig
 from meco_policy.pipeline.normalization import Normalizer
-from meco_policy.pipeline.restore import load_run_encoders, rebuild_model
+from meco_policy.pipeline.object_inputs import role_ordered
+from meco_policy.pipeline.restore import load_run_encoders, load_run_localiser, rebuild_model
 from meco_policy.pipeline.temporal_ensemble import ensembled_action
 
 
@@ -67,6 +69,8 @@ class MecoPolicy:
         default_task: instruction used when the observation does not carry one.
         image_hw: (H, W) the tokenizer expects; every observation's image is checked against it
             (None: only the planning calls check it, through `encode_frames`).
+        locate: uint8 (B, H, W, 3) frames -> (B, 15) cube features in environment order (the frozen
+            localiser); needed when the model has the localiser and `config.object_source` is ``pixels``.
     """
 
     def __init__(
@@ -78,8 +82,14 @@ class MecoPolicy:
         config: PolicyConfig,
         default_task: str | None,
         image_hw: tuple[int, int] | None = None,
+        locate: Callable[[np.ndarray], torch.Tensor] | None = None,
     ) -> None:
         self.deployed = deployed.eval()
+        self.locate = locate
+        self.uses_objects = deployed.config.localiser.enabled
+        if self.uses_objects and config.object_source == "pixels" and locate is None:
+            raise ConfigError("locate: the model reads cube features from its localiser; pass one "
+                              "(or object_source='privileged')")
         self.encode_frames = encode_frames
         self.tokenize = tokenize
         self.normalizer = normalizer
@@ -188,12 +198,27 @@ class MecoPolicy:
         state, frames, batched = self.check_observation(obs)
         tasks = self._tasks(obs.get("task"), state.shape[0])
         ids = torch.stack([torch.as_tensor(self.tokenize(t), dtype=torch.long).reshape(-1) for t in tasks])
+        anchor = self.normalizer.normalize_state(torch.from_numpy(state))
+        if self.uses_objects:
+            anchor = torch.cat([anchor, role_ordered(self._cube_features(obs, frames), tasks)], dim=1)
         return PolicyInputs(
             frame_tokens=self.encode_frames(frames).to(self.device),
-            state=self.normalizer.normalize_state(torch.from_numpy(state)).to(self.device),
+            state=anchor.to(self.device),
             instruction_ids=ids.to(self.device),
             batched=batched,
         )
+
+    def _cube_features(self, obs: Mapping[str, Any], frames: np.ndarray) -> torch.Tensor:
+        """(B, 15) cube features in environment order, from the localiser or the simulator's state."""
+        if self.config.object_source == "pixels":
+            return self.locate(frames).float().cpu()
+        if "environment_state" not in obs:
+            raise ShapeError("obs: object_source 'privileged' reads obs['environment_state'], which is missing")
+        env_state = np.asarray(obs["environment_state"], dtype=np.float32).reshape(frames.shape[0], -1)
+        if env_state.shape[1] != 3 * CUBE_FIELDS or not np.all(np.isfinite(env_state)):
+            raise ShapeError(f"obs['environment_state']: expected finite (24,) or (B, 24), got "
+                             f"{np.shape(obs['environment_state'])}")
+        return state_head_targets(env_state)
 
     def _tasks(self, task: Any, batch: int) -> list[str]:
         if task is None:
@@ -228,6 +253,9 @@ def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> Meco
     encoders = load_run_encoders(ckpt, model_cfg, with_teacher=False)
     tasks = sorted(set(ckpt.config.get("tasks", [])))
     deployed = model.deploy().to(config.device)
+    locate = None
+    if model_cfg.localiser.enabled and config.object_source == "pixels":
+        locate = load_run_localiser(ckpt, model_cfg).locate
     return MecoPolicy(deployed, encoders.encode, encoders.tokenize, Normalizer.from_dict(ckpt.normalization),
                       config, default_task=tasks[0] if len(tasks) == 1 else None,
-                      image_hw=tuple(encoders.tokenizer.config.image_hw))
+                      image_hw=tuple(encoders.tokenizer.config.image_hw), locate=locate)

@@ -17,6 +17,7 @@ from meco_policy.errors import ConfigError
 from meco_policy.pipeline.checkpoint import load_checkpoint
 from meco_policy.pipeline.image_metrics import psnr, ssim
 from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.object_inputs import training_objects
 from meco_policy.pipeline.restore import load_run_encoders, rebuild_model
 from meco_policy.pipeline.run_assets import dataset_cache
 from meco_policy.pipeline.windows import window_index, window_tensors
@@ -48,10 +49,11 @@ def offline_metrics(run_dir: Path, dataset_dir: Path, windows: int, seed: int, t
     norm = Normalizer.from_dict(ckpt.normalization)
     offsets = (0, *model_cfg.slots.keyframes)
     gen = torch.Generator().manual_seed(seed)
+    objects = training_objects(model_cfg, cache.tasks, noisy=False)
     mse, psnrs, ssims = [], [], []
     for s in range(0, len(rows), batch_size):
         part = rows[s:s + batch_size]
-        w = window_tensors(cache, index, part, norm, offsets, model_cfg.slots.horizon)
+        w = window_tensors(cache, index, part, norm, offsets, model_cfg.slots.horizon, objects)
         f0 = w["video_latents"][:, 0]
         pred_a = deployed.predict_actions(f0, w["state"], w["instruction_ids"], generator=gen)
         mse.append(((pred_a - w["actions"]) ** 2).mean((1, 2)))

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.localiser import WEIGHTS_FILE as LOCALISER_FILE
+from meco_policy.model.localiser import CubeLocaliser, load_localiser
 from meco_policy.model.modeling_meco import MecoWAM
-from meco_policy.pipeline.checkpoint import Checkpoint, CheckpointMismatch, load_weights_strict
+from meco_policy.pipeline.checkpoint import Checkpoint, CheckpointCorrupt, CheckpointMismatch, load_weights_strict
 from meco_policy.pipeline.encoders import RunEncoders, make_encoders
 
 
@@ -22,3 +24,18 @@ def rebuild_model(ckpt: Checkpoint) -> tuple[MecoWAM, MecoConfig]:
 def load_run_encoders(ckpt: Checkpoint, model_cfg: MecoConfig, with_teacher: bool = False) -> RunEncoders:
     """The encoders stored inside a checkpoint folder (the tokenizer travels with the weights)."""
     return make_encoders(model_cfg, ckpt.path, with_teacher=with_teacher)
+
+
+def load_run_localiser(ckpt: Checkpoint, model_cfg: MecoConfig) -> CubeLocaliser:
+    """The frozen cube localiser stored inside a checkpoint folder.
+
+    Raises:
+        CheckpointCorrupt: the model has the localiser and the folder lacks its weights, or they do not load.
+    """
+    path = ckpt.path / LOCALISER_FILE
+    if not path.is_file():
+        raise CheckpointCorrupt(f"{ckpt.path}: the model reads a localiser and {LOCALISER_FILE} is missing")
+    try:
+        return load_localiser(path, model_cfg.localiser)
+    except Exception as exc:  # safetensors header errors and state-dict mismatches alike
+        raise CheckpointCorrupt(f"{path}: not a localiser of this config: {exc}") from exc

@@ -13,12 +13,15 @@ from pathlib import Path
 import numpy as np
 
 from meco_envs.collect import CollectConfig, collect
-from meco_envs.dataset import episode_info, list_episodes, read_episode
+from meco_envs.dataset import DatasetError, episode_info, list_episodes, read_episode
 from meco_envs.export_lerobot import converted_folder, ensure_converted, is_lerobot_dataset
 from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.localiser import WEIGHTS_FILE as LOCALISER_FILE
+from meco_policy.model.localiser import save_localiser
 from meco_policy.model.tokenizer import train_tokenizer
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE, make_encoders
 from meco_policy.pipeline.frame_cache import CACHE_DIR, CacheError, FrameCache, file_hash, get_or_build_cache
+from meco_policy.pipeline.localiser_training import load_localiser_frames, split_paths, train_localiser, write_log
 
 TOKENIZER_MAX_FRAMES = 8000  # frames sampled for tokenizer training (bounds memory: 8000 x 96 x 96 x 3 B = 221 MB)
 
@@ -107,3 +110,37 @@ def check_teacher_input(dataset_dir: Path, model_cfg: MecoConfig, camera: str) -
                          "its geometry teacher and this dataset has none (a LeRobot dataset has no depth); "
                          "train it with --variant fastwam")
     return has_depth
+
+
+def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:
+    """Where the dataset's cube localiser for this localiser config and seed lives."""
+    ident = json.dumps({"localiser": model_cfg.to_dict()["localiser"], "seed": seed}, sort_keys=True)
+    return Path(dataset_dir) / CACHE_DIR / f"localiser-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
+
+
+def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int, quiet: bool = False) -> Path:
+    """Train and save the dataset's cube localiser unless it exists; returns its folder.
+
+    Raises:
+        CacheError: some episode has no ``obs/environment_state`` (the localiser's targets).
+    """
+    folder = localiser_dir(dataset_dir, model_cfg, seed)
+    if (folder / LOCALISER_FILE).is_file():
+        return folder
+    train_files, held_files = split_paths(list_episodes(dataset_dir), seed)
+    stride = model_cfg.localiser.frame_stride
+    try:
+        train = load_localiser_frames(train_files, camera, stride)
+        held = load_localiser_frames(held_files, camera, stride)
+    except DatasetError as exc:
+        raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state: {exc}; "
+                         "re-collect with `python -m meco_envs.collect` or set localiser.enabled to false") from exc
+    net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet)
+    if not quiet and log["held_out_mm"]:
+        print(f"localiser: {log['steps']} steps, held-out cube position error {log['held_out_mm']['mean']:.1f} mm "
+              f"(p90 {log['held_out_mm']['p90']:.1f})")
+    tmp = folder.with_name(folder.name + ".tmp")
+    save_localiser(net, tmp / LOCALISER_FILE)
+    write_log(tmp, log)
+    tmp.replace(folder)
+    return folder

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from meco_policy.errors import TrainingDiverged
 from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.localiser import WEIGHTS_FILE as LOCALISER_FILE
 from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.pipeline import checkpoint as ckpt_io
 from meco_policy.pipeline import run_assets
@@ -37,7 +38,9 @@ from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
 from meco_policy.pipeline.frame_cache import CacheError, FrameCache, file_hash
 from meco_policy.pipeline.loss_curve import plot_loss_curve
 from meco_policy.pipeline.metrics_log import METRICS_FILE, MetricsLog
+from meco_policy.pipeline.localiser_training import LOG_FILE as LOCALISER_LOG_FILE
 from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.object_inputs import TrainingObjects, training_objects
 from meco_policy.pipeline.windows import (
     ShardedSampler, WindowIndex, as_train_batch, split_episodes, window_index, window_tensors,
 )
@@ -190,7 +193,8 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
         while step < cfg.steps:
             rows = s.sampler.next_rows()
             batch = as_train_batch(window_tensors(s.assets.cache, s.train_index, rows, s.assets.normalizer,
-                                                  s.assets.keyframe_offsets, s.assets.horizon), info.device)
+                                                  s.assets.keyframe_offsets, s.assets.horizon, s.assets.objects),
+                                   info.device)
             with _autocast(info.device):
                 loss, logs = model_step(s.wrapped, batch, step)
             s.optimizer.zero_grad(set_to_none=True)
@@ -244,6 +248,8 @@ class TrainingAssets:
     tokenizer_dir: Path
     tokenizer_hash: str
     camera: str
+    localiser_dir: Path | None = None
+    objects: TrainingObjects | None = None
 
     @property
     def keyframe_offsets(self) -> tuple[int, ...]:
@@ -254,8 +260,11 @@ class TrainingAssets:
         return self.model_config.slots.horizon
 
     def extra_files(self) -> dict[str, Path]:
-        """The frozen tokenizer's files, copied into every checkpoint so it is self-contained."""
-        return {name: self.tokenizer_dir / name for name in (TOKENIZER_FILE, TOKENIZER_CONFIG_FILE)}
+        """The frozen tokenizer's (and localiser's) files, copied into every checkpoint so it is self-contained."""
+        files = {name: self.tokenizer_dir / name for name in (TOKENIZER_FILE, TOKENIZER_CONFIG_FILE)}
+        if self.localiser_dir is not None:
+            files.update({name: self.localiser_dir / name for name in (LOCALISER_FILE, LOCALISER_LOG_FILE)})
+        return files
 
 
 def model_config_for(cfg: TrainConfig) -> MecoConfig:
@@ -278,19 +287,23 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
         run_assets.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
         run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
+        if model_cfg.localiser.enabled:
+            run_assets.ensure_localiser(dataset, model_cfg, camera, cfg.seed, quiet=quiet)
     barrier(info)
     tok_dir = run_assets.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
     cache = run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
-    if model_cfg.loss.state > 0 and cache.cube_targets.shape[1] == 0:
+    if (model_cfg.loss.state > 0 or model_cfg.localiser.enabled) and cache.cube_targets.shape[1] == 0:
         raise CacheError(
-            f"{dataset}: the state head (loss.state > 0) needs obs/environment_state, which some episodes lack; "
-            "re-collect with `python -m meco_envs.collect` or set loss.state to 0")
+            f"{dataset}: the state head (loss.state > 0) and the localiser need obs/environment_state, which some "
+            "episodes lack; re-collect with `python -m meco_envs.collect` or set loss.state to 0 and "
+            "localiser.enabled to false")
     train_eps, held_eps = split_episodes(cache.num_episodes, cfg.holdout_episodes, cfg.seed)
     rows = np.concatenate([np.arange(cache.episode_start[e], cache.episode_start[e] + cache.episode_length[e])
                            for e in train_eps])
     normalizer = Normalizer.fit(cache.agent_pos[rows].numpy(), cache.action[rows].numpy())
+    loc_dir = run_assets.localiser_dir(dataset, model_cfg, cfg.seed) if model_cfg.localiser.enabled else None
     return TrainingAssets(model_cfg, cache, normalizer, train_eps, held_eps, tok_dir,
-                          file_hash(tok_dir / TOKENIZER_FILE), camera)
+                          file_hash(tok_dir / TOKENIZER_FILE), camera, loc_dir, training_objects(model_cfg, cache.tasks))
 
 
 def checkpoint_config(assets: TrainingAssets, cfg: TrainConfig, step: int) -> dict:

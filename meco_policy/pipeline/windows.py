@@ -3,7 +3,8 @@
 A window starting at step t of an episode of length L yields (see `window_tensors`):
     video_latents    frames t + o for the keyframe offsets o (default 0, 8, 16, 32)
     geometry_tokens  the teacher's tokens of the same frames (+ validity mask)
-    state            agent_pos[t], normalised
+    state            agent_pos[t], normalised; with cube features (`object_inputs`), followed by the cube
+                     features of step t in role order, with training noise
     actions          action[t .. t+H-1], normalised: the H actions executed from observation t on;
                      action k-1 leads to state k, so these are the paper's steps a_1..a_H
     instruction_ids  the episode's tokenised instruction
@@ -21,6 +22,7 @@ from meco_policy.errors import ConfigError
 from meco_policy.model.modeling_meco import TrainBatch
 from meco_policy.pipeline.frame_cache import FrameCache
 from meco_policy.pipeline.normalization import Normalizer
+from meco_policy.pipeline.object_inputs import TrainingObjects, training_features
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,7 @@ def window_tensors(
     normalizer: Normalizer,
     keyframe_offsets: Sequence[int],
     horizon: int,
+    objects: TrainingObjects | None = None,
 ) -> dict[str, torch.Tensor]:
     """Gather the `TrainBatch` fields of window rows of `index` (CPU tensors).
 
@@ -81,6 +84,7 @@ def window_tensors(
         rows: (B,) positions into `index`.
         keyframe_offsets: frame offsets of the video/4D slots, e.g. (0, 8, 16, 32).
         horizon: action chunk length H.
+        objects: put the cube features on the state (the localiser's model config); None: proprioception only.
     """
     ep = index.episode[rows]  # (B,)
     t = index.start[rows]  # (B,)
@@ -95,12 +99,16 @@ def window_tensors(
     act_idx = frames(np.arange(horizon, dtype=np.int64))  # (B, H)
     now = torch.from_numpy(first + t)  # (B,)
     extra = {"cube_targets": cache.cube_targets[now]} if cache.cube_targets.shape[1] else {}  # (B, 15)
+    state = normalizer.normalize_state(cache.agent_pos[now])  # (B, 7)
+    if objects is not None:
+        feats = training_features(cache.cube_targets[now], objects.order[torch.from_numpy(ep)], objects.noise_std)
+        state = torch.cat([state, feats], dim=1)  # (B, 22)
     return {
         **extra,
         "video_latents": cache.latents[key_idx],  # (B, 4, N_patch, D_lat)
         "geometry_tokens": cache.geometry[key_idx],  # (B, 4, N_patch, D_geo)
         "geometry_valid": cache.geometry_valid[key_idx],  # (B, 4, N_patch)
-        "state": normalizer.normalize_state(cache.agent_pos[now]),  # (B, 7)
+        "state": state,
         "actions": normalizer.normalize_action(cache.action[act_idx]),  # (B, H, 7)
         "instruction_ids": cache.instruction_ids[torch.from_numpy(ep)],  # (B, L)
     }

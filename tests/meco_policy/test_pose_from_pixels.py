@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from meco_envs.dataset import LowDimEpisode
+from meco_policy.model.localiser import CubeLocaliser
 from meco_policy.model.state_targets import cube_features, state_head_targets
 
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pose_from_pixels.py"
@@ -47,12 +48,12 @@ def test_position_noise_touches_cube_positions_only_and_keeps_the_originals():
     assert not np.array_equal(noisy[0].environment_state, noisy[1].environment_state)
 
 
-def test_posenet_maps_images_to_cube_features_that_depend_on_where_things_are():
+def test_localiser_maps_images_to_cube_features_that_depend_on_where_things_are():
     torch.manual_seed(0)
-    net = pose.PoseNet()
+    net = CubeLocaliser()
     images = np.zeros((2, 96, 96, 3), np.uint8)
     images[0, 20:30, 20:30] = 255  # a bright square at two places: the output must tell them apart
     images[1, 60:70, 60:70] = 255
-    out = net(pose.to_input(images))
+    out = net.locate(images)
     assert out.shape == (2, 15) and torch.isfinite(out).all()
     assert not torch.allclose(out[0], out[1])

@@ -1,0 +1,83 @@
+"""The cube localiser: one RGB frame -> the cube features of `state_targets` (positions in workspace units).
+
+Conv features at a quarter of the resolution, a spatial soft-argmax per keypoint map (its expected image
+position, with a peak strength saying how present it is), then an MLP to 3 x (x, y, z, sin 4yaw, cos 4yaw).
+The soft-argmax keeps sub-cell position, which pooling and patch tokens lose. Pixel-coordinate channels are
+appended to the input so the convs know where they are.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from meco_policy.errors import ShapeError
+from meco_policy.model.configuration_meco import LocaliserConfig
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM
+
+WEIGHTS_FILE = "localiser.safetensors"
+
+
+class CubeLocaliser(nn.Module):
+    """(B, 3, H, W) float frames in [0, 1] -> (B, 15) cube features, in the environment's cube order."""
+
+    def __init__(self, config: LocaliserConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or LocaliserConfig()
+        c, k = cfg.channels, cfg.keypoints
+        self.conv = nn.Sequential(  # no norm layers: they cost about 30 % more on CPU
+            nn.Conv2d(5, c // 2, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(c // 2, c, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(c, c, 3, stride=1, padding=1), nn.ReLU(),
+            nn.Conv2d(c, k, 3, stride=1, padding=1),
+        )
+        self.head = nn.Sequential(nn.Linear(3 * k, 256), nn.GELU(), nn.Linear(256, CUBE_FEATURE_DIM))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, 15)."""
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ShapeError(f"images: expected (B, 3, H, W), got {tuple(images.shape)}")
+        b, _, h, w = images.shape
+        ys = torch.linspace(-1, 1, h, device=images.device).view(1, 1, h, 1).expand(b, 1, h, w)
+        xs = torch.linspace(-1, 1, w, device=images.device).view(1, 1, 1, w).expand(b, 1, h, w)
+        maps = self.conv(torch.cat([images, xs, ys], dim=1))  # (B, K, h', w')
+        k, gh, gw = maps.shape[1:]
+        attn = torch.softmax(maps.flatten(2), dim=-1).view(b, k, gh, gw)
+        gy = torch.linspace(-1, 1, gh, device=images.device).view(1, 1, gh, 1)
+        gx = torch.linspace(-1, 1, gw, device=images.device).view(1, 1, 1, gw)
+        kx, ky = (attn * gx).sum((2, 3)), (attn * gy).sum((2, 3))
+        peak = maps.flatten(2).max(-1).values
+        return self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
+
+    @torch.no_grad()
+    def locate(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 (B, H, W, 3) frames -> (B, 15) cube features (eval mode, no gradients)."""
+        return self.eval()(frames_to_input(frames))
+
+
+def frames_to_input(frames: np.ndarray) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1]."""
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ShapeError(f"frames: expected uint8 (B, H, W, 3), got {frames.dtype} {frames.shape}")
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def save_localiser(net: CubeLocaliser, path: Path) -> None:
+    """Write the weights to `path` (safetensors), through a temporary file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    tmp.replace(path)
+
+
+def load_localiser(path: Path, config: LocaliserConfig) -> CubeLocaliser:
+    """A localiser of `config` with the weights at `path`, in eval mode (strict key and shape check)."""
+    net = CubeLocaliser(config)
+    net.load_state_dict(load_file(str(path)))
+    return net.eval()

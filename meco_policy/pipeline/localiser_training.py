@@ -1,0 +1,103 @@
+"""Training the cube localiser on a dataset's frames against the simulator's cube poses.
+
+Held out: a seeded tenth of the episodes; its position error (mm) is logged every 500 steps and saved
+beside the weights (`localiser_log.json`), so a run shows how well its policy can see.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from meco_envs.dataset import read_episode
+from meco_policy.errors import ConfigError
+from meco_policy.model.configuration_meco import LocaliserConfig
+from meco_policy.model.localiser import CubeLocaliser, frames_to_input
+from meco_policy.model.state_targets import FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets
+
+LOG_FILE = "localiser_log.json"
+HELD_OUT_FRACTION = 0.1
+EVAL_EVERY = 500
+
+
+def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 frames (N, H, W, 3) and cube-feature targets (N, 15) of every `stride`-th step of `paths`."""
+    images, targets = [], []
+    for path in tqdm(paths, desc="localiser frames", unit="ep", mininterval=5):
+        a = read_episode(Path(path), ("pixels", "environment_state"), camera, steps=slice(None, None, stride))
+        images.append(a["pixels"])
+        targets.append(state_head_targets(a["environment_state"]).numpy())
+    return np.concatenate(images), np.concatenate(targets)
+
+
+def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """Per-cube Euclidean position error (mm): mean, median and 90th percentile, between (N, 15) features."""
+    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
+    p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    err = np.linalg.norm(p - t, axis=-1)
+    return {"mean": float(err.mean()), "median": float(np.median(err)), "p90": float(np.percentile(err, 90))}
+
+
+@torch.no_grad()
+def evaluate_localiser(net: CubeLocaliser, frames: np.ndarray, targets: np.ndarray) -> dict[str, float]:
+    """Position error (mm) of `net` on (frames, targets)."""
+    was_training = net.training
+    net.eval()
+    pred = np.concatenate([net(frames_to_input(frames[i:i + 256])).numpy() for i in range(0, len(frames), 256)])
+    net.train(was_training)
+    return position_error_mm(pred, targets)
+
+
+def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray, np.ndarray],
+                    cfg: LocaliserConfig, seed: int, quiet: bool = False) -> tuple[CubeLocaliser, dict]:
+    """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss).
+
+    Returns:
+        The localiser (eval mode) and a log: steps, seconds, the held-out error curve and final error (mm).
+    """
+    images, targets = train
+    if len(images) == 0:
+        raise ConfigError("localiser: no training frames")
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = CubeLocaliser(cfg)
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    budget_s = 60.0 * cfg.train_minutes
+    t0, step, curve = time.perf_counter(), 0, []
+    bar = tqdm(desc="localiser", unit="step", mininterval=5, disable=quiet)
+    while (elapsed := time.perf_counter() - t0) < budget_s:
+        for group in opt.param_groups:
+            group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
+        idx = rng.integers(0, len(images), cfg.batch_size)
+        loss = (net(frames_to_input(images[idx])) - torch.from_numpy(targets[idx])).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update()
+        if step % EVAL_EVERY == 0 and len(held[0]):
+            curve.append({"step": step, "s": elapsed, "held_out_mm": evaluate_localiser(net, *held)["mean"]})
+            bar.set_postfix(loss=f"{loss.item():.4f}", held_mm=f"{curve[-1]['held_out_mm']:.1f}")
+    bar.close()
+    final = evaluate_localiser(net, *held) if len(held[0]) else {}
+    return net.eval(), {"steps": step, "train_s": time.perf_counter() - t0, "frames": len(images),
+                        "curve": curve, "held_out_mm": final}
+
+
+def split_paths(paths: Sequence[Path], seed: int) -> tuple[list[Path], list[Path]]:
+    """(train, held-out) episode files: a seeded tenth held out (at least one when there are two or more)."""
+    order = np.random.default_rng(seed).permutation(len(paths))
+    n_hold = max(1, int(round(HELD_OUT_FRACTION * len(paths)))) if len(paths) >= 2 else 0
+    held = {int(i) for i in order[:n_hold]}
+    return [p for i, p in enumerate(paths) if i not in held], [p for i, p in enumerate(paths) if i in held]
+
+
+def write_log(folder: Path, log: dict) -> None:
+    (Path(folder) / LOG_FILE).write_text(json.dumps(log, indent=2))

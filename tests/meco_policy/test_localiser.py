@@ -1,0 +1,121 @@
+"""The cube localiser and the cube features on a0: role order, training noise, the policy's object sources."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from _policy_fixtures import SMALL_MODEL, small_train_config, write_synthetic_dataset
+from meco_envs.tasks import stack_instruction
+from meco_policy import load_policy
+from meco_policy.errors import ConfigError, ShapeError
+from meco_policy.model.configuration_meco import LocaliserConfig, MecoConfig
+from meco_policy.model.localiser import WEIGHTS_FILE, CubeLocaliser, load_localiser, save_localiser
+from meco_policy.model.state_targets import state_head_targets
+from meco_policy.pipeline.checkpoint import CheckpointCorrupt, resolve_checkpoint
+from meco_policy.pipeline.object_inputs import (
+    TrainingObjects, instruction_role_order, position_noise_std, role_ordered, training_features,
+)
+from meco_policy.pipeline.training import train
+
+LOCALISER_ON = {**SMALL_MODEL, "localiser.enabled": True, "localiser.train_minutes": 0.02, "localiser.channels": 8,
+                "localiser.keypoints": 4, "localiser.frame_stride": 2}
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("localiser")
+    dataset = write_synthetic_dataset(tmp / "ds", episodes=3, length=30)
+    cfg = small_train_config(dataset, tmp / "run", steps=4, model_overrides=json.dumps(LOCALISER_ON))
+    return train(cfg, quiet=True).run_dir
+
+
+def _obs(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    cube = np.r_[0.3, 0.05, 0.022, 1.0, 0.0, 0.0, 0.0, 0.044]
+    return {"agent_pos": rng.uniform(-0.3, 0.3, size=7).astype(np.float32),
+            "pixels": {"front": rng.integers(0, 255, size=(96, 96, 3), dtype=np.uint8)},
+            "environment_state": np.tile(cube, 3).astype(np.float32)}
+
+
+def test_localiser_reads_frames_and_round_trips_through_safetensors(tmp_path):
+    cfg = LocaliserConfig(channels=8, keypoints=4)
+    net = CubeLocaliser(cfg)
+    frames = np.random.default_rng(0).integers(0, 255, (2, 96, 96, 3), dtype=np.uint8)
+    out = net.locate(frames)
+    assert out.shape == (2, 15) and torch.isfinite(out).all()
+    save_localiser(net, tmp_path / WEIGHTS_FILE)
+    torch.testing.assert_close(load_localiser(tmp_path / WEIGHTS_FILE, cfg).locate(frames), out)
+    with pytest.raises(ShapeError):
+        net.locate(frames.astype(np.float32))
+    with pytest.raises(ShapeError):
+        net(torch.zeros(2, 1, 96, 96))
+
+
+def test_anchor_grows_by_the_cube_features_only_with_the_localiser():
+    assert MecoConfig.create("tiny", "fastwam").anchor_dim == 7
+    assert MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True}).anchor_dim == 22
+    with pytest.raises(ConfigError):
+        LocaliserConfig(position_noise_m=-1.0)
+
+
+def test_role_order_follows_the_stack_instruction():
+    assert instruction_role_order(stack_instruction((2, 0, 1))) == (2, 0, 1)
+    assert instruction_role_order("Sort the three cubes by size.") == (0, 1, 2)
+    feats = torch.arange(15, dtype=torch.float32).view(1, 15)
+    ordered = role_ordered(feats, [stack_instruction((2, 0, 1))])
+    assert ordered[0, :5].tolist() == list(range(10, 15)) and ordered[0, 5:10].tolist() == list(range(0, 5))
+
+
+def test_training_noise_moves_positions_only_by_about_sigma():
+    torch.manual_seed(0)
+    objects = TrainingObjects.for_episodes(["Sort the three cubes by size."], sigma_m=0.003)
+    targets = torch.zeros(20000, 15)
+    noisy = training_features(targets, objects.order.expand(20000, 15), objects.noise_std)
+    std = noisy.std(0).view(3, 5)
+    expected = position_noise_std(0.003).view(3, 5)
+    torch.testing.assert_close(std[:, :3], expected[:, :3], rtol=0.05, atol=0)
+    assert torch.all(noisy.view(-1, 3, 5)[..., 3:] == 0)  # yaw terms untouched
+
+
+def test_trained_run_carries_its_localiser_and_a0_reads_it(run_dir):
+    ckpt = resolve_checkpoint(run_dir)
+    assert (ckpt / WEIGHTS_FILE).is_file() and (ckpt / "localiser_log.json").is_file()
+    policy = load_policy(run_dir)
+    obs = _obs()
+    base = policy.prepare_inputs(obs).state
+    assert base.shape == (1, 22)
+    policy.locate = lambda frames: torch.full((len(frames), 15), 0.5)
+    moved = policy.prepare_inputs(obs).state
+    assert torch.equal(moved[:, :7], base[:, :7]) and torch.all(moved[:, 7:] == 0.5)
+    torch.manual_seed(0)
+    a = policy.predict_action_chunk(obs)
+    policy.locate = lambda frames: torch.full((len(frames), 15), -0.5)
+    torch.manual_seed(0)
+    assert not np.allclose(a, policy.predict_action_chunk(obs))  # the chunk depends on the cube features
+
+
+def test_privileged_source_reads_the_simulator_state(run_dir):
+    policy = load_policy(run_dir, object_source="privileged")
+    obs = _obs()
+    state = policy.prepare_inputs(obs).state
+    torch.testing.assert_close(state[0, 7:], state_head_targets(obs["environment_state"]))
+    with pytest.raises(ShapeError, match="environment_state"):
+        policy.prepare_inputs({k: v for k, v in obs.items() if k != "environment_state"})
+    with pytest.raises(ConfigError):
+        load_policy(run_dir, object_source="oracle")
+
+
+def test_missing_or_corrupt_localiser_is_a_typed_error(run_dir, tmp_path):
+    import shutil
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(resolve_checkpoint(run_dir), ckpt)
+    (ckpt / WEIGHTS_FILE).write_bytes(b"not a safetensors file")
+    with pytest.raises(CheckpointCorrupt):
+        load_policy(ckpt)
+    (ckpt / WEIGHTS_FILE).unlink()
+    with pytest.raises(CheckpointCorrupt):
+        load_policy(ckpt)
