@@ -409,6 +409,8 @@ class LocaliserConfig:
         lr: Peak AdamW learning rate.
         frame_stride: Train on every `frame_stride`-th step of each episode.
         position_noise_m: Std of the Gaussian noise added to the cube positions the WAM trains on (m).
+        train_beside_wam: Train it in a second process while the WAM trains (one core each: the WAM does not
+            read it until deployment); False trains it before the WAM.
     """
 
     enabled: bool = False
@@ -419,6 +421,7 @@ class LocaliserConfig:
     lr: float = 2e-3
     frame_stride: int = 2
     position_noise_m: float = 0.003
+    train_beside_wam: bool = True
 
     def __post_init__(self) -> None:
         for name in ("channels", "keypoints", "batch_size", "frame_stride"):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 from pathlib import Path
 
@@ -112,9 +113,64 @@ def check_teacher_input(dataset_dir: Path, model_cfg: MecoConfig, camera: str) -
     return has_depth
 
 
+class LocaliserJob:
+    """The dataset's localiser, trained in a second process while the WAM trains (or already there).
+
+    `wait()` joins it and returns the folder. The child runs on one torch thread, so on a 2-core machine the
+    WAM keeps the other core.
+
+    Args:
+        dataset_dir, model_cfg, camera, seed: as for `ensure_localiser`.
+    """
+
+    def __init__(self, dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int) -> None:
+        self.folder = localiser_dir(dataset_dir, model_cfg, seed)
+        self._process = None
+        if not (self.folder / LOCALISER_FILE).is_file():
+            ctx = multiprocessing.get_context("spawn")  # no fork of a process holding torch threads
+            self._process = ctx.Process(target=_localiser_worker, name="meco-localiser",
+                                        args=(str(dataset_dir), model_cfg.to_dict(), camera, seed), daemon=True)
+            self._process.start()
+
+    @property
+    def running(self) -> bool:
+        return self._process is not None and self._process.is_alive()
+
+    def wait(self) -> Path:
+        """Join the training process; the localiser's folder.
+
+        Raises:
+            CacheError: the process failed (its traceback is on stderr above) or left no weights.
+        """
+        if self._process is not None:
+            self._process.join()
+            code, self._process = self._process.exitcode, None
+            if code != 0:
+                raise CacheError(f"localiser training failed (exit code {code}); its error is printed above. "
+                                 f"Train it alone with localiser.train_beside_wam false to see it in the foreground")
+        if not (self.folder / LOCALISER_FILE).is_file():
+            raise CacheError(f"{self.folder}: localiser training ended without writing {LOCALISER_FILE}")
+        return self.folder
+
+    def stop(self) -> None:
+        """Terminate an unfinished training process (nothing is written; a rerun trains it again)."""
+        if self._process is not None and self._process.is_alive():
+            self._process.terminate()
+            self._process.join()
+        self._process = None
+
+
+def _localiser_worker(dataset_dir: str, model_dict: dict, camera: str, seed: int) -> None:
+    import torch  # in the child: one thread, so the WAM keeps the other cores
+
+    torch.set_num_threads(1)
+    ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed, quiet=True)
+
+
 def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:
     """Where the dataset's cube localiser for this localiser config and seed lives."""
-    ident = json.dumps({"localiser": model_cfg.to_dict()["localiser"], "seed": seed}, sort_keys=True)
+    cfg = {k: v for k, v in model_cfg.to_dict()["localiser"].items() if k not in ("train_beside_wam", "position_noise_m")}
+    ident = json.dumps({"localiser": cfg, "seed": seed}, sort_keys=True)
     return Path(dataset_dir) / CACHE_DIR / f"localiser-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
 
 

@@ -10,6 +10,7 @@ The command line is `python -m meco_policy.train` (`meco_policy/train.py`), whic
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import signal
@@ -220,6 +221,8 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
                     metrics.write(record)
                 bar.set_postfix({k: f"{v:.3g}" for k, v in mean.items() if k != "grad_norm"}, refresh=False)
             bar.update(1)
+            if (step == cfg.steps or stop) and s.assets.localiser_job is not None:
+                _finish_localiser(s.assets.localiser_job, interrupted=flag.set, quiet=quiet)
             if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
                 path = _save(s, step, elapsed)
             if stop:
@@ -233,6 +236,22 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
         plot_loss_curve(s.run_dir / METRICS_FILE, s.run_dir / CURVE_FILE)
     return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed,
                        s.ema.module if s.ema is not None else s.model, interrupted)
+
+
+def _finish_localiser(job: run_assets.LocaliserJob, interrupted: bool, quiet: bool) -> None:
+    """Before the final checkpoint: wait for the localiser trained beside the WAM (stop it on a signal)."""
+    if interrupted:
+        if job.running and not quiet:
+            print("localiser: stopped unfinished (the next run trains it again)")
+        job.stop()
+        return
+    if job.running and not quiet:
+        print("waiting for the localiser, training beside the WAM, to finish its budget")
+    folder = job.wait()
+    log = json.loads((folder / LOCALISER_LOG_FILE).read_text())
+    if not quiet and log.get("held_out_mm"):
+        print(f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min, held-out cube position error "
+              f"{log['held_out_mm']['mean']:.1f} mm (p90 {log['held_out_mm']['p90']:.1f})")
 
 
 # ------------------------------------------------------------------------------------------ setup
@@ -250,6 +269,7 @@ class TrainingAssets:
     camera: str
     localiser_dir: Path | None = None
     objects: TrainingObjects | None = None
+    localiser_job: run_assets.LocaliserJob | None = None
 
     @property
     def keyframe_offsets(self) -> tuple[int, ...]:
@@ -262,7 +282,7 @@ class TrainingAssets:
     def extra_files(self) -> dict[str, Path]:
         """The frozen tokenizer's (and localiser's) files, copied into every checkpoint so it is self-contained."""
         files = {name: self.tokenizer_dir / name for name in (TOKENIZER_FILE, TOKENIZER_CONFIG_FILE)}
-        if self.localiser_dir is not None:
+        if self.localiser_dir is not None and (self.localiser_dir / LOCALISER_FILE).is_file():
             files.update({name: self.localiser_dir / name for name in (LOCALISER_FILE, LOCALISER_LOG_FILE)})
         return files
 
@@ -287,7 +307,7 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
         run_assets.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
         run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
-        if model_cfg.localiser.enabled:
+        if model_cfg.localiser.enabled and not model_cfg.localiser.train_beside_wam:
             run_assets.ensure_localiser(dataset, model_cfg, camera, cfg.seed, quiet=quiet)
     barrier(info)
     tok_dir = run_assets.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
@@ -301,9 +321,14 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     rows = np.concatenate([np.arange(cache.episode_start[e], cache.episode_start[e] + cache.episode_length[e])
                            for e in train_eps])
     normalizer = Normalizer.fit(cache.agent_pos[rows].numpy(), cache.action[rows].numpy())
-    loc_dir = run_assets.localiser_dir(dataset, model_cfg, cfg.seed) if model_cfg.localiser.enabled else None
+    loc_dir, job = None, None
+    if model_cfg.localiser.enabled:
+        loc_dir = run_assets.localiser_dir(dataset, model_cfg, cfg.seed)
+        if info.is_main:  # trained beside the WAM when missing; already there otherwise
+            job = run_assets.LocaliserJob(dataset, model_cfg, camera, cfg.seed)
     return TrainingAssets(model_cfg, cache, normalizer, train_eps, held_eps, tok_dir,
-                          file_hash(tok_dir / TOKENIZER_FILE), camera, loc_dir, training_objects(model_cfg, cache.tasks))
+                          file_hash(tok_dir / TOKENIZER_FILE), camera, loc_dir, training_objects(model_cfg, cache.tasks),
+                          job)
 
 
 def checkpoint_config(assets: TrainingAssets, cfg: TrainConfig, step: int) -> dict:
@@ -395,7 +420,14 @@ def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
     info = setup_distributed(cfg.device)
     set_threads(cfg.num_threads, int(os.environ.get("LOCAL_WORLD_SIZE", info.world_size)))
     session = _setup(cfg, info, quiet)
-    result = _run_loop(session, quiet)
+    job = session.assets.localiser_job
+    if job is not None and job.running and cfg.num_threads == 0 and torch.get_num_threads() > 1:
+        torch.set_num_threads(torch.get_num_threads() - 1)  # the localiser's process has the other core
+    try:
+        result = _run_loop(session, quiet)
+    finally:
+        if job is not None:
+            job.stop()  # no-op once joined; an error in the loop must not leave it running
     if info.is_main and not quiet:
         why = "time budget / signal" if result.stopped_early else "done"
         print(f"{why}: {result.steps_done} steps in {result.elapsed_s / 60:.1f} min, "

@@ -119,3 +119,15 @@ def test_missing_or_corrupt_localiser_is_a_typed_error(run_dir, tmp_path):
     (ckpt / WEIGHTS_FILE).unlink()
     with pytest.raises(CheckpointCorrupt):
         load_policy(ckpt)
+
+
+def test_a_failed_localiser_process_is_a_typed_error(tmp_path):
+    from meco_policy.pipeline.frame_cache import CacheError
+    from meco_policy.pipeline.run_assets import LocaliserJob
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cfg = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, "localiser.train_minutes": 0.01})
+    job = LocaliserJob(empty, cfg, "front", seed=0)  # no episodes: the child raises
+    with pytest.raises(CacheError, match="localiser training failed"):
+        job.wait()
