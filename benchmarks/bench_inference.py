@@ -1,6 +1,7 @@
 """Chunk-inference latency of the deployed MECo-WAM against Fast-WAM, with and without the f0/a0 K/V cache.
 
     .venv/bin/python benchmarks/bench_inference.py [--preset tiny] [--threads 2] [--repeats 40] [--train-step]
+        [--localiser]
 
 One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 action tokens, batch 1. Three modes
 per variant: ``traced`` (the policy's default: the cached graph traced into one TorchScript graph,
@@ -8,7 +9,9 @@ per variant: ``traced`` (the policy's default: the cached graph traced into one 
 recomputed at every Euler step). The six configurations are timed interleaved (round-robin), so background
 load hits them alike; the script prints the median and the minimum per configuration and the ratios measured
 in this run. ``--train-step`` also times one
-optimisation step (forward, backward, AdamW) at batch 32 for both variants.
+optimisation step (forward, backward, AdamW) at batch 32 for both variants. ``--localiser`` builds both variants
+with the cube localiser (22-wide a0) and also times the localiser on one frame, which the policy runs once per
+observation before the chunk.
 
 Run it on an idle machine with the default OpenMP wait policy: that is the deployment setting. On an idle
 2-core machine, ``OMP_WAIT_POLICY=PASSIVE`` makes the 2-thread timings about 4x slower (77 ms against 19 ms),
@@ -26,15 +29,35 @@ import time
 import torch
 
 from meco_policy.model.configuration_meco import MecoConfig
+from meco_policy.model.localiser import CubeLocaliser
 from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.model.traced_sampler import TracedActionSampler
 
 MODES = ("traced", "cached", "uncached")
 
 
+OVERRIDES: dict = {}
+"""Model overrides of every configuration timed (``--localiser`` sets localiser.enabled)."""
+
+
 def _deployed(preset: str, variant: str, seed: int):
     torch.manual_seed(seed)
-    return MecoWAM(MecoConfig.create(preset, variant)).deploy().eval()
+    return MecoWAM(MecoConfig.create(preset, variant, **OVERRIDES)).deploy().eval()
+
+
+def time_localiser(preset: str, repeats: int) -> tuple[float, int]:
+    """Median ms of the localiser on one uint8 frame, and its parameter count."""
+    config = MecoConfig.create(preset, "fastwam", **OVERRIDES)
+    net = CubeLocaliser(config.localiser)
+    frame = torch.randint(0, 255, (1, *config.tokenizer.image_hw, 3), dtype=torch.uint8).numpy()
+    for _ in range(3):
+        net.locate(frame)
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        net.locate(frame)
+        samples.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(samples), sum(p.numel() for p in net.parameters())
 
 
 def _chunk_inputs(config: MecoConfig, seed: int):
@@ -78,12 +101,12 @@ def time_inference(preset: str, repeats: int, num_steps: int) -> tuple[dict, dic
 def time_train_step(preset: str, variant: str, batch_size: int, repeats: int) -> float:
     """Median seconds of one forward + backward + AdamW step."""
     torch.manual_seed(0)
-    config = MecoConfig.create(preset, variant)
+    config = MecoConfig.create(preset, variant, **OVERRIDES)
     model = MecoWAM(config)
     f, n = 1 + len(config.slots.keyframes), config.tokens_per_frame
     batch = TrainBatch(torch.randn(batch_size, f, n, config.latent_token_dim),
                        torch.randn(batch_size, f, n, config.teacher.geometry_dim),
-                       torch.ones(batch_size, f, n, dtype=torch.bool), torch.randn(batch_size, 7),
+                       torch.ones(batch_size, f, n, dtype=torch.bool), torch.randn(batch_size, config.anchor_dim),
                        torch.randn(batch_size, config.slots.horizon, 7),
                        torch.randint(2, 100, (batch_size, config.language.max_tokens)))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4, foreach=True)
@@ -106,7 +129,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=40)
     parser.add_argument("--steps", type=int, default=None, help="Euler steps (default: config, 10)")
     parser.add_argument("--train-step", action="store_true", help="also time a training step at batch 32")
+    parser.add_argument("--localiser", action="store_true", help="both variants with the cube localiser")
     args = parser.parse_args()
+    if args.localiser:
+        OVERRIDES["localiser.enabled"] = True
     torch.set_num_threads(args.threads)
     steps = args.steps or MecoConfig.create(args.preset, "meco").flow.num_inference_steps
     print(f"preset={args.preset} threads={args.threads} H=32 euler_steps={steps} batch=1 repeats={args.repeats}")
@@ -125,6 +151,9 @@ def main() -> None:
               + f"{med[(variant, 'cached')] / med[(variant, 'traced')]:.2f}x (both cached)")
     counts = {v: sum(p.numel() for p in _deployed(args.preset, v, 0).parameters()) for v in ("meco", "fastwam")}
     print(f"deployed parameters: meco {counts['meco']:,}  fastwam {counts['fastwam']:,}")
+    if args.localiser:
+        ms, params = time_localiser(args.preset, args.repeats)
+        print(f"localiser (both variants): {ms:.2f} ms per frame, {params:,} parameters")
     print(f"load average after: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if args.train_step:
         for variant in ("fastwam", "meco"):
