@@ -1,0 +1,119 @@
+"""The pixel policies' targets: `python -m meco_policy.train` with its defaults, timed from nothing to SR.
+
+For every (env id, variant, seed) it runs the training command with its defaults (collection when the
+dataset is missing, tokenizer, frame cache, localiser, WAM, then the 50-episode evaluation on held-out seeds)
+as a subprocess, times the whole wall clock, and reads the evaluation's results.json. Runs of one env id share
+its dataset and frozen encoders, so only the first run of an env pays for collection and caching; its time is
+reported as it happened.
+
+    python benchmarks/pixel_targets.py [--envs MecoStackCubes-v0 MecoSortCubes-v0] [--variants fastwam meco]
+        [--seeds 0 1 2] [--out benchmarks/results/targets] [--extra-args "--time-budget-min 30"]
+    python benchmarks/pixel_targets.py --table benchmarks/results/targets/targets.json [--readme README.md]
+
+The table gives SR per seed, mean and 95 % interval over seeds (Student t), and meco - fastwam per env id as
+the mean of the per-seed differences with its interval.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from meco_policy.pipeline.confidence import mean_ci95  # noqa: E402
+from meco_policy.report import replace_block  # noqa: E402
+
+MARKS = ("<!-- meco-targets:start -->", "<!-- meco-targets:end -->")
+
+
+def run_one(env: str, variant: str, seed: int, out: Path, extra: list[str]) -> dict:
+    """Train + evaluate one configuration with the command's defaults; the row of the results file."""
+    run_dir = out / env / variant / f"s{seed}"
+    cmd = [sys.executable, "-m", "meco_policy.train", "--env", env, "--variant", variant, "--seed", str(seed),
+           "--out", str(run_dir), *extra]
+    if (run_dir / "checkpoints").is_dir():
+        cmd.append("--resume")
+    print("$", shlex.join(cmd), flush=True)
+    t0 = time.monotonic()
+    proc = subprocess.run(cmd)
+    wall = time.monotonic() - t0
+    res_path = run_dir / "eval" / env / "results.json"
+    row = {"env": env, "variant": variant, "seed": seed, "run": str(run_dir), "wall_min": wall / 60,
+           "exit_code": proc.returncode}
+    if res_path.is_file():
+        res = json.loads(res_path.read_text())
+        row.update(success_rate=res["success_rate"]["mean"], progress_rate=res["progress_rate"]["mean"],
+                   episodes=len(res["success_rate"]["per_episode"]))
+    return row
+
+
+def targets_table(rows: list[dict]) -> str:
+    """Markdown: one line per (env, variant) with per-seed SR, mean ± CI, wall time; then meco - fastwam."""
+    lines = ["| env id | variant | seeds | SR % per seed | SR % mean ± 95 % CI | PR % mean | wall min per run |",
+             "|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        if "success_rate" in r:
+            groups.setdefault((r["env"], r["variant"]), []).append(r)
+    for (env, variant), rs in sorted(groups.items()):
+        rs = sorted(rs, key=lambda r: r["seed"])
+        sr, ci = mean_ci95([r["success_rate"] for r in rs])
+        pr, _ = mean_ci95([r["progress_rate"] for r in rs])
+        walls = ", ".join(f"{r['wall_min']:.0f}" for r in rs)
+        per_seed = ", ".join(f"{r['success_rate']:.0f}" for r in rs)
+        lines.append(f"| {env} | {variant} | {len(rs)} | {per_seed} | "
+                     f"{sr:.1f} ± {ci:.1f} | {pr:.1f} | {walls} |")
+    diffs = []
+    for env in sorted({e for e, _ in groups}):
+        meco = {r["seed"]: r["success_rate"] for r in groups.get((env, "meco"), [])}
+        fast = {r["seed"]: r["success_rate"] for r in groups.get((env, "fastwam"), [])}
+        paired = [meco[s] - fast[s] for s in sorted(set(meco) & set(fast))]
+        if paired:
+            d, ci = mean_ci95(paired)
+            diffs.append(f"- {env}: meco - fastwam = {d:+.1f} ± {ci:.1f} SR points over {len(paired)} paired seeds")
+    return "\n".join(lines + ([""] + diffs if diffs else []))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--envs", nargs="*", default=["MecoStackCubes-v0", "MecoSortCubes-v0"])
+    p.add_argument("--variants", nargs="*", default=["fastwam", "meco"])
+    p.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2])
+    p.add_argument("--out", default="benchmarks/results/targets", help="run folders and targets.json")
+    p.add_argument("--extra-args", default="", help="more `meco_policy.train` arguments, quoted (default: none)")
+    p.add_argument("--table", nargs="*", default=None, help="print the table of these targets.json files and exit")
+    p.add_argument("--readme", default=None, help="with --table: write it into this file's targets block")
+    args = p.parse_args()
+    if args.table is not None:
+        rows = [r for t in args.table for r in json.loads(Path(t).read_text())["rows"]]
+        table = targets_table(rows)
+        print(table)
+        if args.readme:
+            readme = Path(args.readme)
+            readme.write_text(replace_block(readme.read_text(), table, MARKS))
+        return
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "targets.json"
+    doc = json.loads(results_path.read_text()) if results_path.is_file() else {"rows": []}
+    done = {(r["env"], r["variant"], r["seed"]) for r in doc["rows"] if "success_rate" in r}
+    for env in args.envs:
+        for seed in args.seeds:
+            for variant in args.variants:
+                if (env, variant, seed) in done:
+                    continue
+                row = run_one(env, variant, seed, out, shlex.split(args.extra_args))
+                doc["rows"] = [r for r in doc["rows"] if (r["env"], r["variant"], r["seed"]) != (env, variant, seed)]
+                doc["rows"].append(row)
+                results_path.write_text(json.dumps(doc, indent=2))  # after every run: a crash loses none
+                print(targets_table(doc["rows"]), flush=True)
+
+
+if __name__ == "__main__":
+    main()
