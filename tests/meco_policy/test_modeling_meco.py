@@ -28,7 +28,7 @@ def _inputs(model: MecoWAM, seed: int = 0) -> NetworkInputs:
     f, n = 1 + len(c.slots.keyframes), c.tokens_per_frame
     geo = torch.randn(B, f, n, c.teacher.geometry_dim, generator=g) if model.network.include_geo else None
     return NetworkInputs(video=torch.randn(B, f, n, c.latent_token_dim, generator=g),
-                         state=torch.randn(B, c.slots.state_dim, generator=g),
+                         state=torch.randn(B, c.anchor_dim, generator=g),
                          actions=torch.randn(B, c.slots.horizon, c.slots.action_dim, generator=g),
                          instruction_ids=torch.randint(2, 100, (B, 8), generator=g),
                          r=torch.tensor([0.3, 0.8]), geometry=geo)

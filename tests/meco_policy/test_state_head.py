@@ -20,7 +20,7 @@ def _batch(config, seed: int = 0, video: torch.Tensor | None = None) -> TrainBat
     return TrainBatch(
         video_latents=torch.randn(b, f, n, config.latent_token_dim, generator=g) if video is None else video,
         geometry_tokens=torch.randn(b, f, n, config.teacher.geometry_dim, generator=g),
-        geometry_valid=torch.ones(b, f, n, dtype=torch.bool), state=torch.randn(b, 7, generator=g),
+        geometry_valid=torch.ones(b, f, n, dtype=torch.bool), state=torch.randn(b, config.anchor_dim, generator=g),
         actions=torch.randn(b, config.slots.horizon, 7, generator=g),
         instruction_ids=torch.randint(2, 100, (b, 8), generator=g),
         cube_targets=torch.randn(b, CUBE_FEATURE_DIM, generator=g))
@@ -55,7 +55,7 @@ def _inputs_from(model, video: torch.Tensor):
 
     b, config = video.shape[0], model.config
     g = torch.Generator().manual_seed(3)
-    return NetworkInputs(video=video, state=torch.randn(b, 7, generator=g),
+    return NetworkInputs(video=video, state=torch.randn(b, config.anchor_dim, generator=g),
                          actions=torch.randn(b, config.slots.horizon, 7, generator=g),
                          instruction_ids=torch.randint(2, 100, (b, 8), generator=g), r=torch.full((b,), 0.5),
                          geometry=torch.randn(b, video.shape[1], config.tokens_per_frame,
