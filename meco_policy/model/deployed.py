@@ -208,7 +208,7 @@ class DeployedMecoWAM(nn.Module):
         """
         frame = self.frame_tokens(frame_latents_or_tokens)
         b = frame.shape[0]
-        state = frame.new_zeros(b, self.config.slots.state_dim) if state is None else state  # a0: unread
+        state = frame.new_zeros(b, self.config.anchor_dim) if state is None else state  # a0: unread
         cache = self.prefill(frame, state, instruction_ids)
         shape = (b, len(self.config.slots.keyframes), self.config.tokens_per_frame, self.config.latent_token_dim)
         return self._solve(lambda y, r: self.video_velocity(cache, y, r), shape, frame, num_steps, generator)

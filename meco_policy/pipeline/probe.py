@@ -24,7 +24,6 @@ from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import MecoConfig
 from meco_policy.pipeline.checkpoint import load_checkpoint
 from meco_policy.pipeline.configuration_policy import TrainConfig
-from meco_policy.pipeline.normalization import Normalizer
 from meco_policy.pipeline.restore import load_run_encoders, rebuild_model
 
 DEPTH_DOWNSAMPLE = 4  # target depth resolution is image / 4 (24 x 24 for 96 x 96 frames)
@@ -121,13 +120,11 @@ def probe_features(run_dir: Path, data: ProbeData, last_layers: int = 4, batch_s
     model, model_cfg = rebuild_model(ckpt)
     deployed = model.deploy().requires_grad_(False)
     enc = load_run_encoders(ckpt, model_cfg)
-    norm = Normalizer.from_dict(ckpt.normalization)
     feats = []
     for s in range(0, len(data.frames), batch_size):
         tokens = enc.encode(data.frames[s:s + batch_size])
         ids = torch.stack([enc.tokenize(t) for t in data.tasks[s:s + batch_size]])
-        state = norm.normalize_state(torch.from_numpy(data.state[s:s + batch_size]))
-        layers = deployed.video_hidden_states(tokens, ids, state=state)
+        layers = deployed.video_hidden_states(tokens, ids)  # f0 never reads a0, so no state is needed
         feats.append(torch.cat(layers[-last_layers:], dim=-1))
     return torch.cat(feats), model_cfg
 
