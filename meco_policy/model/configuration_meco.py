@@ -542,7 +542,13 @@ class MecoConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "MecoConfig":
-        """Rebuild (and validate) a config from :meth:`to_dict` output; unknown keys raise ConfigError."""
+        """Rebuild (and validate) a config from :meth:`to_dict` output; unknown keys raise ConfigError.
+
+        A config written before the localiser existed (no ``localiser`` section) had none, so it rebuilds with
+        ``localiser.enabled`` false whatever the current default.
+        """
+        if isinstance(data, dict) and "localiser" not in data:
+            data = {**data, "localiser": {"enabled": False}}
         return _build_dataclass(cls, data, "config")
 
     @classmethod

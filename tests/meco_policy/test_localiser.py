@@ -131,3 +131,9 @@ def test_a_failed_localiser_process_is_a_typed_error(tmp_path):
     job = LocaliserJob(empty, cfg, "front", seed=0)  # no episodes: the child raises
     with pytest.raises(CacheError, match="localiser training failed"):
         job.wait()
+
+
+def test_a_config_from_before_the_localiser_rebuilds_without_it():
+    data = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True}).to_dict()
+    del data["localiser"]
+    assert MecoConfig.from_dict(data).localiser.enabled is False
