@@ -9,6 +9,7 @@ reported as it happened.
     python benchmarks/pixel_targets.py [--envs MecoStackCubes-v0 MecoSortCubes-v0] [--variants fastwam meco]
         [--seeds 0 1 2] [--out benchmarks/results/targets] [--extra-args "--time-budget-min 30"]
     python benchmarks/pixel_targets.py --table benchmarks/results/targets/targets.json [--readme README.md]
+        [--ladder benchmarks/results/learnability/*.json]
 
 The table gives SR per seed, mean and 95 % interval over seeds (Student t), and meco - fastwam per env id as
 the mean of the per-seed differences with its interval.
@@ -53,15 +54,36 @@ def run_one(env: str, variant: str, seed: int, out: Path, extra: list[str]) -> d
     return row
 
 
-def targets_table(rows: list[dict]) -> str:
-    """Markdown: one line per (env, variant) with per-seed SR, mean ± CI, wall time; then meco - fastwam."""
-    lines = ["| env id | variant | seeds | SR % per seed | SR % mean ± 95 % CI | PR % mean | wall min per run |",
+def ladder_rows(learnability: list[dict], env: str) -> list[str]:
+    """Table lines of the expert and the 1000-demo privileged baseline of `env` (benchmarks/learnability.py)."""
+    lines = []
+    for doc in learnability:
+        if doc["env_id"] != env:
+            continue
+        for name, label in (("expert", "expert (scripted, reads the simulator)"),
+                            ("privileged-1000", "privileged MLP on the cube poses, 1000 demos")):
+            if name in doc["rows"]:
+                r = doc["rows"][name]
+                lines.append(f"| {env} | {label} | 1 | {r['success_rate']:.0f} | {r['success_rate']:.1f} | "
+                             f"{r['progress_rate']:.1f} | -- |")
+    return lines
+
+
+def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> str:
+    """Markdown: one line per (env, variant) with per-seed SR, mean ± CI, wall time; then meco - fastwam.
+
+    With `learnability` documents, each env id's expert and privileged rows come first (the ladder)."""
+    lines = ["| env id | policy | seeds | SR % per seed | SR % mean ± 95 % CI | PR % mean | wall min per run |",
              "|---|---|---|---|---|---|---|"]
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in rows:
         if "success_rate" in r:
             groups.setdefault((r["env"], r["variant"]), []).append(r)
-    for (env, variant), rs in sorted(groups.items()):
+    shown: set[str] = set()
+    for (env, variant), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] != "fastwam")):
+        if env not in shown:
+            lines += ladder_rows(learnability or [], env)
+            shown.add(env)
         rs = sorted(rs, key=lambda r: r["seed"])
         sr, ci = mean_ci95([r["success_rate"] for r in rs])
         pr, _ = mean_ci95([r["progress_rate"] for r in rs])
@@ -89,10 +111,12 @@ def main() -> None:
     p.add_argument("--extra-args", default="", help="more `meco_policy.train` arguments, quoted (default: none)")
     p.add_argument("--table", nargs="*", default=None, help="print the table of these targets.json files and exit")
     p.add_argument("--readme", default=None, help="with --table: write it into this file's targets block")
+    p.add_argument("--ladder", nargs="*", default=[],
+                   help="with --table: benchmarks/learnability.py JSON files whose expert and privileged rows lead")
     args = p.parse_args()
     if args.table is not None:
         rows = [r for t in args.table for r in json.loads(Path(t).read_text())["rows"]]
-        table = targets_table(rows)
+        table = targets_table(rows, [json.loads(Path(f).read_text()) for f in args.ladder])
         print(table)
         if args.readme:
             readme = Path(args.readme)
