@@ -401,7 +401,8 @@ class LocaliserConfig:
     place a 5-pixel cube only to about a token (24 pixels).
 
     Attributes:
-        enabled: Build the localiser and the object features on a0 (off: a0 is the proprioception alone).
+        enabled: Build the localiser and the object features on a0 (off: a0 is the proprioception alone, as in
+            the paper).
         channels: Width of the conv stages.
         keypoints: Soft-argmax keypoint maps.
         train_minutes: Wall-time budget of its training (cosine learning rate over the budget).
@@ -413,7 +414,7 @@ class LocaliserConfig:
             read it until deployment); False trains it before the WAM.
     """
 
-    enabled: bool = False
+    enabled: bool = True
     channels: int = 32
     keypoints: int = 32
     train_minutes: float = 15.0

@@ -158,6 +158,12 @@ def make_vec_factory(env_id: str, max_steps: int | None, camera: str,
     return make
 
 
+def _obs_kwargs(policy) -> dict[str, str]:
+    """Env kwargs for what the policy reads: the simulator's cube poses too for ``object_source='privileged'``."""
+    config = getattr(policy, "config", None)
+    return {"obs_type": "pixels_agent_pos_state"} if getattr(config, "object_source", None) == "privileged" else {}
+
+
 def registered_max_steps(env_id: str) -> int:
     """The step limit `env_id` is registered with (300 when it has none)."""
     spec = gym.spec(env_id)
@@ -180,7 +186,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)
     t0 = time.monotonic()
     episodes, videos = run_rollouts(
-        make_vec_factory(cfg.env, cfg.max_steps, camera), policy, seeds, cfg.workers, max_steps,
+        make_vec_factory(cfg.env, cfg.max_steps, camera, **_obs_kwargs(policy)), policy, seeds, cfg.workers, max_steps,
         video_episodes=cfg.videos, camera=camera, progress=lambda n: bar.update(n - bar.n))
     bar.close()
     results = aggregate(episodes)

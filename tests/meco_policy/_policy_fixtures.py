@@ -61,6 +61,7 @@ SMALL_MODEL = {
     "transformer.cond_dim": 32, "transformer.time_freq_dim": 32,
     "tokenizer.hidden_channels": [8, 8, 8], "tokenizer.latent_channels": 4,
     "language.embed_dim": 16, "distill.align_dim": 16, "distill.relevance_dim": 16,
+    "localiser.enabled": False,  # on by default; tests/meco_policy/test_localiser.py covers it
 }
 
 

@@ -40,7 +40,8 @@ def _batch(config: MecoConfig, batch: int = B, seed: int = 0) -> TrainBatch:
     return TrainBatch(video_latents=torch.randn(batch, f, n, config.latent_token_dim, generator=g),
                       geometry_tokens=torch.randn(batch, f, n, config.teacher.geometry_dim, generator=g),
                       geometry_valid=torch.rand(batch, f, n, generator=g) > 0.1,
-                      state=torch.randn(batch, 7, generator=g), actions=torch.randn(batch, 32, 7, generator=g),
+                      state=torch.randn(batch, config.anchor_dim, generator=g),
+                      actions=torch.randn(batch, 32, 7, generator=g),
                       instruction_ids=torch.randint(2, 100, (batch, 8), generator=g))
 
 
