@@ -1,9 +1,10 @@
 """`make demo`: the whole pipeline on a short CPU budget, end to end.
 
-    python -m meco_policy.demo [--out outputs/demo] [--episodes 30] [--train-minutes 8] [--eval-episodes 6]
+    python -m meco_policy.demo [--out outputs/demo] [--episodes 100] [--train-minutes 8] [--eval-episodes 6]
 
 1. collect a small MecoStackCubes-v0 demonstration set (skipped when it exists),
-2. train the video tokenizer and MECo-WAM tiny for a short wall-clock budget,
+2. train the video tokenizer, then MECo-WAM tiny and its cube localiser side by side (one core each) for a
+   short wall-clock budget,
 3. evaluate the policy in closed loop (SR/PR/CR/CT, mp4 rollouts),
 4. write a report folder: report.md with the tables, the loss curve and the videos,
 5. drive the simulated arm through the CAN driver stack with `drivers.run_arm --can sim` when that
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import shutil
 import subprocess
 import sys
@@ -51,12 +53,14 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
     """Run the demo pipeline; returns the report file."""
     out.mkdir(parents=True, exist_ok=True)
     run_dir = out / "run"
+    # The localiser trains beside the WAM for the same minutes, so neither waits for the other.
     cfg = TrainConfig(env="MecoStackCubes-v0", dataset=str(out / "data" / "stack"), episodes=episodes,
                       steps=steps, time_budget_min=train_minutes, out=str(run_dir),
-                      resume=(run_dir / "checkpoints" / "latest").is_file(), ckpt_every=max(1, steps // 4))
+                      resume=(run_dir / "checkpoints" / "latest").is_file(), ckpt_every=max(1, steps // 4),
+                      model_overrides=json.dumps({"localiser.train_minutes": train_minutes}))
     result = train(cfg)
     results = evaluate(EvalConfig(ckpt=str(run_dir), env=cfg.env, episodes=eval_episodes, workers=2,
-                                  videos=2, label="MECo-WAM tiny (demo)"))
+                                  videos=2, label="MECo-WAM tiny (demo)", ensemble_decay=ENSEMBLE_DECAY))
     arm = _run_arm(run_dir, out, arm_timeout_s)
     report = build_report([run_dir])
     media = sorted((run_dir / "eval" / cfg.env).glob("*.mp4"))
@@ -76,6 +80,8 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
     return out / "report.md"
 
 
+ENSEMBLE_DECAY = 0.02
+"""Temporal ensembling of the evaluation (the recipe table's best setting)."""
 DEMO_TARGET_SR = 50.0
 """The success rate the demo is meant to show on MecoStackCubes-v0 (percent of its evaluation episodes)."""
 
@@ -85,15 +91,15 @@ def verdict(success_rate: float, episodes: int) -> str:
     head = f"measured SR {success_rate:.1f}% over {episodes} episodes on MecoStackCubes-v0"
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
-    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there yet; "
-            "the longer runs and what each lever did are in the README's pixel-policy recipe table "
-            "(python -m meco_policy.report --recipe ...).")
+    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there, "
+            "and no command here reaches it from pixels yet. The longer runs, the best of them and what each lever "
+            "did are in the README's pixel-policy recipe table (python -m meco_policy.report --recipe ...).")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="demo folder (data, run, report)")
-    parser.add_argument("--episodes", type=int, default=30, help="demonstrations to collect")
+    parser.add_argument("--episodes", type=int, default=100, help="demonstrations to collect")
     parser.add_argument("--train-minutes", type=float, default=8.0, help="wall-clock training budget")
     parser.add_argument("--steps", type=int, default=1500, help="cosine schedule length (budget may stop it first)")
     parser.add_argument("--eval-episodes", type=int, default=6, help="closed-loop evaluation episodes")
