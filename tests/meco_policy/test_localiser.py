@@ -55,8 +55,8 @@ def test_localiser_reads_frames_and_round_trips_through_safetensors(tmp_path):
 
 
 def test_anchor_grows_by_the_cube_features_only_with_the_localiser():
-    assert MecoConfig.create("tiny", "fastwam").anchor_dim == 7
-    assert MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True}).anchor_dim == 22
+    assert MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": False}).anchor_dim == 7
+    assert MecoConfig.create("tiny", "fastwam").anchor_dim == 22  # on by default
     with pytest.raises(ConfigError):
         LocaliserConfig(position_noise_m=-1.0)
 
