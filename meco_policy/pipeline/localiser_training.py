@@ -20,6 +20,7 @@ from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import LocaliserConfig
 from meco_policy.model.localiser import CubeLocaliser, frames_to_input
 from meco_policy.model.state_targets import FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets
+from meco_policy.pipeline.windows import split_episodes
 
 LOG_FILE = "localiser_log.json"
 HELD_OUT_FRACTION = 0.1
@@ -92,12 +93,11 @@ def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray
 
 
 def split_paths(paths: Sequence[Path], seed: int) -> tuple[list[Path], list[Path]]:
-    """(train, held-out) episode files: a seeded tenth held out (at least one when there are two or more)."""
-    order = np.random.default_rng(seed).permutation(len(paths))
-    n_hold = max(1, int(round(HELD_OUT_FRACTION * len(paths)))) if len(paths) >= 2 else 0
-    held = {int(i) for i in order[:n_hold]}
-    return [p for i, p in enumerate(paths) if i not in held], [p for i, p in enumerate(paths) if i in held]
+    """(train, held-out) episode files: a seeded tenth held out, as `windows.split_episodes` splits them."""
+    train, held = split_episodes(len(paths), HELD_OUT_FRACTION, seed)
+    return [paths[i] for i in train], [paths[i] for i in held]
 
 
 def write_log(folder: Path, log: dict) -> None:
+    """Write `log` as the folder's `LOG_FILE`."""
     (Path(folder) / LOG_FILE).write_text(json.dumps(log, indent=2))

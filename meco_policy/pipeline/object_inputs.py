@@ -18,6 +18,7 @@ from meco_envs.tasks import parse_stack_instruction
 from meco_policy.model.configuration_meco import MecoConfig
 from meco_policy.model.state_targets import CUBE_FEATURE_DIM, FEATURES_PER_CUBE, WORKSPACE_SCALE_M
 
+
 def instruction_role_order(instruction: str) -> tuple[int, int, int]:
     """Cube indices in role order: a stack instruction's bottom, middle, top; otherwise (0, 1, 2) (sort)."""
     try:
