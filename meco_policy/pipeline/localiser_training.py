@@ -98,6 +98,13 @@ def split_paths(paths: Sequence[Path], seed: int) -> tuple[list[Path], list[Path
     return [paths[i] for i in train], [paths[i] for i in held]
 
 
+def summary_line(log: dict) -> str:
+    """One line for people: steps, minutes and held-out error of a `train_localiser` log."""
+    err = log["held_out_mm"]
+    return (f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min, held-out cube position error "
+            f"{err['mean']:.1f} mm (p90 {err['p90']:.1f})")
+
+
 def write_log(folder: Path, log: dict) -> None:
     """Write `log` as the folder's `LOG_FILE`."""
     (Path(folder) / LOG_FILE).write_text(json.dumps(log, indent=2))

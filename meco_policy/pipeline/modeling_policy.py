@@ -214,11 +214,11 @@ class MecoPolicy:
             return self.locate(frames).float().cpu()
         if "environment_state" not in obs:
             raise ShapeError("obs: object_source 'privileged' reads obs['environment_state'], which is missing")
-        env_state = np.asarray(obs["environment_state"], dtype=np.float32).reshape(frames.shape[0], -1)
-        if env_state.shape[1] != 3 * CUBE_FIELDS or not np.all(np.isfinite(env_state)):
+        env_state = np.asarray(obs["environment_state"], dtype=np.float32)
+        if env_state.size != frames.shape[0] * 3 * CUBE_FIELDS or not np.all(np.isfinite(env_state)):
             raise ShapeError(f"obs['environment_state']: expected finite (24,) or (B, 24), got "
                              f"{np.shape(obs['environment_state'])}")
-        return state_head_targets(env_state)
+        return state_head_targets(env_state.reshape(frames.shape[0], 3 * CUBE_FIELDS))
 
     def _tasks(self, task: Any, batch: int) -> list[str]:
         if task is None:

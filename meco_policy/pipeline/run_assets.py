@@ -22,7 +22,9 @@ from meco_policy.model.localiser import save_localiser
 from meco_policy.model.tokenizer import train_tokenizer
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE, make_encoders
 from meco_policy.pipeline.frame_cache import CACHE_DIR, CacheError, FrameCache, file_hash, get_or_build_cache
-from meco_policy.pipeline.localiser_training import load_localiser_frames, split_paths, train_localiser, write_log
+from meco_policy.pipeline.localiser_training import (
+    load_localiser_frames, split_paths, summary_line, train_localiser, write_log,
+)
 
 TOKENIZER_MAX_FRAMES = 8000  # frames sampled for tokenizer training (bounds memory: 8000 x 96 x 96 x 3 B = 221 MB)
 
@@ -193,8 +195,7 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
                          "re-collect with `python -m meco_envs.collect` or set localiser.enabled to false") from exc
     net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet)
     if not quiet and log["held_out_mm"]:
-        print(f"localiser: {log['steps']} steps, held-out cube position error {log['held_out_mm']['mean']:.1f} mm "
-              f"(p90 {log['held_out_mm']['p90']:.1f})")
+        print(summary_line(log))
     tmp = folder.with_name(folder.name + ".tmp")
     save_localiser(net, tmp / LOCALISER_FILE)
     write_log(tmp, log)

@@ -40,6 +40,7 @@ from meco_policy.pipeline.frame_cache import CacheError, FrameCache, file_hash
 from meco_policy.pipeline.loss_curve import plot_loss_curve
 from meco_policy.pipeline.metrics_log import METRICS_FILE, MetricsLog
 from meco_policy.pipeline.localiser_training import LOG_FILE as LOCALISER_LOG_FILE
+from meco_policy.pipeline.localiser_training import summary_line
 from meco_policy.pipeline.normalization import Normalizer
 from meco_policy.pipeline.object_inputs import TrainingObjects, training_objects
 from meco_policy.pipeline.windows import (
@@ -250,8 +251,7 @@ def _finish_localiser(job: run_assets.LocaliserJob, interrupted: bool, quiet: bo
     folder = job.wait()
     log = json.loads((folder / LOCALISER_LOG_FILE).read_text())
     if not quiet and log.get("held_out_mm"):
-        print(f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min, held-out cube position error "
-              f"{log['held_out_mm']['mean']:.1f} mm (p90 {log['held_out_mm']['p90']:.1f})")
+        print(summary_line(log))
 
 
 # ------------------------------------------------------------------------------------------ setup
