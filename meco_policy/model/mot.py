@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Union
 
 import torch
 import torch.nn.functional as F
@@ -42,6 +43,51 @@ def sinusoidal_embedding(timesteps: torch.Tensor, dim: int, max_period: float = 
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=timesteps.device, dtype=torch.float32) / half)
     angles = timesteps.to(torch.float32).unsqueeze(-1) * freqs
     return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1)
+
+
+@dataclass(frozen=True)
+class RunModulation:
+    """Modulation of an expert whose tokens form contiguous time-group runs (anchors first, then futures).
+
+    It holds one row per run instead of one per token: gathering per token makes a (B, T, 6, width) tensor
+    (and its scatter in backward) that cost about a quarter of a ``tiny`` training step on CPU.
+
+    Attributes:
+        values: (B, G, 6, width) modulation of each run.
+        sizes: Tokens in each run, in sequence order; they sum to the expert's token count.
+    """
+
+    values: torch.Tensor
+    sizes: tuple[int, ...]
+
+    def __add__(self, offset: torch.Tensor) -> "RunModulation":
+        return RunModulation(self.values + offset, self.sizes)
+
+    def runs(self, x: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(run modulation (B, 1, 6, width), run tokens (B, T_g, width)) pairs of ``x`` (B, T, width)."""
+        if sum(self.sizes) != x.shape[1]:
+            raise ShapeError(f"modulation runs {self.sizes} do not cover {x.shape[1]} tokens")
+        parts = x.split(list(self.sizes), dim=1)
+        return [(self.values[:, g:g + 1], part) for g, part in enumerate(parts) if part.shape[1]]
+
+
+Modulation = Union[torch.Tensor, RunModulation]
+
+
+def _affine(mod: Modulation, x: torch.Tensor, shift: int, scale: int) -> torch.Tensor:
+    """x * scale + shift with the modulation rows ``shift`` and ``scale``."""
+    if isinstance(mod, RunModulation):
+        return torch.cat([torch.addcmul(m[:, :, shift], part, m[:, :, scale]) for m, part in mod.runs(x)], 1)
+    return torch.addcmul(mod[:, :, shift], x, mod[:, :, scale])
+
+
+def _gated(mod: Modulation, x: torch.Tensor, gate: int, update: torch.Tensor) -> torch.Tensor:
+    """x + gate * update with the modulation row ``gate``."""
+    if isinstance(mod, RunModulation):
+        runs = mod.runs(x)
+        updates = update.split([part.shape[1] for _, part in runs], dim=1)
+        return torch.cat([torch.addcmul(part, m[:, :, gate], u) for (m, part), u in zip(runs, updates)], 1)
+    return torch.addcmul(x, mod[:, :, gate], update)
 
 
 class TimestepEmbedder(nn.Module):
@@ -90,37 +136,37 @@ class ExpertBlock(nn.Module):
         hidden = int(round(width * config.ffn_ratio))
         self.ffn = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
 
-    def project_qkv(self, x: torch.Tensor, mod: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def project_qkv(self, x: torch.Tensor, mod: Modulation) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Queries, keys and values of this expert's tokens.
 
         Args:
             x: (B, T_e, width) residual stream.
-            mod: (B, T_e or 1, 6, width) modulation.
+            mod: (B, T_e or 1, 6, width) modulation, or a `RunModulation`.
 
         Returns:
             q, k, v, each (B, heads, T_e, head_dim).
         """
         batch, tokens, _ = x.shape
-        h = torch.addcmul(mod[:, :, _SHIFT1], self.norm1(x), mod[:, :, _SCALE1])
+        h = _affine(mod, self.norm1(x), _SHIFT1, _SCALE1)
         qkv = self.qkv(h).view(batch, tokens, 3, self.num_heads, self.head_dim)  # (B, T, 3, H, hd)
         q, k = self.qk_norm(qkv[:, :, :2]).unbind(2)
         v = qkv[:, :, 2]
         return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)
 
-    def finish(self, x: torch.Tensor, attended: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+    def finish(self, x: torch.Tensor, attended: torch.Tensor, mod: Modulation) -> torch.Tensor:
         """Gated residual updates from the attention output and the FFN.
 
         Args:
             x: (B, T_e, width) residual stream entering the layer.
             attended: (B, T_e, heads * head_dim) joint-attention output for this expert's queries.
-            mod: (B, T_e or 1, 6, width) modulation.
+            mod: (B, T_e or 1, 6, width) modulation, or a `RunModulation`.
 
         Returns:
             (B, T_e, width) residual stream leaving the layer.
         """
-        x = torch.addcmul(x, mod[:, :, _GATE1], self.out(attended))
-        h = torch.addcmul(mod[:, :, _SHIFT2], self.norm2(x), mod[:, :, _SCALE2])
-        return torch.addcmul(x, mod[:, :, _GATE2], self.ffn(h))
+        x = _gated(mod, x, _GATE1, self.out(attended))
+        h = _affine(mod, self.norm2(x), _SHIFT2, _SCALE2)
+        return _gated(mod, x, _GATE2, self.ffn(h))
 
 
 class MoTLayer(nn.Module):
@@ -133,7 +179,7 @@ class MoTLayer(nn.Module):
     def forward(
         self,
         tokens: dict[str, torch.Tensor],
-        mods: dict[str, torch.Tensor],
+        mods: dict[str, Modulation],
         mask: torch.Tensor | None,
         prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None,
         offset_included: bool = False,
@@ -226,6 +272,23 @@ class MixtureOfTransformers(nn.Module):
             return mod
         return mod[:, groups]  # (B, T_e, 6, width)
 
+    def run_modulation(self, name: str, cond: torch.Tensor, sizes: tuple[int, ...]) -> RunModulation:
+        """Expert conditioning of contiguous token runs, run g conditioned on ``cond[:, g]``.
+
+        Args:
+            name: Expert name.
+            cond: (B, G, cond_dim) one conditioning vector per run.
+            sizes: Tokens in each of the G runs.
+
+        Returns:
+            The `RunModulation`; the same result as :meth:`modulation` with each run's group index repeated.
+        """
+        batch, n_groups, _ = cond.shape
+        if len(sizes) != n_groups:
+            raise ShapeError(f"cond[{name!r}]: {n_groups} groups for {len(sizes)} runs {tuple(sizes)}")
+        values = self.adaln[name](cond).view(batch, n_groups, 6, self.widths[name])
+        return RunModulation(values, tuple(int(n) for n in sizes))
+
     def layer_modulations(self, mods: dict[str, torch.Tensor]) -> tuple[dict[str, torch.Tensor], ...]:
         """Per-layer modulations (shared conditioning + each layer's offset), e.g. precomputed for all Euler
         steps at once; pass the result to :meth:`forward` as ``mods``."""
@@ -234,7 +297,7 @@ class MixtureOfTransformers(nn.Module):
     def forward(
         self,
         tokens: dict[str, torch.Tensor],
-        mods: dict[str, torch.Tensor] | tuple[dict[str, torch.Tensor], ...],
+        mods: dict[str, Modulation] | tuple[dict[str, Modulation], ...],
         mask: torch.Tensor | None,
         prefix_kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None,
         return_hidden: bool = False,

@@ -175,7 +175,9 @@ class WAMNetwork(nn.Module):
         conds = {"video": cond_va, "action": cond_va}
         if self.include_geo:
             tokens["geo"], conds["geo"] = self.embed_geo(inputs.geometry, 0), cond_geo
-        mods = {e: self.mot.modulation(e, conds[e], getattr(self, f"groups_{e}")) for e in tokens}
+        runs = {e: (self.layout.anchor_tokens(e), self.layout.expert_num_tokens(e) - self.layout.anchor_tokens(e))
+                for e in tokens}  # anchors (r = 0) first, then the noisy futures (r)
+        mods = {e: self.mot.run_modulation(e, conds[e], runs[e]) for e in tokens}
         mask = self.mask_read_on if read_edge else self.mask_read_off
         out = self.mot(tokens, mods, mask, return_hidden=return_hidden)
         return self._heads(out.tokens, cond_va[:, 1], cond_geo[:, 1], inputs, out.hidden)

@@ -69,6 +69,22 @@ def test_modulation_is_per_time_group():
         model.modulation("video", cond, None)
 
 
+def test_run_modulation_matches_the_per_token_gather():
+    model = _model()
+    tokens, _ = _inputs(n_video=5, n_action=3)
+    cond = torch.randn(2, 2, CFG.cond_dim)
+    sizes = {"video": (2, 3), "action": (1, 2)}
+    groups = {e: torch.repeat_interleave(torch.arange(2), torch.tensor(n)) for e, n in sizes.items()}
+    gathered = model(tokens, {e: model.modulation(e, cond, groups[e]) for e in tokens}, None).tokens
+    runs = model(tokens, {e: model.run_modulation(e, cond, sizes[e]) for e in tokens}, None).tokens
+    for e in tokens:
+        torch.testing.assert_close(runs[e], gathered[e], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ShapeError, match="2 groups for 3 runs"):
+        model.run_modulation("video", cond, (1, 2, 2))
+    with pytest.raises(ShapeError, match="do not cover"):
+        model(tokens, {e: model.run_modulation(e, cond, (1, 1)) for e in tokens}, None)
+
+
 def test_sinusoidal_embedding_distinguishes_times():
     emb = sinusoidal_embedding(torch.tensor([0.0, 500.0, 1000.0]), 16)
     assert emb.shape == (3, 16)
