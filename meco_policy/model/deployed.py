@@ -163,8 +163,8 @@ class DeployedMecoWAM(nn.Module):
 
     # ----------------------------------------------------------------------------------- sampling
     def _solve(self, step_fn, shape: tuple[int, ...], like: torch.Tensor, num_steps: int | None,
-               generator: torch.Generator | None) -> torch.Tensor:
-        y = noise_like(like.new_empty(shape), generator)
+               generator: torch.Generator | None, noise_scale: float = 1.0) -> torch.Tensor:
+        y = noise_like(like.new_empty(shape), generator) * noise_scale
         sigmas = self.flow.inference_sigmas(num_steps).tolist()
         for r, r_next in zip(sigmas[:-1], sigmas[1:]):
             r_batch = torch.full((shape[0],), r, device=like.device, dtype=like.dtype)
@@ -174,7 +174,8 @@ class DeployedMecoWAM(nn.Module):
     @torch.no_grad()
     def predict_actions(self, frame_latents_or_tokens: torch.Tensor, state: torch.Tensor,
                         instruction_ids: torch.Tensor, num_steps: int | None = None,
-                        generator: torch.Generator | None = None, use_cache: bool = True) -> torch.Tensor:
+                        generator: torch.Generator | None = None, use_cache: bool = True,
+                        noise_scale: float = 1.0) -> torch.Tensor:
         """Sample a normalised action chunk with N Euler steps (default ``flow.num_inference_steps``).
 
         Args:
@@ -184,6 +185,7 @@ class DeployedMecoWAM(nn.Module):
             num_steps: Euler steps N.
             generator: Source of the initial noise.
             use_cache: Prefill f0/a0 once (True) or recompute them every step (reference / benchmark).
+            noise_scale: Std of the initial noise (0: a deterministic chunk from the noise mean).
 
         Returns:
             (B, H, action_dim) normalised actions of steps 1..H.
@@ -192,10 +194,10 @@ class DeployedMecoWAM(nn.Module):
         shape = (frame.shape[0], self.config.slots.horizon, self.config.slots.action_dim)
         if use_cache:
             cache = self.prefill(frame, state, instruction_ids)
-            noise = noise_like(frame.new_empty(shape), generator)
+            noise = noise_like(frame.new_empty(shape), generator) * noise_scale
             return self.cached_action_solve(cache, noise, self.flow.inference_sigmas(num_steps).tolist())
         step = lambda y, r: self.action_velocity_uncached(frame, state, instruction_ids, y, r)  # noqa: E731
-        return self._solve(step, shape, frame, num_steps, generator)
+        return self._solve(step, shape, frame, num_steps, generator, noise_scale)
 
     @torch.no_grad()
     def predict_video(self, frame_latents_or_tokens: torch.Tensor, instruction_ids: torch.Tensor,

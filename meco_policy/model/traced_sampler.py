@@ -66,10 +66,11 @@ class TracedActionSampler:
 
     @torch.no_grad()
     def __call__(self, frame_latents_or_tokens: torch.Tensor, state: torch.Tensor, instruction_ids: torch.Tensor,
-                 num_steps: int | None = None, generator: torch.Generator | None = None) -> torch.Tensor:
+                 num_steps: int | None = None, generator: torch.Generator | None = None,
+                 noise_scale: float = 1.0) -> torch.Tensor:
         """Sample a normalised action chunk (B, H, action_dim); arguments as `DeployedMecoWAM.predict_actions`."""
         frame = self.deployed.frame_tokens(frame_latents_or_tokens)
         n = self.deployed.config.flow.num_inference_steps if num_steps is None else num_steps
         slots = self.deployed.config.slots
-        noise = noise_like(frame.new_empty((frame.shape[0], slots.horizon, slots.action_dim)), generator)
+        noise = noise_like(frame.new_empty((frame.shape[0], slots.horizon, slots.action_dim)), generator) * noise_scale
         return self.graph(frame, state, instruction_ids, noise, n)(frame, state, instruction_ids, noise)

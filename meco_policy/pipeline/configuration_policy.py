@@ -39,6 +39,9 @@ class PolicyConfig:
         object_source: where a model with the localiser gets the cube features of a0: ``pixels`` (its
             localiser, on the policy camera's image) or ``privileged`` (the simulator's
             ``obs["environment_state"]``; a diagnostic upper bound, not a pixel policy).
+        noise_scale: std of the initial noise of the action flow. 1 samples the learned distribution; 0
+            starts every chunk from the noise mean, so the same observation always gives the same chunk
+            (temporal ensembling then averages chunks of one mode, not samples of several).
     """
 
     n_action_steps: int = 8
@@ -48,8 +51,11 @@ class PolicyConfig:
     traced: bool = True
     ensemble_decay: float | None = None
     object_source: str = "pixels"
+    noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ConfigError(f"noise_scale: expected a finite value >= 0, got {self.noise_scale}")
         if self.object_source not in ("pixels", "privileged"):
             raise ConfigError(f"object_source: expected 'pixels' or 'privileged', got {self.object_source!r}")
         if self.n_action_steps < 1:
@@ -182,6 +188,8 @@ class EvalConfig:
             None keeps the checkpoint's setting.
         object_source: for a model with the localiser, ``pixels`` (default) or ``privileged`` (the
             simulator's cube poses; see `PolicyConfig.object_source`).
+        noise_scale: initial-noise std of the action flow (see `PolicyConfig.noise_scale`); None keeps the
+            checkpoint's setting.
         label: method name in the printed table.
     """
 
@@ -196,6 +204,7 @@ class EvalConfig:
     n_action_steps: int | None = None
     ensemble_decay: float | None = None
     object_source: str | None = None
+    noise_scale: float | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:

@@ -178,7 +178,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     """
     if policy is None:
         policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps, ensemble_decay=cfg.ensemble_decay,
-                             object_source=cfg.object_source)
+                             object_source=cfg.object_source, noise_scale=cfg.noise_scale)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)

@@ -116,7 +116,8 @@ class MecoPolicy:
         """
         inputs = self.prepare_inputs(obs)
         actions = self._sample(inputs.frame_tokens, inputs.state, inputs.instruction_ids,
-                               num_steps=self.config.num_inference_steps)  # (B, H, 7) normalised
+                               num_steps=self.config.num_inference_steps,
+                               noise_scale=self.config.noise_scale)  # (B, H, 7) normalised
         raw = self.normalizer.unnormalize_action(actions.float()).cpu().numpy().astype(np.float32)
         return raw if inputs.batched else raw[0]
 

@@ -24,7 +24,7 @@ from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 # Train-config fields that name a run rather than change its recipe.
 _NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
-_EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "env")
+_EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "env")
 
 
 def run_summary(run_dir: Path) -> dict:

@@ -172,6 +172,25 @@ def test_cached_and_uncached_chunks_agree_and_accept_latent_maps(meco):
     torch.testing.assert_close(again, cached)
 
 
+def test_zero_noise_scale_gives_one_chunk_per_observation(meco):
+    from meco_policy.model.traced_sampler import TracedActionSampler
+
+    deployed = meco.deploy()
+    x = _inputs(meco)
+    frame = x.video[:, 0]
+    chunks = [deployed.predict_actions(frame, x.state, x.instruction_ids, num_steps=3, noise_scale=0.0,
+                                       use_cache=cached, generator=torch.Generator().manual_seed(seed))
+              for seed, cached in ((1, True), (2, True), (3, False))]
+    for other in chunks[1:]:
+        torch.testing.assert_close(other, chunks[0], rtol=1e-4, atol=1e-4)
+    traced = TracedActionSampler(deployed)(frame, x.state, x.instruction_ids, num_steps=3, noise_scale=0.0,
+                                           generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(traced, chunks[0], rtol=1e-5, atol=1e-5)
+    sampled = [deployed.predict_actions(frame, x.state, x.instruction_ids, num_steps=3,
+                                        generator=torch.Generator().manual_seed(seed)) for seed in (1, 2)]
+    assert not torch.allclose(sampled[0], sampled[1])  # scale 1 still samples
+
+
 def test_predict_video_and_hidden_states(meco):
     deployed = meco.deploy()
     x = _inputs(meco)

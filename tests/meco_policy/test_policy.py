@@ -136,3 +136,13 @@ def test_every_select_action_call_validates_the_observation(run_dir):
         policy.select_action({**_obs(), "pixels": {"front": np.zeros((5, 5, 3), np.uint8)}})
     with pytest.raises(ShapeError, match="got NoneType"):
         policy.predict_action_chunk(None)
+
+
+@pytest.mark.parametrize("field, value", [("noise_scale", -0.5), ("noise_scale", float("nan")),
+                                          ("ensemble_decay", float("inf")), ("object_source", "camera")])
+def test_policy_config_rejects_bad_values(field, value):
+    from meco_policy.errors import ConfigError
+    from meco_policy.pipeline.configuration_policy import PolicyConfig
+
+    with pytest.raises(ConfigError, match=field):
+        PolicyConfig(**{field: value})
