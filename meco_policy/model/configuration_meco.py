@@ -273,16 +273,22 @@ class FlowMatchingConfig:
         num_train_timesteps: Size of the discrete training time grid.
         shift: Time shift sigma = shift * t / (1 + (shift - 1) * t); > 1 spends more steps at high noise.
         num_inference_steps: Default number of Euler steps N at inference.
+        action_samples: Training only: noise draws (each with its own flow time) of every window's action
+            chunk. The first rides in the joint pass; the others reuse its f0/a0 (and g0) keys and values,
+            since future actions read nothing else, so each extra draw costs only the action tokens' share
+            of a step. Not in the paper.
     """
 
     num_train_timesteps: int = 1000
     shift: float = 5.0
     num_inference_steps: int = 10
+    action_samples: int = 1
 
     def __post_init__(self) -> None:
         _check(self.num_train_timesteps >= 1, "flow.num_train_timesteps: expected >= 1")
         _check(self.shift > 0, f"flow.shift: expected > 0, got {self.shift}")
         _check(self.num_inference_steps >= 1, "flow.num_inference_steps: expected >= 1")
+        _check(self.action_samples >= 1, f"flow.action_samples: expected >= 1, got {self.action_samples}")
 
 
 @dataclass

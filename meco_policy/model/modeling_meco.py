@@ -176,9 +176,13 @@ class MecoWAM(nn.Module):
             clean_geo = batch.geometry_tokens[:, 1:]
             eps_geo = noise_like(clean_geo, generator)
             inputs.geometry = torch.cat([batch.geometry_tokens[:, :1], self.flow.interpolate(clean_geo, eps_geo, r)], 1)
-        out = self.network.denoise(inputs, gamma)
+        extra = self.config.flow.action_samples - 1
+        out = self.network.denoise(inputs, gamma, return_kv=extra > 0)
         l_video = flow_matching_loss(out.video_velocity, self.flow.target(clean_video, eps_video))
         l_action = flow_matching_loss(out.action_velocity, self.flow.target(clean_actions, eps_actions))
+        if extra:
+            extra_loss = self._extra_action_loss(clean_actions, out, gamma, extra, generator)
+            l_action = (l_action + extra * extra_loss) / (1 + extra)
         parts = self._four_d_terms(batch, out, eps_geo)
         loss = total_loss(l_video, l_action, parts["loss_4d"], self.config.loss)
         if self.state_head is not None:
@@ -189,6 +193,18 @@ class MecoWAM(nn.Module):
         components = {"loss_video": l_video, "loss_action": l_action, **parts,
                       "read_edge": torch.tensor(float(gamma)), "read_prob": torch.tensor(p), "flow_time_mean": r.mean()}
         return MecoOutput(loss=loss, components={k: v.detach() for k, v in components.items()})
+
+    def _extra_action_loss(self, clean_actions: torch.Tensor, out: NetworkOutputs, read_edge: bool, extra: int,
+                           generator: torch.Generator | None) -> torch.Tensor:
+        """Action flow-matching loss of `extra` more noise draws per window, on the joint pass's anchor K/V."""
+        context = tuple((k.repeat(extra, 1, 1, 1), v.repeat(extra, 1, 1, 1))
+                        for k, v in self.network.action_context(out.kv, read_edge))
+        clean = clean_actions.repeat(extra, 1, 1)
+        r = self.flow.sample_times(clean.shape[0], clean.device, generator)
+        eps = noise_like(clean, generator)
+        velocity = self.network.action_velocity_from_context(context, self.flow.interpolate(clean, eps, r), r,
+                                                             out.language.repeat(extra, 1))
+        return flow_matching_loss(velocity, self.flow.target(clean, eps))
 
     def _four_d_terms(self, batch: TrainBatch, out: NetworkOutputs, eps_geo: torch.Tensor | None) -> dict:
         zero = out.action_velocity.new_zeros(())

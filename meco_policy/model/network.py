@@ -51,6 +51,9 @@ class NetworkOutputs:
         geo_velocity: (B, F - 1, N_patch, D_geo), or None.
         tokens: Expert -> (B, T_e, width_e) final-layer tokens (anchor first).
         hidden: Per layer, expert -> (B, T_e, width_e); None unless requested.
+        kv: Per layer, (keys, values) of the whole sequence, each (B, heads, T, head_dim); None unless
+            requested.
+        language: (B, cond_dim) pooled instruction conditioning.
     """
 
     video_velocity: torch.Tensor
@@ -58,6 +61,8 @@ class NetworkOutputs:
     geo_velocity: torch.Tensor | None
     tokens: dict[str, torch.Tensor]
     hidden: tuple[dict[str, torch.Tensor], ...] | None
+    kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] | None = None
+    language: torch.Tensor | None = None
 
 
 class OutputHead(nn.Module):
@@ -153,13 +158,15 @@ class WAMNetwork(nn.Module):
         return cond if language is None else cond + language.unsqueeze(1)
 
     # --------------------------------------------------------------------------------- joint denoising
-    def denoise(self, inputs: NetworkInputs, read_edge: bool, return_hidden: bool = False) -> NetworkOutputs:
+    def denoise(self, inputs: NetworkInputs, read_edge: bool, return_hidden: bool = False,
+                return_kv: bool = False) -> NetworkOutputs:
         """One joint pass over X = [X_v, X_a, X_4d] (training graph; also the uncached reference).
 
         Args:
             inputs: Clean anchors and noisy futures.
             read_edge: gamma_s, whether future video/action queries may read g0.
             return_hidden: Also return every layer's tokens.
+            return_kv: Also return every layer's keys and values.
 
         Returns:
             :class:`NetworkOutputs`.
@@ -179,8 +186,29 @@ class WAMNetwork(nn.Module):
                 for e in tokens}  # anchors (r = 0) first, then the noisy futures (r)
         mods = {e: self.mot.run_modulation(e, conds[e], runs[e]) for e in tokens}
         mask = self.mask_read_on if read_edge else self.mask_read_off
-        out = self.mot(tokens, mods, mask, return_hidden=return_hidden)
-        return self._heads(out.tokens, cond_va[:, 1], cond_geo[:, 1], inputs, out.hidden)
+        out = self.mot(tokens, mods, mask, return_hidden=return_hidden, return_kv=return_kv)
+        heads = self._heads(out.tokens, cond_va[:, 1], cond_geo[:, 1], inputs, out.hidden)
+        heads.kv, heads.language = out.kv, language
+        return heads
+
+    def action_context(self, kv: tuple[tuple[torch.Tensor, torch.Tensor], ...],
+                       read_edge: bool) -> tuple[tuple[torch.Tensor, torch.Tensor], ...]:
+        """Per-layer keys/values of the slots future actions read besides their own: f0, a0 and, with the
+        read edge, g0 (sliced from a joint pass's ``kv``)."""
+        names = ["f0", "a0"] + (["g0"] if read_edge and self.include_geo else [])
+        index = torch.cat([torch.arange(self.layout.slot(n).start, self.layout.slot(n).stop) for n in names])
+        index = index.to(kv[0][0].device)
+        return tuple((k.index_select(2, index), v.index_select(2, index)) for k, v in kv)
+
+    def action_velocity_from_context(self, context: tuple[tuple[torch.Tensor, torch.Tensor], ...],
+                                     noisy_actions: torch.Tensor, r: torch.Tensor,
+                                     language: torch.Tensor) -> torch.Tensor:
+        """Velocity (B, H, action_dim) of noisy actions at time r (B,), given the keys/values of what they
+        read (`action_context`) and the pooled language (B, cond_dim)."""
+        cond = self.flow_condition(r, language)  # (B, 1, cond)
+        mods = {"action": self.mot.modulation("action", cond, None)}
+        out = self.mot({"action": self.embed_actions(noisy_actions)}, mods, None, prefix_kv=context)
+        return self.action_head(out.tokens["action"], cond[:, 0])
 
     def _heads(self, tokens, cond_noisy, cond_geo_noisy, inputs: NetworkInputs, hidden) -> NetworkOutputs:
         n_patch = self.config.tokens_per_frame

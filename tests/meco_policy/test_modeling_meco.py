@@ -155,6 +155,36 @@ def test_deployed_velocity_equals_training_velocity_with_read_edge_off(meco):
     torch.testing.assert_close(video, train.video_velocity, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("read_edge", [False, True])
+def test_extra_action_draws_see_what_the_joint_pass_sees(meco, read_edge):
+    # The extra draws of flow.action_samples reuse the joint pass's anchor K/V: the same noisy actions and r
+    # through them give the joint pass's action velocity, with the g0 read edge on or off.
+    x = _inputs(meco)
+    with torch.no_grad():
+        joint = meco.network.denoise(x, read_edge, return_kv=True)
+        context = meco.network.action_context(joint.kv, read_edge)
+        again = meco.network.action_velocity_from_context(context, x.actions, x.r, joint.language)
+    torch.testing.assert_close(again, joint.action_velocity, rtol=1e-5, atol=1e-5)
+    g0 = meco.layout.slot("g0")
+    assert context[0][0].shape[2] == meco.config.tokens_per_frame + 1 + (g0.num_tokens if read_edge else 0)
+
+
+def test_action_samples_add_draws_to_the_action_loss_only():
+    torch.manual_seed(0)
+    one = build_model("tiny", "fastwam")
+    three = build_model("tiny", "fastwam", flow={"action_samples": 3})
+    three.load_state_dict(one.state_dict())
+    batch = _batch(one.config)
+    outs = [m(batch, generator=torch.Generator().manual_seed(7)) for m in (one, three)]
+    # Same generator: the joint pass draws the same r and noise first, so the video loss is unchanged.
+    torch.testing.assert_close(outs[1].components["loss_video"], outs[0].components["loss_video"])
+    assert not torch.allclose(outs[1].components["loss_action"], outs[0].components["loss_action"])
+    outs[1].loss.backward()
+    assert three.network.action_in.weight.grad.abs().sum() > 0
+    with pytest.raises(Exception, match="action_samples"):
+        MecoConfig.create("tiny", "fastwam", flow={"action_samples": 0})
+
+
 def test_cached_and_uncached_chunks_agree_and_accept_latent_maps(meco):
     deployed = meco.deploy()
     x = _inputs(meco)
