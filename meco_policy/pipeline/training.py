@@ -137,6 +137,7 @@ class _Session:
     start_step: int
     elapsed_s: float
     ema: torch.nn.Module | None = None
+    threads_after_localiser: int | None = None  # the WAM's threads once the localiser's process is done
 
 
 def _deployable_weights(s: "_Session") -> dict[str, torch.Tensor]:
@@ -222,6 +223,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
                     metrics.write(record)
                 bar.set_postfix({k: f"{v:.3g}" for k, v in mean.items() if k != "grad_norm"}, refresh=False)
             bar.update(1)
+            reclaim_localiser_core(s)
             if (step == cfg.steps or stop) and s.assets.localiser_job is not None:
                 _finish_localiser(s.assets.localiser_job, interrupted=flag.set, quiet=quiet)
             if step % cfg.ckpt_every == 0 or step == cfg.steps or stop:
@@ -237,6 +239,15 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
         plot_loss_curve(s.run_dir / METRICS_FILE, s.run_dir / CURVE_FILE)
     return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed,
                        s.ema.module if s.ema is not None else s.model, interrupted)
+
+
+def reclaim_localiser_core(s: _Session) -> bool:
+    """Give the WAM back the thread it lent the localiser's process once that process is done."""
+    if not s.threads_after_localiser or s.assets.localiser_job.running:
+        return False
+    torch.set_num_threads(s.threads_after_localiser)
+    s.threads_after_localiser = None
+    return True
 
 
 def _finish_localiser(job: run_assets.LocaliserJob, interrupted: bool, quiet: bool) -> None:
@@ -422,6 +433,7 @@ def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
     session = _setup(cfg, info, quiet)
     job = session.assets.localiser_job
     if job is not None and job.running and cfg.num_threads == 0 and torch.get_num_threads() > 1:
+        session.threads_after_localiser = torch.get_num_threads()
         torch.set_num_threads(torch.get_num_threads() - 1)  # the localiser's process has the other core
     try:
         result = _run_loop(session, quiet)

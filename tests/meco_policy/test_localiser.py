@@ -137,3 +137,21 @@ def test_a_config_from_before_the_localiser_rebuilds_without_it():
     data = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True}).to_dict()
     del data["localiser"]
     assert MecoConfig.from_dict(data).localiser.enabled is False
+
+
+def test_the_wam_takes_the_localisers_core_back_when_it_is_done():
+    from types import SimpleNamespace
+
+    from meco_policy.pipeline.training import reclaim_localiser_core
+
+    job = SimpleNamespace(running=True)
+    session = SimpleNamespace(threads_after_localiser=2, assets=SimpleNamespace(localiser_job=job))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert not reclaim_localiser_core(session) and torch.get_num_threads() == 1  # still training
+        job.running = False
+        assert reclaim_localiser_core(session) and torch.get_num_threads() == 2
+        assert session.threads_after_localiser is None and not reclaim_localiser_core(session)
+    finally:
+        torch.set_num_threads(before)
