@@ -277,16 +277,27 @@ class FlowMatchingConfig:
             chunk. The first rides in the joint pass; the others reuse its f0/a0 (and g0) keys and values,
             since future actions read nothing else, so each extra draw costs only the action tokens' share
             of a step. Not in the paper.
+        action_shift: Time shift of the action chunk's flow, in training and at inference; None uses
+            ``shift``. The paper has one shift; a smaller one spends more training and Euler steps near the
+            clean end, where a grasp's last millimetres are decided.
     """
 
     num_train_timesteps: int = 1000
     shift: float = 5.0
     num_inference_steps: int = 10
     action_samples: int = 1
+    action_shift: float | None = None
+
+    @property
+    def action_shift_value(self) -> float:
+        """The shift the action flow uses."""
+        return self.shift if self.action_shift is None else self.action_shift
 
     def __post_init__(self) -> None:
         _check(self.num_train_timesteps >= 1, "flow.num_train_timesteps: expected >= 1")
         _check(self.shift > 0, f"flow.shift: expected > 0, got {self.shift}")
+        _check(self.action_shift is None or (math.isfinite(self.action_shift) and self.action_shift > 0),
+               f"flow.action_shift: expected None or finite > 0, got {self.action_shift}")
         _check(self.num_inference_steps >= 1, "flow.num_inference_steps: expected >= 1")
         _check(self.action_samples >= 1, f"flow.action_samples: expected >= 1, got {self.action_samples}")
 

@@ -52,6 +52,7 @@ class DeployedMecoWAM(nn.Module):
             raise ShapeError("network: the deployed graph must not contain the 4D expert")
         self.config, self.network = config, network
         self.flow = FlowMatching(config.flow)
+        self.action_flow = FlowMatching(config.flow, shift=config.flow.action_shift_value)
         lay = network.layout
         full = token_mask(lay, read_edge=False)
         v0, a0 = lay.slot("f0"), lay.slot("a0")
@@ -162,13 +163,13 @@ class DeployedMecoWAM(nn.Module):
         return net.action_head(out.tokens["action"][:, 1:], cond[:, 1])
 
     # ----------------------------------------------------------------------------------- sampling
-    def _solve(self, step_fn, shape: tuple[int, ...], like: torch.Tensor, num_steps: int | None,
-               generator: torch.Generator | None, noise_scale: float = 1.0) -> torch.Tensor:
+    def _solve(self, flow: FlowMatching, step_fn, shape: tuple[int, ...], like: torch.Tensor,
+               num_steps: int | None, generator: torch.Generator | None, noise_scale: float = 1.0) -> torch.Tensor:
         y = noise_like(like.new_empty(shape), generator) * noise_scale
-        sigmas = self.flow.inference_sigmas(num_steps).tolist()
+        sigmas = flow.inference_sigmas(num_steps).tolist()
         for r, r_next in zip(sigmas[:-1], sigmas[1:]):
             r_batch = torch.full((shape[0],), r, device=like.device, dtype=like.dtype)
-            y = self.flow.euler_step(y, step_fn(y, r_batch), r, r_next)
+            y = flow.euler_step(y, step_fn(y, r_batch), r, r_next)
         return y
 
     @torch.no_grad()
@@ -195,9 +196,9 @@ class DeployedMecoWAM(nn.Module):
         if use_cache:
             cache = self.prefill(frame, state, instruction_ids)
             noise = noise_like(frame.new_empty(shape), generator) * noise_scale
-            return self.cached_action_solve(cache, noise, self.flow.inference_sigmas(num_steps).tolist())
+            return self.cached_action_solve(cache, noise, self.action_flow.inference_sigmas(num_steps).tolist())
         step = lambda y, r: self.action_velocity_uncached(frame, state, instruction_ids, y, r)  # noqa: E731
-        return self._solve(step, shape, frame, num_steps, generator, noise_scale)
+        return self._solve(self.action_flow, step, shape, frame, num_steps, generator, noise_scale)
 
     @torch.no_grad()
     def predict_video(self, frame_latents_or_tokens: torch.Tensor, instruction_ids: torch.Tensor,
@@ -213,7 +214,8 @@ class DeployedMecoWAM(nn.Module):
         state = frame.new_zeros(b, self.config.anchor_dim) if state is None else state  # a0: unread
         cache = self.prefill(frame, state, instruction_ids)
         shape = (b, len(self.config.slots.keyframes), self.config.tokens_per_frame, self.config.latent_token_dim)
-        return self._solve(lambda y, r: self.video_velocity(cache, y, r), shape, frame, num_steps, generator)
+        return self._solve(self.flow, lambda y, r: self.video_velocity(cache, y, r), shape, frame, num_steps,
+                           generator)
 
     @torch.no_grad()
     def video_hidden_states(self, frame_latents_or_tokens: torch.Tensor, instruction_ids: torch.Tensor,

@@ -24,12 +24,14 @@ class FlowMatching:
 
     Args:
         config: Number of train timesteps, shift and default inference steps.
+        shift: Time shift to use instead of ``config.shift`` (the action flow's ``action_shift``).
     """
 
-    def __init__(self, config: FlowMatchingConfig) -> None:
+    def __init__(self, config: FlowMatchingConfig, shift: float | None = None) -> None:
         self.config = config
+        self.shift = config.shift if shift is None else float(shift)
         grid = torch.arange(1, config.num_train_timesteps + 1, dtype=torch.float64) / config.num_train_timesteps
-        self.train_sigmas = shift_time(grid, config.shift).to(torch.float32)  # (num_train_timesteps,) in (0, 1]
+        self.train_sigmas = shift_time(grid, self.shift).to(torch.float32)  # (num_train_timesteps,) in (0, 1]
 
     def sample_times(self, batch: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one flow time r per sample from the shifted training grid.
@@ -64,7 +66,7 @@ class FlowMatching:
         """
         n = self.config.num_inference_steps if num_steps is None else num_steps
         grid = torch.linspace(1.0, 0.0, n + 1, dtype=torch.float64)
-        return shift_time(grid, self.config.shift).to(dtype=torch.float32, device=device)
+        return shift_time(grid, self.shift).to(dtype=torch.float32, device=device)
 
     @staticmethod
     def euler_step(y: torch.Tensor, velocity: torch.Tensor, r: float, r_next: float) -> torch.Tensor:

@@ -127,6 +127,7 @@ class MecoWAM(nn.Module):
         self.config = config
         self.network = WAMNetwork(config, include_geo=config.variant.geo_expert)
         self.flow = FlowMatching(config.flow)
+        self.action_flow = FlowMatching(config.flow, shift=config.flow.action_shift_value)
         v, t = config.variant, config.transformer
         self.distill = None
         if v.geo_expert and (v.geo_loss or v.tem_loss):
@@ -169,8 +170,12 @@ class MecoWAM(nn.Module):
         clean_video, clean_actions = batch.video_latents[:, 1:], batch.actions
         eps_video, eps_actions = noise_like(clean_video, generator), noise_like(clean_actions, generator)
         video = torch.cat([batch.video_latents[:, :1], self.flow.interpolate(clean_video, eps_video, r)], 1)
+        r_action = None
+        if self.action_flow.shift != self.flow.shift:
+            r_action = self.action_flow.sample_times(batch.batch_size, batch.video_latents.device, generator)
         inputs = NetworkInputs(video=video, state=batch.state, instruction_ids=batch.instruction_ids, r=r,
-                               actions=self.flow.interpolate(clean_actions, eps_actions, r))
+                               actions=self.flow.interpolate(clean_actions, eps_actions, r if r_action is None else r_action),
+                               r_action=r_action)
         eps_geo = None
         if self.network.include_geo:
             clean_geo = batch.geometry_tokens[:, 1:]
@@ -200,7 +205,7 @@ class MecoWAM(nn.Module):
         context = tuple((k.repeat(extra, 1, 1, 1), v.repeat(extra, 1, 1, 1))
                         for k, v in self.network.action_context(out.kv, read_edge))
         clean = clean_actions.repeat(extra, 1, 1)
-        r = self.flow.sample_times(clean.shape[0], clean.device, generator)
+        r = self.action_flow.sample_times(clean.shape[0], clean.device, generator)
         eps = noise_like(clean, generator)
         velocity = self.network.action_velocity_from_context(context, self.flow.interpolate(clean, eps, r), r,
                                                              out.language.repeat(extra, 1))

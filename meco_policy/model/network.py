@@ -31,6 +31,7 @@ class NetworkInputs:
         instruction_ids: (B, L) int64.
         r: (B,) flow time of the noisy slots.
         geometry: (B, F, N_patch, D_geo): g0 clean, g1..gh noisy; None without the 4D expert.
+        r_action: (B,) flow time of the noisy actions when it differs from ``r`` (``flow.action_shift``).
     """
 
     video: torch.Tensor
@@ -39,6 +40,7 @@ class NetworkInputs:
     instruction_ids: torch.Tensor
     r: torch.Tensor
     geometry: torch.Tensor | None = None
+    r_action: torch.Tensor | None = None
 
 
 @dataclass
@@ -179,7 +181,10 @@ class WAMNetwork(nn.Module):
         cond_va, cond_geo = self.flow_condition(times, language), self.flow_condition(times, None)
         tokens = {"video": self.embed_video(inputs.video, 0),
                   "action": torch.cat([self.embed_state(inputs.state), self.embed_actions(inputs.actions)], 1)}
-        conds = {"video": cond_va, "action": cond_va}
+        cond_a = cond_va
+        if inputs.r_action is not None:
+            cond_a = self.flow_condition(torch.stack([zero, inputs.r_action], dim=1), language)
+        conds = {"video": cond_va, "action": cond_a}
         if self.include_geo:
             tokens["geo"], conds["geo"] = self.embed_geo(inputs.geometry, 0), cond_geo
         runs = {e: (self.layout.anchor_tokens(e), self.layout.expert_num_tokens(e) - self.layout.anchor_tokens(e))
@@ -187,7 +192,7 @@ class WAMNetwork(nn.Module):
         mods = {e: self.mot.run_modulation(e, conds[e], runs[e]) for e in tokens}
         mask = self.mask_read_on if read_edge else self.mask_read_off
         out = self.mot(tokens, mods, mask, return_hidden=return_hidden, return_kv=return_kv)
-        heads = self._heads(out.tokens, cond_va[:, 1], cond_geo[:, 1], inputs, out.hidden)
+        heads = self._heads(out.tokens, cond_va[:, 1], cond_a[:, 1], cond_geo[:, 1], inputs, out.hidden)
         heads.kv, heads.language = out.kv, language
         return heads
 
@@ -210,11 +215,11 @@ class WAMNetwork(nn.Module):
         out = self.mot({"action": self.embed_actions(noisy_actions)}, mods, None, prefix_kv=context)
         return self.action_head(out.tokens["action"], cond[:, 0])
 
-    def _heads(self, tokens, cond_noisy, cond_geo_noisy, inputs: NetworkInputs, hidden) -> NetworkOutputs:
+    def _heads(self, tokens, cond_noisy, cond_action, cond_geo_noisy, inputs: NetworkInputs, hidden) -> NetworkOutputs:
         n_patch = self.config.tokens_per_frame
         b, frames = inputs.video.shape[:2]
         video_v = self.video_head(tokens["video"][:, n_patch:], cond_noisy).view(b, frames - 1, n_patch, -1)
-        action_v = self.action_head(tokens["action"][:, 1:], cond_noisy)
+        action_v = self.action_head(tokens["action"][:, 1:], cond_action)
         geo_v = None
         if self.include_geo:
             geo_v = self.geo_head(tokens["geo"][:, n_patch:], cond_geo_noisy).view(b, frames - 1, n_patch, -1)

@@ -54,7 +54,7 @@ class TracedActionSampler:
         inputs = (frame_tokens, state, instruction_ids, noise)
         key = (num_steps, *((tuple(x.shape), x.dtype, str(x.device)) for x in inputs))
         if key not in self._graphs:
-            sigmas = self.deployed.flow.inference_sigmas(num_steps).tolist()
+            sigmas = self.deployed.action_flow.inference_sigmas(num_steps).tolist()
             with torch.no_grad(), warnings.catch_warnings():
                 # The tracer warns that the Euler times and shapes become constants: that is the intent.
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)

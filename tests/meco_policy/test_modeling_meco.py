@@ -185,6 +185,31 @@ def test_action_samples_add_draws_to_the_action_loss_only():
         MecoConfig.create("tiny", "fastwam", flow={"action_samples": 0})
 
 
+def test_action_flow_time_conditions_the_actions_only(meco):
+    import dataclasses
+
+    x = _inputs(meco)
+    base = _run(meco, x, False)
+    _same(_run(meco, dataclasses.replace(x, r_action=x.r), False).action_velocity, base.action_velocity)
+    other = _run(meco, dataclasses.replace(x, r_action=torch.tensor([0.05, 0.5])), False)
+    _same(other.video_velocity, base.video_velocity)
+    assert not torch.allclose(other.action_velocity, base.action_velocity)
+
+
+def test_action_shift_moves_the_action_times_and_the_sampler():
+    model = build_model("tiny", "fastwam", flow={"action_shift": 1.0})
+    assert model.flow.shift == 5.0 and model.action_flow.shift == 1.0
+    r = model.action_flow.sample_times(4000, torch.device("cpu"), torch.Generator().manual_seed(0))
+    assert abs(float(r.mean()) - 0.5) < 0.03  # unshifted: uniform on (0, 1]
+    assert float(model.flow.sample_times(4000, torch.device("cpu"), torch.Generator().manual_seed(0)).mean()) > 0.7
+    deployed = model.deploy()
+    torch.testing.assert_close(deployed.action_flow.inference_sigmas(4), torch.tensor([1.0, 0.75, 0.5, 0.25, 0.0]))
+    out = model(_batch(model.config), generator=torch.Generator().manual_seed(3))
+    assert torch.isfinite(out.loss)
+    with pytest.raises(Exception, match="action_shift"):
+        MecoConfig.create("tiny", "fastwam", flow={"action_shift": 0.0})
+
+
 def test_cached_and_uncached_chunks_agree_and_accept_latent_maps(meco):
     deployed = meco.deploy()
     x = _inputs(meco)
