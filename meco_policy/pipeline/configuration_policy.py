@@ -35,7 +35,8 @@ class PolicyConfig:
             False runs the eager graph.
         ensemble_decay: ACT-style temporal ensembling: predict a chunk at every step and execute the
             weighted mean of every live chunk's action for this step, weights exp(-decay * i) with the
-            oldest chunk at i = 0; None (default) executes `n_action_steps` of each chunk instead.
+            oldest chunk at i = 0; None executes `n_action_steps` of each chunk instead. The default 0.02
+            is the measured best (README recipe rows p1, p2; the privileged MLP: 70 % -> 93 %).
         object_source: where a model with the localiser gets the cube features of a0: ``pixels`` (its
             localiser, on the policy camera's image) or ``privileged`` (the simulator's
             ``obs["environment_state"]``; a diagnostic upper bound, not a pixel policy).
@@ -49,7 +50,7 @@ class PolicyConfig:
     camera: str = "front"
     device: str = "cpu"
     traced: bool = True
-    ensemble_decay: float | None = None
+    ensemble_decay: float | None = 0.02
     object_source: str = "pixels"
     noise_scale: float = 1.0
 
@@ -186,6 +187,7 @@ class EvalConfig:
         n_action_steps: override the checkpoint's re-planning interval.
         ensemble_decay: temporal ensembling of the executed actions (see `PolicyConfig.ensemble_decay`);
             None keeps the checkpoint's setting.
+        chunked: execute `n_action_steps` of each chunk without temporal ensembling.
         object_source: for a model with the localiser, ``pixels`` (default) or ``privileged`` (the
             simulator's cube poses; see `PolicyConfig.object_source`).
         noise_scale: initial-noise std of the action flow (see `PolicyConfig.noise_scale`); None keeps the
@@ -203,11 +205,14 @@ class EvalConfig:
     out: str | None = None
     n_action_steps: int | None = None
     ensemble_decay: float | None = None
+    chunked: bool = False
     object_source: str | None = None
     noise_scale: float | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:
+        if self.chunked and self.ensemble_decay is not None:
+            raise ConfigError("chunked and ensemble_decay: pick one (chunked turns temporal ensembling off)")
         if self.episodes < 1 or self.workers < 1:
             raise ConfigError(f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}")
         if self.videos < 0:

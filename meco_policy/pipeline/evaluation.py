@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -177,7 +177,8 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
         The results dict that was written (metrics, per-episode values, config, timing).
     """
     if policy is None:
-        policy = load_policy(cfg.ckpt, n_action_steps=cfg.n_action_steps, ensemble_decay=cfg.ensemble_decay,
+        policy = load_policy(cfg.ckpt, chunked=cfg.chunked, n_action_steps=cfg.n_action_steps,
+                             ensemble_decay=cfg.ensemble_decay,
                              object_source=cfg.object_source, noise_scale=cfg.noise_scale)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
@@ -193,6 +194,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     results.update({
         "env": cfg.env, "ckpt": str(cfg.ckpt), "label": cfg.label or Path(cfg.ckpt).name,
         "episodes": [asdict(e) for e in episodes], "config": asdict(cfg),
+        "policy_config": asdict(policy.config) if is_dataclass(getattr(policy, "config", None)) else None,
         "wall_time_s": time.monotonic() - t0,
     })
     out.mkdir(parents=True, exist_ok=True)

@@ -234,12 +234,14 @@ class MecoPolicy:
         return tasks
 
 
-def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> MecoPolicy:
+def load_policy(path: str | Path, device: str = "cpu", chunked: bool = False, **overrides: Any) -> MecoPolicy:
     """Load a policy from a run folder (its latest checkpoint) or a checkpoint folder.
 
     Args:
         path: run folder or checkpoint folder.
         device: torch device for inference.
+        chunked: execute `n_action_steps` of each chunk, without temporal ensembling, whatever the
+            checkpoint's `ensemble_decay`.
         **overrides: `PolicyConfig` fields to override (e.g. n_action_steps=4); None values are ignored.
 
     Raises:
@@ -250,6 +252,8 @@ def load_policy(path: str | Path, device: str = "cpu", **overrides: Any) -> Meco
     model, model_cfg = rebuild_model(ckpt)
     policy_fields = dict(ckpt.config.get("policy", {}))
     policy_fields.update({k: v for k, v in overrides.items() if v is not None}, device=device)
+    if chunked:
+        policy_fields["ensemble_decay"] = None
     config = PolicyConfig(**policy_fields)
     encoders = load_run_encoders(ckpt, model_cfg, with_teacher=False)
     tasks = sorted(set(ckpt.config.get("tasks", [])))

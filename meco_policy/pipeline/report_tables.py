@@ -25,6 +25,16 @@ from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 _NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
 _EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "env")
+# What an unset field meant in results written before the policy's own config was stored beside them.
+_EVAL_UNSET = {"noise_scale": 1.0}
+
+
+def eval_recipe(res: dict) -> dict:
+    """The closed-loop settings a results.json ran with: the policy's effective config where it was stored,
+    else the evaluation's overrides."""
+    policy, asked = res.get("policy_config") or {}, res.get("config", {})
+    out = {k: policy[k] if k in policy else asked.get(k) for k in _EVAL_RECIPE}
+    return {k: _EVAL_UNSET.get(k) if v is None and k in _EVAL_UNSET else v for k, v in out.items()}
 
 
 def run_summary(run_dir: Path) -> dict:
@@ -239,7 +249,7 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
         cfg, summary = json.loads((run / "train_config.json").read_text()), run_summary(run)
         for res_path in sorted(run.glob("eval/*/results.json")):
             res = json.loads(res_path.read_text())
-            ecfg = {k: res.get("config", {}).get(k) for k in _EVAL_RECIPE}
+            ecfg = eval_recipe(res)
             rows.append((cfg, ecfg, res, summary))
     if not rows:
         return "(no evaluated runs)"

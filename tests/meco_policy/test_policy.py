@@ -61,7 +61,8 @@ def test_temporal_ensemble_averages_live_chunks_for_this_step(run_dir):
 
 
 def test_select_action_replans_every_n_action_steps(run_dir):
-    policy = load_policy(run_dir, n_action_steps=4)
+    assert load_policy(run_dir).config.ensemble_decay == 0.02  # the default ensembles
+    policy = load_policy(run_dir, n_action_steps=4, chunked=True)
     calls = []
     original = policy.predict_action_chunk
     policy.predict_action_chunk = lambda obs: calls.append(1) or original(obs)

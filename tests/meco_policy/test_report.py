@@ -76,3 +76,15 @@ def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
     assert rows[0].startswith("| a | baseline |") and "| 20 |" in rows[0]
     assert "loss.state=1.0" in rows[1] and "| 50 |" in rows[1]
     assert "ensemble_decay=0.05" in rows[2] and "lr=0.0003" in rows[2] and "loss.state" not in rows[2]
+
+
+def test_recipe_settings_prefer_the_policys_effective_config():
+    from meco_policy.pipeline.report_tables import eval_recipe
+
+    old = {"config": {"env": "E", "ensemble_decay": None, "n_action_steps": None}}
+    assert eval_recipe(old) == {"n_action_steps": None, "ensemble_decay": None, "object_source": None,
+                                "noise_scale": 1.0, "env": "E"}
+    new = {**old, "policy_config": {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
+                                    "noise_scale": 0.0}}
+    assert eval_recipe(new) == {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
+                                "noise_scale": 0.0, "env": "E"}
