@@ -1,9 +1,9 @@
 """Chunk-inference latency of the deployed MECo-WAM against Fast-WAM, with and without the f0/a0 K/V cache.
 
     .venv/bin/python benchmarks/bench_inference.py [--preset tiny] [--threads 2] [--repeats 40] [--train-step]
-        [--localiser]
+        [--localiser] [--overrides JSON]
 
-One chunk = prefill (cached variant) + N Euler steps (default 10) on H = 32 action tokens, batch 1. Three modes
+One chunk = prefill (cached variant) + N Euler steps (default 10) on H action tokens (32 by default), batch 1. Three modes
 per variant: ``traced`` (the policy's default: the cached graph traced into one TorchScript graph,
 `meco_policy.model.traced_sampler`), ``cached`` (the same graph in eager PyTorch) and ``uncached`` (f0 and a0
 recomputed at every Euler step). The six configurations are timed interleaved (round-robin), so background
@@ -22,6 +22,7 @@ where spinning threads fight the other jobs instead. The load average is printed
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import time
@@ -130,12 +131,23 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="Euler steps (default: config, 10)")
     parser.add_argument("--train-step", action="store_true", help="also time a training step at batch 32")
     parser.add_argument("--localiser", action="store_true", help="both variants with the cube localiser")
+    parser.add_argument("--overrides", default="{}",
+                        help='JSON model overrides, e.g. \'{"slots.horizon": 16, "slots.keyframes": [4, 8, 16]}\'')
     args = parser.parse_args()
+    try:
+        extra = json.loads(args.overrides)
+    except json.JSONDecodeError as exc:
+        parser.error(f"--overrides: expected a JSON object ({exc})")
+    if not isinstance(extra, dict):
+        parser.error("--overrides: expected a JSON object")
+    OVERRIDES.update(extra)
     if args.localiser:
         OVERRIDES["localiser.enabled"] = True
     torch.set_num_threads(args.threads)
     steps = args.steps or MecoConfig.create(args.preset, "meco").flow.num_inference_steps
-    print(f"preset={args.preset} threads={args.threads} H=32 euler_steps={steps} batch=1 repeats={args.repeats}")
+    horizon = MecoConfig.create(args.preset, "meco", **OVERRIDES).slots.horizon
+    print(f"preset={args.preset} threads={args.threads} H={horizon} euler_steps={steps} batch=1 "
+          f"repeats={args.repeats} overrides={OVERRIDES}")
     print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     times, cpu = time_inference(args.preset, args.repeats, steps)
     med = {k: statistics.median(v) for k, v in times.items()}
