@@ -71,6 +71,10 @@ class PolicyConfig:
 class TrainConfig:
     """Everything `python -m meco_policy.train` needs. With no arguments it is the embedded default.
 
+    The defaults are the issue's 60-minute budget on 2 CPU cores: 1000 demonstrations (about 2 min to
+    collect), the tokenizer and frame cache (about 10 min), then 35 min of optimisation with the localiser
+    training beside the WAM for its first 15, then the 50-episode evaluation.
+
     Attributes:
         env: env id; demonstrations are collected from it when the dataset is missing.
         dataset: dataset folder; default `data/<env id>`.
@@ -111,11 +115,11 @@ class TrainConfig:
 
     env: str = "MecoStackCubes-v0"
     dataset: str | None = None
-    episodes: int = 100
+    episodes: int = 1000
     preset: str = "tiny"
     variant: str = "meco"
     model_overrides: str = "{}"
-    steps: int = 4000
+    steps: int = 5000
     batch_size: int = 32
     lr: float = 1e-3
     weight_decay: float = 0.01
@@ -125,7 +129,7 @@ class TrainConfig:
     seed: int = 0
     out: str | None = None
     resume: bool = False
-    time_budget_min: float | None = None
+    time_budget_min: float | None = 35.0
     log_every: int = 10
     ckpt_every: int = 500
     keep_checkpoints: int = 2
