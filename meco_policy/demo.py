@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Sequence
 
 from meco_policy.cli import run_cli
-from meco_policy.pipeline.configuration_policy import EvalConfig, TrainConfig
+from meco_policy.pipeline.configuration_policy import CPU_RECIPE, EvalConfig, TrainConfig
 from meco_policy.pipeline.evaluation import evaluate
 from meco_policy.pipeline.report_tables import build_report
 from meco_policy.pipeline.training import train
@@ -57,7 +57,7 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
     cfg = TrainConfig(env="MecoStackCubes-v0", dataset=str(out / "data" / "stack"), episodes=episodes,
                       steps=steps, time_budget_min=train_minutes, out=str(run_dir),
                       resume=(run_dir / "checkpoints" / "latest").is_file(), ckpt_every=max(1, steps // 4),
-                      model_overrides=json.dumps({"localiser.train_minutes": train_minutes}))
+                      model_overrides=json.dumps({**CPU_RECIPE, "localiser.train_minutes": train_minutes}))
     result = train(cfg)
     results = evaluate(EvalConfig(ckpt=str(run_dir), env=cfg.env, episodes=eval_episodes, workers=2,
                                   videos=2, label="MECo-WAM tiny (demo)", ensemble_decay=ENSEMBLE_DECAY))

@@ -67,6 +67,12 @@ class PolicyConfig:
             raise ConfigError(f"ensemble_decay: expected None or a finite value >= 0, got {self.ensemble_decay}")
 
 
+CPU_RECIPE: dict[str, Any] = {"slots.patch_size": 6, "slots.horizon": 16, "slots.keyframes": [4, 8, 16]}
+"""Default model overrides of `TrainConfig`: 2x2 tokens a frame and 16-step chunks halve a ``tiny`` step's cost,
+and steps per minute decide SR at this budget (README recipe rows p9 and p13: 24 % -> 44 % SR on exact poses
+in the same 30 minutes)."""
+
+
 @dataclass
 class TrainConfig:
     """Everything `python -m meco_policy.train` needs. With no arguments it is the embedded default.
@@ -82,7 +88,8 @@ class TrainConfig:
         preset: model preset (tiny / base / paper).
         variant: model variant (fastwam, +4d, +read, +geo, +tem, full-uniform, meco).
         model_overrides: JSON object of config overrides applied on top of the preset (tests shrink
-            the model with it), e.g. '{"transformer.num_layers": 2}'.
+            the model with it), e.g. '{"transformer.num_layers": 2}'. The default, `CPU_RECIPE`, is the
+            recipe's best on 2 CPU cores; a value given replaces it (merge it in to keep it).
         steps: optimisation steps; the cosine schedule spans exactly this many.
         batch_size: windows per step per process (the global batch is batch_size x world size).
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
@@ -118,7 +125,7 @@ class TrainConfig:
     episodes: int = 1000
     preset: str = "tiny"
     variant: str = "meco"
-    model_overrides: str = "{}"
+    model_overrides: str = json.dumps(CPU_RECIPE)
     steps: int = 5000
     batch_size: int = 32
     lr: float = 1e-3
@@ -252,7 +259,7 @@ class AblateConfig:
     batch_size: int = 32
     time_budget_min: float | None = None
     lr: float | None = None
-    model_overrides: str = "{}"
+    model_overrides: str = json.dumps(CPU_RECIPE)
     tokenizer_steps: int | None = None
     eval_episodes: int = 20
     eval_workers: int = 2

@@ -120,7 +120,7 @@ def test_policy_drives_a_gymnasium_rollout(run_dir):
 
 
 def test_every_select_action_call_validates_the_observation(run_dir):
-    policy = load_policy(run_dir, n_action_steps=8)
+    policy = load_policy(run_dir, n_action_steps=8, chunked=True)
     policy.select_action(_obs())  # plans: 7 actions stay queued
     nan_pos = {**_obs(), "agent_pos": np.full(7, np.nan, np.float32)}
     with pytest.raises(ShapeError, match="agent_pos.*non-finite"):
