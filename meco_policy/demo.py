@@ -92,8 +92,9 @@ def verdict(success_rate: float, episodes: int) -> str:
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
     return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there, "
-            "and no command here reaches it from pixels yet. The longer runs, the best of them and what each lever "
-            "did are in the README's pixel-policy recipe table (python -m meco_policy.report --recipe ...).")
+            "and no command here reaches it from pixels yet; the closest is `python -m meco_policy.train "
+            "--variant fastwam` (its defaults: 1000 demonstrations, 35 min; recipe row p13 measured 28% SR). "
+            "What each lever did is in the README's pixel-policy recipe table.")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:

@@ -88,3 +88,11 @@ def test_recipe_settings_prefer_the_policys_effective_config():
                                     "noise_scale": 0.0}}
     assert eval_recipe(new) == {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
                                 "noise_scale": 0.0, "env": "E"}
+
+
+def test_demo_verdict_names_the_closest_command_when_short():
+    from meco_policy.demo import DEMO_TARGET_SR, verdict
+
+    assert "at or above" in verdict(DEMO_TARGET_SR, 6)
+    short = verdict(0.0, 6)
+    assert "measured SR 0.0% over 6 episodes" in short and "python -m meco_policy.train --variant fastwam" in short
