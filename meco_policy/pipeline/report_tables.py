@@ -22,11 +22,13 @@ from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
 # Train-config fields that name a run rather than change its recipe.
-_NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device"})
+# "episodes" only sizes a collection; every recipe row reads the same existing dataset.
+_NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device",
+                         "episodes"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
 _EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "env")
 # What an unset field meant in results written before the policy's own config was stored beside them.
-_EVAL_UNSET = {"noise_scale": 1.0}
+_EVAL_UNSET = {"noise_scale": 1.0, "n_action_steps": 8, "object_source": "pixels"}
 
 
 def eval_recipe(res: dict) -> dict:

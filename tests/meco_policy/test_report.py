@@ -82,7 +82,7 @@ def test_recipe_settings_prefer_the_policys_effective_config():
     from meco_policy.pipeline.report_tables import eval_recipe
 
     old = {"config": {"env": "E", "ensemble_decay": None, "n_action_steps": None}}
-    assert eval_recipe(old) == {"n_action_steps": None, "ensemble_decay": None, "object_source": None,
+    assert eval_recipe(old) == {"n_action_steps": 8, "ensemble_decay": None, "object_source": "pixels",
                                 "noise_scale": 1.0, "env": "E"}
     new = {**old, "policy_config": {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
                                     "noise_scale": 0.0}}
