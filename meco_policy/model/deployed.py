@@ -156,9 +156,8 @@ class DeployedMecoWAM(nn.Module):
         cond = net.flow_condition(times, language)  # (B, 2, cond)
         tokens = {"video": net.embed_video(frame.unsqueeze(1), 0),
                   "action": torch.cat([net.embed_state(state), net.embed_actions(noisy_actions)], 1)}
-        groups = {"video": torch.zeros(tokens["video"].shape[1], dtype=torch.long, device=frame.device),
-                  "action": net.groups_action}
-        mods = {e: net.mot.modulation(e, cond, groups[e]) for e in tokens}
+        runs = {"video": (tokens["video"].shape[1], 0), "action": (1, noisy_actions.shape[1])}  # (r = 0, r) runs
+        mods = {e: net.mot.run_modulation(e, cond, runs[e]) for e in tokens}
         out = net.mot(tokens, mods, self.mask_uncached)
         return net.action_head(out.tokens["action"][:, 1:], cond[:, 1])
 

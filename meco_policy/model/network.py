@@ -129,8 +129,6 @@ class WAMNetwork(nn.Module):
         reads = config.variant.future_geo_reads_video_action
         self.register_buffer("mask_read_off", token_mask(self.layout, False, reads), persistent=False)
         self.register_buffer("mask_read_on", token_mask(self.layout, True, reads), persistent=False)
-        for name in self.layout.experts:
-            self.register_buffer(f"groups_{name}", self.layout.time_groups(name), persistent=False)
 
     # -------------------------------------------------------------------------------------- embeddings
     def embed_video(self, latents: torch.Tensor, first_frame: int) -> torch.Tensor:
@@ -187,8 +185,7 @@ class WAMNetwork(nn.Module):
         conds = {"video": cond_va, "action": cond_a}
         if self.include_geo:
             tokens["geo"], conds["geo"] = self.embed_geo(inputs.geometry, 0), cond_geo
-        runs = {e: (self.layout.anchor_tokens(e), self.layout.expert_num_tokens(e) - self.layout.anchor_tokens(e))
-                for e in tokens}  # anchors (r = 0) first, then the noisy futures (r)
+        runs = {e: self.layout.time_runs(e) for e in tokens}
         mods = {e: self.mot.run_modulation(e, conds[e], runs[e]) for e in tokens}
         mask = self.mask_read_on if read_edge else self.mask_read_off
         out = self.mot(tokens, mods, mask, return_hidden=return_hidden, return_kv=return_kv)

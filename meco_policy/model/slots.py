@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
 
 from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import MecoConfig
@@ -115,16 +114,10 @@ class SlotLayout:
         """Tokens of the expert's anchor slot (they come first in its block)."""
         return self.expert_slots(expert)[0].num_tokens
 
-    def time_groups(self, expert: str, device: torch.device | None = None) -> torch.Tensor:
-        """Per-token flow-time group of one expert: 0 for anchor tokens (r = 0), 1 for noisy futures (r).
-
-        Returns:
-            int64 tensor (T_e,).
-        """
+    def time_runs(self, expert: str) -> tuple[int, int]:
+        """Tokens of one expert at flow time 0 (its anchor, first) and at the noisy futures' time r."""
         n_anchor = self.anchor_tokens(expert)
-        groups = torch.ones(self.expert_num_tokens(expert), dtype=torch.long, device=device)
-        groups[:n_anchor] = 0
-        return groups
+        return n_anchor, self.expert_num_tokens(expert) - n_anchor
 
     def without(self, expert: str) -> "SlotLayout":
         """Layout with one expert's slots removed (e.g. the deployed graph without ``geo``)."""
