@@ -90,7 +90,7 @@ class TrainConfig:
         model_overrides: JSON object of config overrides applied on top of the preset (tests shrink
             the model with it), e.g. '{"transformer.num_layers": 2}'. The default, `CPU_RECIPE`, is the
             recipe's best on 2 CPU cores; a value given replaces it (merge it in to keep it).
-        steps: optimisation steps; the cosine schedule spans exactly this many.
+        steps: optimisation steps at most; the cosine schedule spans this many, or the time budget if that ends first.
         batch_size: windows per step per process (the global batch is batch_size x world size).
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
             tiny preset trains from scratch on CPU for a few thousand steps, where 1e-4 barely moves
@@ -105,7 +105,8 @@ class TrainConfig:
         resume: continue the run in `out` from its latest checkpoint.
         time_budget_min: stop after this many wall-clock minutes of the optimisation loop (summed
             over resumes; collection, tokenizer training and caching are not counted) and
-            checkpoint; None means no budget. The cosine schedule still spans `steps`.
+            checkpoint; None means no budget. The cosine decays over the budget too (the larger progress of
+            steps and minutes wins), so a budget-stopped run ends at LR 0.
         log_every: steps between metrics lines.
         ckpt_every: steps between checkpoints (one is always written at the end).
         keep_checkpoints: how many step checkpoints to keep on disk.

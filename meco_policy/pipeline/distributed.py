@@ -61,6 +61,15 @@ def agree(flag: bool, info: DistInfo) -> bool:
     return bool(t.item() > 0)
 
 
+def most_over_ranks(values: list[float], info: DistInfo) -> list[float]:
+    """Each value's maximum over the ranks."""
+    if info.world_size == 1:
+        return values
+    t = torch.tensor(values, dtype=torch.float64, device=info.device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return t.tolist()
+
+
 def mean_logs(logs: dict[str, float], info: DistInfo) -> dict[str, float]:
     """The mean of each logged scalar over the ranks."""
     if info.world_size == 1 or not logs:

@@ -2,8 +2,8 @@
 
 `train(cfg)` prepares the run's assets (dataset, tokenizer, frame cache: `run_assets`), builds the model and
 optimiser, and runs the loop on rank 0 and any other torchrun ranks. Optimiser (the paper's): AdamW, weight decay
-0.01, linear warm-up then cosine decay to 0 over `steps`, global grad-norm clip 1.0, bf16 autocast on CUDA devices
-that support it (fp32 on CPU). A resumed run restores weights, optimizer, scheduler, every rank's RNG states, the
+0.01, linear warm-up then cosine decay to 0 over `steps` or the time budget, whichever ends first, global grad-norm
+clip 1.0, bf16 autocast on CUDA devices that support it (fp32 on CPU). A resumed run restores weights, optimizer, scheduler, every rank's RNG states, the
 read-decay step and the sampler position, so it takes exactly the steps the uninterrupted run would have.
 The command line is `python -m meco_policy.train` (`meco_policy/train.py`), which documents the run folder.
 """
@@ -32,7 +32,7 @@ from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
 from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig
 from meco_policy.pipeline.distributed import (
-    DistInfo, agree, barrier, gather_rng_states, mean_logs, pack_rng, seed_process, set_rng_state, set_threads,
+    DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state, set_threads,
     setup_distributed, unpack_rng,
 )
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
@@ -52,15 +52,26 @@ TRAIN_CONFIG_FILE = "train_config.json"
 
 
 # ------------------------------------------------------------------------------------------ schedules
-def lr_factor(step: int, total: int, warmup: int) -> float:
-    """LR multiplier: linear warm-up over `warmup` steps, then cosine from 1 to 0 at `total`."""
+def lr_factor(step: int, total: int, warmup: int, budget_fraction: float = 0.0) -> float:
+    """LR multiplier: linear warm-up over `warmup` steps, then cosine from 1 to 0.
+
+    The cosine's progress is the larger of the steps done (of `total`) and `budget_fraction`, the share of the
+    time budget used, so a budget-stopped run still ends its anneal instead of stopping at a high LR.
+    """
     if step < warmup:
         return (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    progress = min(1.0, max((step - warmup) / max(1, total - warmup), budget_fraction))
     return 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def build_optimizer(model: torch.nn.Module, cfg: TrainConfig):
+@dataclass
+class BudgetClock:
+    """The share of the time budget used so far (agreed over ranks), which the LR schedule reads."""
+
+    fraction: float = 0.0
+
+
+def build_optimizer(model: torch.nn.Module, cfg: TrainConfig, clock: BudgetClock | None = None):
     """AdamW with no decay on norms, biases and embeddings-free scalars; LambdaLR warm-up + cosine."""
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -68,7 +79,9 @@ def build_optimizer(model: torch.nn.Module, cfg: TrainConfig):
             (no_decay if p.ndim < 2 else decay).append(p)
     groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
     opt = torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95))
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_steps))
+    clock = clock or BudgetClock()
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_factor(s, cfg.steps, cfg.warmup_steps, clock.fraction))
     return opt, sched
 
 
@@ -132,6 +145,7 @@ class _Session:
     wrapped: torch.nn.Module
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LRScheduler
+    clock: BudgetClock
     sampler: ShardedSampler
     train_index: WindowIndex
     start_step: int
@@ -205,14 +219,17 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
             grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
             _check_finite(s, step + 1, loss, grad_norm)  # before the step: the weights are still finite
             s.optimizer.step()
+            # every rank takes the slowest rank's clock, so the LR and the stop agree
+            signalled, elapsed = most_over_ranks([float(flag.set), s.elapsed_s + time.monotonic() - t_start], info)
+            if budget_s is not None:
+                s.clock.fraction = elapsed / budget_s
             s.scheduler.step()
             if s.ema is not None:
                 s.ema.update_parameters(s.model)
             step += 1
             loss_value = float(loss.detach())
             window_logs.append({**logs, "loss": loss_value, "grad_norm": float(grad_norm)})
-            elapsed = s.elapsed_s + time.monotonic() - t_start
-            stop = agree(flag.set or (budget_s is not None and elapsed >= budget_s), info)
+            stop = bool(signalled) or (budget_s is not None and elapsed >= budget_s)
             if step % cfg.log_every == 0 or step == cfg.steps or stop:
                 mean = mean_logs({k: float(np.mean([w[k] for w in window_logs])) for k in window_logs[0]}, info)
                 now = time.monotonic()
@@ -387,7 +404,8 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
     assets = prepare_assets(cfg, info, quiet)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = MecoWAM(assets.model_config).to(info.device)
-    optimizer, scheduler = build_optimizer(model, cfg)
+    clock = BudgetClock()
+    optimizer, scheduler = build_optimizer(model, cfg, clock)
     train_index = window_index(assets.cache, assets.train_episodes)
     sampler = ShardedSampler(len(train_index), cfg.batch_size, cfg.seed, info.rank, info.world_size)
     seed_process(cfg.seed, info.rank)
@@ -422,7 +440,9 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
-    return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, sampler, train_index,
+    if cfg.time_budget_min is not None:
+        clock.fraction = elapsed / (60.0 * cfg.time_budget_min)
+    return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, clock, sampler, train_index,
                     start_step, elapsed, ema)
 
 

@@ -24,6 +24,23 @@ def test_lr_schedule_warms_up_then_decays_to_zero():
     assert lr_factor(100, 100, 10) == pytest.approx(0.0)
 
 
+def test_lr_schedule_follows_the_time_budget_when_it_is_ahead_of_the_steps():
+    assert lr_factor(20, 1000, 10, budget_fraction=0.5) == pytest.approx(0.5)  # time, not steps, sets progress
+    assert lr_factor(20, 1000, 10, budget_fraction=1.0) == pytest.approx(0.0)
+    assert lr_factor(550, 1000, 100, budget_fraction=0.1) == pytest.approx(0.5)  # steps ahead of the clock
+    assert lr_factor(5, 1000, 10, budget_fraction=0.9) == pytest.approx(0.6)  # warm-up is by steps
+
+
+def test_budget_stopped_run_anneals_to_zero_lr(dataset, tmp_path):
+    result = train(small_train_config(dataset, tmp_path / "run", steps=100000, log_every=1, warmup_steps=1,
+                                      time_budget_min=0.05), quiet=True)
+    assert result.stopped_early and 1 < result.steps_done < 100000
+    lrs = [json.loads(line)["lr"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    # by steps alone the LR would still be at its peak (1e-3) this early in a 100000-step cosine
+    assert lrs[-1] == pytest.approx(0.0, abs=1e-12) and lrs[0] > 0
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+
+
 def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
     result = main(["--dataset", str(dataset), "--out", str(tmp_path / "run"), "--steps", "12", "--batch-size", "4",
                    "--log-every", "3", "--ckpt-every", "6", "--eval-episodes", "0", "--tokenizer-steps", "4",
