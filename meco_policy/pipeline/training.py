@@ -3,8 +3,9 @@
 `train(cfg)` prepares the run's assets (dataset, tokenizer, frame cache: `run_assets`), builds the model and
 optimiser, and runs the loop on rank 0 and any other torchrun ranks. Optimiser (the paper's): AdamW, weight decay
 0.01, linear warm-up then cosine decay to 0 over `steps` or the time budget, whichever ends first, global grad-norm
-clip 1.0, bf16 autocast on CUDA devices that support it (fp32 on CPU). A resumed run restores weights, optimizer, scheduler, every rank's RNG states, the
-read-decay step and the sampler position, so it takes exactly the steps the uninterrupted run would have.
+clip 1.0, bf16 autocast on CUDA devices that support it (fp32 on CPU). A resumed run restores weights, optimizer,
+scheduler, every rank's RNG states, the read-decay step and the sampler position, so without a time budget it
+takes exactly the steps the uninterrupted run would have (a budget makes the LR follow the clock).
 The command line is `python -m meco_policy.train` (`meco_policy/train.py`), which documents the run folder.
 """
 from __future__ import annotations

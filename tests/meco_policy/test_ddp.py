@@ -24,7 +24,8 @@ def _worker(rank: int, world: int, port: int, dataset: str, out: str, weights: s
     from meco_policy.pipeline.training import train
 
     try:
-        result = train(small_train_config(dataset, out, steps=4, ckpt_every=4), quiet=True)
+        # a budget that is not reached but makes the LR follow each rank's clock: the ranks must agree on it
+        result = train(small_train_config(dataset, out, steps=4, ckpt_every=4, time_budget_min=30.0), quiet=True)
         torch.save({k: v.detach().clone() for k, v in result.model.state_dict().items()}, f"{weights}.{rank}")
     finally:
         dist.destroy_process_group()
