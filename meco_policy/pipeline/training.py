@@ -220,7 +220,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
             grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
             _check_finite(s, step + 1, loss, grad_norm)  # before the step: the weights are still finite
             s.optimizer.step()
-            # every rank takes the slowest rank's clock, so the LR and the stop agree
+            # every rank takes the longest elapsed time, so the LR and the stop agree
             signalled, elapsed = most_over_ranks([float(flag.set), s.elapsed_s + time.monotonic() - t_start], info)
             if budget_s is not None:
                 s.clock.fraction = elapsed / budget_s

@@ -24,8 +24,7 @@ def _worker(rank: int, world: int, port: int, dataset: str, out: str, weights: s
     from meco_policy.pipeline.training import train
 
     try:
-        # a budget that is not reached but makes the LR follow each rank's clock: the ranks must agree on it
-        result = train(small_train_config(dataset, out, steps=4, ckpt_every=4, time_budget_min=30.0), quiet=True)
+        result = train(small_train_config(dataset, out, steps=4, ckpt_every=4), quiet=True)
         torch.save({k: v.detach().clone() for k, v in result.model.state_dict().items()}, f"{weights}.{rank}")
     finally:
         dist.destroy_process_group()
@@ -48,3 +47,26 @@ def test_two_rank_gloo_training_keeps_weights_identical(tmp_path):
     start = load_checkpoint(tmp_path / "single").state_dict  # after 1 step; DDP ran 4
     assert any(not torch.equal(start[k], w0[k]) for k in w0), "DDP training did not move the weights"
     assert init.steps_done == 1
+
+
+def _clock_worker(rank: int, world: int, port: int, out: str) -> None:
+    import os
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    import torch.distributed as dist
+
+    from meco_policy.pipeline.distributed import DistInfo, most_over_ranks
+
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        info = DistInfo(rank=rank, world_size=world, local_rank=rank, device=torch.device("cpu"))
+        # the loop's (stop signal, elapsed seconds): rank 1 was signalled, rank 0's clock is ahead
+        torch.save(most_over_ranks([float(rank == 1), 100.0 - rank], info), f"{out}.{rank}")
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.timeout(120)
+def test_ranks_agree_on_the_stop_signal_and_the_longest_elapsed_time(tmp_path):
+    mp.spawn(_clock_worker, args=(2, _free_port(), str(tmp_path / "c")), nprocs=2)
+    assert torch.load(tmp_path / "c.0") == torch.load(tmp_path / "c.1") == [1.0, 100.0]
