@@ -56,7 +56,7 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
     # The localiser trains beside the WAM for the same minutes, so neither waits for the other.
     cfg = TrainConfig(env="MecoStackCubes-v0", dataset=str(out / "data" / "stack"), episodes=episodes,
                       steps=steps, time_budget_min=train_minutes, out=str(run_dir),
-                      resume=(run_dir / "checkpoints" / "latest").is_file(), ckpt_every=max(1, steps // 4),
+                      resume=(run_dir / "checkpoints" / "latest").is_file(), ckpt_every=500,
                       model_overrides=json.dumps({**CPU_RECIPE, "localiser.train_minutes": train_minutes}))
     result = train(cfg)
     results = evaluate(EvalConfig(ckpt=str(run_dir), env=cfg.env, episodes=eval_episodes, workers=2,
@@ -102,7 +102,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--out", default="outputs/demo", help="demo folder (data, run, report)")
     parser.add_argument("--episodes", type=int, default=100, help="demonstrations to collect")
     parser.add_argument("--train-minutes", type=float, default=8.0, help="wall-clock training budget")
-    parser.add_argument("--steps", type=int, default=1500, help="cosine schedule length (budget may stop it first)")
+    parser.add_argument("--steps", type=int, default=TrainConfig.steps,
+                        help="step cap; the LR anneals over the training budget when that ends first")
     parser.add_argument("--eval-episodes", type=int, default=6, help="closed-loop evaluation episodes")
     parser.add_argument("--arm-timeout-s", type=float, default=120.0, help="cap on the drivers.run_arm stage")
     args = parser.parse_args(argv)

@@ -90,8 +90,11 @@ class TrainConfig:
         model_overrides: JSON object of config overrides applied on top of the preset (tests shrink
             the model with it), e.g. '{"transformer.num_layers": 2}'. The default, `CPU_RECIPE`, is the
             recipe's best on 2 CPU cores; a value given replaces it (merge it in to keep it).
-        steps: optimisation steps at most; the cosine schedule spans this many, or the time budget if that ends first.
-        batch_size: windows per step per process (the global batch is batch_size x world size).
+        steps: optimisation steps at most; the cosine schedule spans this many, or the time budget if that
+            ends first. On 2 CPU cores the default budget ends first (recipe row p16: 13000 steps at batch
+            16 took 30 min on one core), so the 35 minutes, not this cap, set the run's length there.
+        batch_size: windows per step per process (the global batch is batch_size x world size). At a fixed
+            time budget on CPU, 16 beat 32 (recipe rows p16 and p15: more, cheaper steps).
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
             tiny preset trains from scratch on CPU for a few thousand steps, where 1e-4 barely moves
             the loss, so the default is 1e-3 (a standard small-transformer rate).
@@ -127,8 +130,8 @@ class TrainConfig:
     preset: str = "tiny"
     variant: str = "meco"
     model_overrides: str = json.dumps(CPU_RECIPE)
-    steps: int = 5000
-    batch_size: int = 32
+    steps: int = 20000
+    batch_size: int = 16
     lr: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
