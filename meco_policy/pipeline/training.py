@@ -72,6 +72,11 @@ class BudgetClock:
     fraction: float = 0.0
 
 
+def schedule_step(step: int, total: int, clock: BudgetClock) -> int:
+    """The step the read-edge decay reads: the steps done, or the budget's share of `total` if that is ahead."""
+    return max(step, int(clock.fraction * total))
+
+
 def build_optimizer(model: torch.nn.Module, cfg: TrainConfig, clock: BudgetClock | None = None):
     """AdamW with no decay on norms, biases and embeddings-free scalars; LambdaLR warm-up + cosine."""
     decay, no_decay = [], []
@@ -214,7 +219,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
                                                   s.assets.keyframe_offsets, s.assets.horizon, s.assets.objects),
                                    info.device)
             with _autocast(info.device):
-                loss, logs = model_step(s.wrapped, batch, step)
+                loss, logs = model_step(s.wrapped, batch, schedule_step(step, cfg.steps, s.clock))
             s.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
@@ -320,7 +325,7 @@ def model_config_for(cfg: TrainConfig) -> MecoConfig:
     """The model config of a run: preset + variant + overrides; S_decay defaults to half the steps."""
     overrides = cfg.overrides
     if not any(k == "read" or k.startswith("read.") for k in overrides):
-        overrides["read.decay_steps"] = max(1, cfg.steps // 2)  # the paper's "first half of training"
+        overrides["read.decay_steps"] = max(1, cfg.steps // 2)  # the paper's "first half of training"; a budget scales it (schedule_step)
     return MecoConfig.create(cfg.preset, cfg.variant, **overrides)
 
 

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from _policy_fixtures import small_train_config, write_synthetic_dataset
+from meco_policy.model.configuration_meco import ReadScheduleConfig
 from meco_policy.pipeline.checkpoint import CheckpointMismatch, load_checkpoint, set_latest
 from meco_policy.pipeline.training import lr_factor, train
 from meco_policy.train import main
@@ -31,14 +32,23 @@ def test_lr_schedule_follows_the_time_budget_when_it_is_ahead_of_the_steps():
     assert lr_factor(5, 1000, 10, budget_fraction=0.9) == pytest.approx(0.6)  # warm-up is by steps
 
 
-def test_budget_stopped_run_anneals_to_zero_lr(dataset, tmp_path):
-    result = train(small_train_config(dataset, tmp_path / "run", steps=100000, log_every=1, warmup_steps=1,
-                                      time_budget_min=0.05), quiet=True)
+def test_budget_stopped_run_anneals_the_lr_and_the_read_edge_over_the_budget(dataset, tmp_path):
+    budget_s = 6.0
+    cfg = small_train_config(dataset, tmp_path / "run", steps=100000, log_every=1, warmup_steps=1,
+                             time_budget_min=budget_s / 60)
+    assert cfg.variant == "meco"
+    result = train(cfg, quiet=True)
     assert result.stopped_early and 1 < result.steps_done < 100000
-    lrs = [json.loads(line)["lr"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lrs = [r["lr"] for r in records]
     # by steps alone the LR would still be at its peak (1e-3) this early in a 100000-step cosine
     assert lrs[-1] == pytest.approx(0.0, abs=1e-12) and lrs[0] > 0
     assert all(a >= b for a, b in zip(lrs, lrs[1:]))
+    # the read decay spans half the budget (decay_steps = steps / 2): a step begun after it reads p_end
+    p_end = ReadScheduleConfig().p_end
+    late = [r for prev, r in zip(records, records[1:]) if prev["elapsed_s"] >= 0.55 * budget_s]
+    assert late and all(r["read_prob"] == pytest.approx(p_end) for r in late)
+    assert records[0]["read_prob"] > p_end + 0.5  # it started near p_start
 
 
 def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
