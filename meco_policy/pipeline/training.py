@@ -325,7 +325,8 @@ def model_config_for(cfg: TrainConfig) -> MecoConfig:
     """The model config of a run: preset + variant + overrides; S_decay defaults to half the steps."""
     overrides = cfg.overrides
     if not any(k == "read" or k.startswith("read.") for k in overrides):
-        overrides["read.decay_steps"] = max(1, cfg.steps // 2)  # the paper's "first half of training"; a budget scales it (schedule_step)
+        # the paper's "first half of training"; under a time budget, half the budget (schedule_step)
+        overrides["read.decay_steps"] = max(1, cfg.steps // 2)
     return MecoConfig.create(cfg.preset, cfg.variant, **overrides)
 
 
