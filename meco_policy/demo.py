@@ -1,6 +1,6 @@
 """`make demo`: the whole pipeline on a short CPU budget, end to end.
 
-    python -m meco_policy.demo [--out outputs/demo] [--episodes 100] [--train-minutes 8] [--eval-episodes 6]
+    python -m meco_policy.demo [--out outputs/demo] [--episodes 300] [--train-minutes 12] [--eval-episodes 10]
 
 1. collect a small MecoStackCubes-v0 demonstration set (skipped when it exists),
 2. train the video tokenizer, then MECo-WAM tiny and its cube localiser side by side (one core each) for a
@@ -93,18 +93,19 @@ def verdict(success_rate: float, episodes: int) -> str:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
     return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there, "
             "and no command here reaches it from pixels yet; the closest is `python -m meco_policy.train "
-            "--variant fastwam` (its defaults: 1000 demonstrations, 35 min; recipe row p13 measured 28% SR). "
+            "--variant fastwam` (its defaults: 1000 demonstrations, batch 16, 35 min; recipe row p16, the same "
+            "recipe in 30 min on one core, measured 34% SR). "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="demo folder (data, run, report)")
-    parser.add_argument("--episodes", type=int, default=100, help="demonstrations to collect")
-    parser.add_argument("--train-minutes", type=float, default=8.0, help="wall-clock training budget")
+    parser.add_argument("--episodes", type=int, default=300, help="demonstrations to collect")
+    parser.add_argument("--train-minutes", type=float, default=12.0, help="wall-clock training budget")
     parser.add_argument("--steps", type=int, default=TrainConfig.steps,
                         help="step cap; the LR anneals over the training budget when that ends first")
-    parser.add_argument("--eval-episodes", type=int, default=6, help="closed-loop evaluation episodes")
+    parser.add_argument("--eval-episodes", type=int, default=10, help="closed-loop evaluation episodes")
     parser.add_argument("--arm-timeout-s", type=float, default=120.0, help="cap on the drivers.run_arm stage")
     args = parser.parse_args(argv)
     return run_demo(Path(args.out), args.episodes, args.train_minutes, args.eval_episodes, args.steps,
