@@ -33,8 +33,8 @@ from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
 from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig
 from meco_policy.pipeline.distributed import (
-    DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state, set_threads,
-    setup_distributed, unpack_rng,
+    DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state,
+    set_threads, setup_distributed, unpack_rng,
 )
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE
 from meco_policy.pipeline.frame_cache import CacheError, FrameCache, file_hash
