@@ -92,9 +92,9 @@ def verdict(success_rate: float, episodes: int) -> str:
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
     return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there, "
-            "and no command here reaches it from pixels yet; the closest is `python -m meco_policy.train "
-            "--variant fastwam` (its defaults: 1000 demonstrations, batch 16, 35 min; recipe row p16, the same "
-            "recipe in 30 min on one core, measured 34% SR). "
+            "the closest command is `python -m meco_policy.train --variant fastwam` (its defaults: 1000 "
+            "demonstrations, batch 16, 35 min beside a 30-min localiser; recipe row p16, that recipe in 30 min on "
+            "one core, measured 52% SR with the 30-min localiser, one training seed). "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 

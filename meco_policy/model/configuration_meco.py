@@ -422,7 +422,9 @@ class LocaliserConfig:
             the paper).
         channels: Width of the conv stages.
         keypoints: Soft-argmax keypoint maps.
-        train_minutes: Wall-time budget of its training (cosine learning rate over the budget).
+        train_minutes: Wall-time budget of its training (cosine learning rate over the budget). 30 min on one
+            core gave 3.8 mm mean error against 6.3 mm after 15, and the same WAM went from 34 % to 52 % SR from
+            pixels (README recipe, p16).
         batch_size: Frames per step.
         lr: Peak AdamW learning rate.
         frame_stride: Train on every `frame_stride`-th step of each episode.
@@ -434,7 +436,7 @@ class LocaliserConfig:
     enabled: bool = True
     channels: int = 32
     keypoints: int = 32
-    train_minutes: float = 15.0
+    train_minutes: float = 30.0
     batch_size: int = 64
     lr: float = 2e-3
     frame_stride: int = 2

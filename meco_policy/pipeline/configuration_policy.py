@@ -79,7 +79,7 @@ class TrainConfig:
 
     The defaults are the issue's 60-minute budget on 2 CPU cores: 1000 demonstrations (about 2 min to
     collect), the tokenizer and frame cache (about 10 min), then 35 min of optimisation with the localiser
-    training beside the WAM for its first 15, then the 50-episode evaluation.
+    training beside the WAM for its first 30, then the 50-episode evaluation.
 
     Attributes:
         env: env id; demonstrations are collected from it when the dataset is missing.
