@@ -54,11 +54,7 @@ def barrier(info: DistInfo) -> None:
 
 def agree(flag: bool, info: DistInfo) -> bool:
     """True on every rank if any rank raised the flag."""
-    if info.world_size == 1:
-        return flag
-    t = torch.tensor([1.0 if flag else 0.0], device=info.device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return bool(t.item() > 0)
+    return most_over_ranks([1.0 if flag else 0.0], info)[0] > 0
 
 
 def most_over_ranks(values: list[float], info: DistInfo) -> list[float]:
