@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
 from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import MecoConfig
 

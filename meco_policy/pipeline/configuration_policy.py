@@ -78,7 +78,7 @@ class TrainConfig:
     """Everything `python -m meco_policy.train` needs. With no arguments it is the embedded default.
 
     The defaults are the issue's 60-minute budget on 2 CPU cores: 1000 demonstrations (about 2 min to
-    collect), the tokenizer and frame cache (about 10 min), then 35 min of optimisation with the localiser
+    collect), the tokenizer and frame cache (about 15 min), then 35 min of optimisation with the localiser
     training beside the WAM for its first 30, then the 50-episode evaluation.
 
     Attributes:
