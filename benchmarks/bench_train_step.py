@@ -47,12 +47,12 @@ def random_batch(model: torch.nn.Module, batch_size: int) -> TrainBatch:
         instruction_ids=torch.randint(2, 100, (batch_size, 16)))
 
 
-def step_seconds(variant: str, overrides: dict, batch_size: int, repeats: int) -> float:
-    """Median seconds of one full training step."""
+def step_seconds(variant: str, overrides: dict, batch_size: int, repeats: int, fused: bool = True) -> float:
+    """Median seconds of one full training step (`fused`: the fused AdamW kernel training uses, else foreach)."""
     torch.manual_seed(0)
     model = build_model("tiny", variant, **overrides)
     batch = random_batch(model, batch_size)
-    optimizer = torch.optim.AdamW(model.parameters(), 1e-3)
+    optimizer = torch.optim.AdamW(model.parameters(), 1e-3, fused=fused, foreach=None if fused else True)
     times = []
     for step in range(repeats):
         t0 = time.perf_counter()
@@ -69,16 +69,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=12)
+    parser.add_argument("--optimizer", choices=("fused", "foreach"), default="fused",
+                        help="AdamW implementation (training uses fused; foreach was the default before)")
     args = parser.parse_args()
     if args.repeats < 3:
         parser.error("--repeats: need at least 3 (the first two are warm-up)")
     torch.set_num_threads(args.threads)
-    print(f"tiny preset, batch {args.batch_size}, {args.threads} thread(s), median of {args.repeats - 2} steps")
+    print(f"tiny preset, batch {args.batch_size}, {args.threads} thread(s), {args.optimizer} AdamW, "
+          f"median of {args.repeats - 2} steps")
     print("| setup | ms / step | windows / s | x first row |")
     print("|---|---|---|---|")
     first = None
     for label, variant, overrides in ROWS:
-        s = step_seconds(variant, overrides, args.batch_size, args.repeats)
+        s = step_seconds(variant, overrides, args.batch_size, args.repeats, args.optimizer == "fused")
         first = first or s
         print(f"| {label} | {1000 * s:.0f} | {args.batch_size / s:.0f} | {s / first:.2f} |", flush=True)
 

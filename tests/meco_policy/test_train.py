@@ -293,7 +293,7 @@ def test_kill_9_at_a_random_moment_then_resume_finishes_and_keeps_complete_check
     cmd = [sys.executable, "-m", "meco_policy.train", "--dataset", cfg.dataset, "--out", cfg.out, "--steps", "10",
            "--ckpt-every", "2", "--keep-checkpoints", "100", "--batch-size", "4", "--log-every", "2",
            "--warmup-steps", "2", "--holdout-episodes", "0.3", "--tokenizer-steps", "4", "--num-threads", "1",
-           "--eval-episodes", "0", "--model-overrides", cfg.model_overrides]
+           "--eval-episodes", "0", "--time-budget-min", "none", "--model-overrides", cfg.model_overrides]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     metrics = tmp_path / "run" / "metrics.jsonl"
     deadline = time.monotonic() + 90
