@@ -1,10 +1,10 @@
 """`make demo`: the whole pipeline on a short CPU budget, end to end.
 
-    python -m meco_policy.demo [--out outputs/demo] [--episodes 300] [--train-minutes 12] [--eval-episodes 10]
+    python -m meco_policy.demo [--out outputs/demo] [--episodes 300] [--train-minutes 15] [--eval-episodes 10]
 
 1. collect a small MecoStackCubes-v0 demonstration set (skipped when it exists),
-2. train the video tokenizer, then MECo-WAM tiny and its cube localiser side by side (one core each) for a
-   short wall-clock budget,
+2. cache the frames (the pixels tokenizer of `CPU_RECIPE` has nothing to train), then train MECo-WAM tiny
+   and its cube localiser side by side (one core each) for a short wall-clock budget,
 3. evaluate the policy in closed loop (SR/PR/CR/CT, mp4 rollouts),
 4. write a report folder: report.md with the tables, the loss curve and the videos,
 5. drive the simulated arm through the CAN driver stack with `drivers.run_arm --can sim` when that
@@ -93,8 +93,8 @@ def verdict(success_rate: float, episodes: int) -> str:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
     return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there, "
             "the closest command is `python -m meco_policy.train --variant fastwam` (its defaults: 1000 "
-            "demonstrations, batch 16, 35 min beside a 30-min localiser; recipe row p16, that recipe in 30 min on "
-            "one core, measured 52% SR with the 30-min localiser, one training seed). "
+            "demonstrations, batch 16, 45 min beside a 30-min localiser; recipe row p19, that recipe in 26 min on "
+            "one core, measured 50% SR, one training seed). "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 
@@ -102,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="demo folder (data, run, report)")
     parser.add_argument("--episodes", type=int, default=300, help="demonstrations to collect")
-    parser.add_argument("--train-minutes", type=float, default=12.0, help="wall-clock training budget")
+    parser.add_argument("--train-minutes", type=float, default=15.0, help="wall-clock training budget")
     parser.add_argument("--steps", type=int, default=TrainConfig.steps,
                         help="step cap; the LR anneals over the training budget when that ends first")
     parser.add_argument("--eval-episodes", type=int, default=10, help="closed-loop evaluation episodes")

@@ -67,10 +67,13 @@ class PolicyConfig:
             raise ConfigError(f"ensemble_decay: expected None or a finite value >= 0, got {self.ensemble_decay}")
 
 
-CPU_RECIPE: dict[str, Any] = {"slots.patch_size": 6, "slots.horizon": 16, "slots.keyframes": [4, 8, 16]}
+CPU_RECIPE: dict[str, Any] = {"slots.patch_size": 6, "slots.horizon": 16, "slots.keyframes": [4, 8, 16],
+                               "tokenizer.kind": "pixels", "tokenizer.latent_channels": 48}
 """Default model overrides of `TrainConfig`: 2x2 tokens a frame and 16-step chunks halve a ``tiny`` step's cost,
 and steps per minute decide SR at this budget (README recipe rows p9 and p13: 24 % -> 44 % SR on exact poses
-in the same 30 minutes)."""
+in the same 30 minutes). The pixels tokenizer has nothing to train and caches 1000 episodes in about 2 min
+instead of 15 for the conv autoencoder, at the same SR (rows p19 and p16: 50 % and 52 % from pixels), so those
+minutes go to the WAM."""
 
 
 @dataclass
@@ -78,8 +81,9 @@ class TrainConfig:
     """Everything `python -m meco_policy.train` needs. With no arguments it is the embedded default.
 
     The defaults are the issue's 60-minute budget on 2 CPU cores: 1000 demonstrations (about 2 min to
-    collect), the tokenizer and frame cache (about 15 min), then 35 min of optimisation with the localiser
-    training beside the WAM for its first 30, then the 50-episode evaluation.
+    collect), the frame cache (about 2 min with the pixels tokenizer of `CPU_RECIPE`), then 45 min of
+    optimisation with the localiser training beside the WAM for its first 30, then the 50-episode evaluation
+    (about 4 min on 2 workers).
 
     Attributes:
         env: env id; demonstrations are collected from it when the dataset is missing.
@@ -91,8 +95,8 @@ class TrainConfig:
             the model with it), e.g. '{"transformer.num_layers": 2}'. The default, `CPU_RECIPE`, is the
             recipe's best on 2 CPU cores; a value given replaces it (merge it in to keep it).
         steps: optimisation steps at most; the cosine schedule spans this many, or the time budget if that
-            ends first. On 2 CPU cores the default budget ends first (recipe row p16: 13000 steps at batch
-            16 took 30 min on one core), so the 35 minutes, not this cap, set the run's length there.
+            ends first. On 2 CPU cores the default budget ends first (recipe row p19: 13000 steps at batch
+            16 took 26 min on one core), so the 45 minutes, not this cap, set the run's length there.
         batch_size: windows per step per process (the global batch is batch_size x world size). At a fixed
             time budget on CPU, 16 beat 32 (recipe rows p16 and p15: more, cheaper steps).
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
@@ -130,7 +134,7 @@ class TrainConfig:
     preset: str = "tiny"
     variant: str = "meco"
     model_overrides: str = json.dumps(CPU_RECIPE)
-    steps: int = 20000
+    steps: int = 40000
     batch_size: int = 16
     lr: float = 1e-3
     weight_decay: float = 0.01
@@ -140,7 +144,7 @@ class TrainConfig:
     seed: int = 0
     out: str | None = None
     resume: bool = False
-    time_budget_min: float | None = 35.0
+    time_budget_min: float | None = 45.0
     log_every: int = 10
     ckpt_every: int = 500
     keep_checkpoints: int = 2
