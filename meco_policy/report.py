@@ -20,12 +20,13 @@ from pathlib import Path
 from typing import Sequence
 
 from meco_policy.cli import run_cli
-from meco_policy.pipeline.report_tables import build_report, learnability_table, recipe_table
+from meco_policy.pipeline.report_tables import build_report, ladder_table, learnability_table, recipe_table
 
 START_MARK = "<!-- meco-results:start -->"
 END_MARK = "<!-- meco-results:end -->"
 LEARNABILITY_MARKS = ("<!-- meco-learnability:start -->", "<!-- meco-learnability:end -->")
 RECIPE_MARKS = ("<!-- meco-recipe:start -->", "<!-- meco-recipe:end -->")
+LADDER_MARKS = ("<!-- meco-ladder:start -->", "<!-- meco-ladder:end -->")
 
 
 def replace_block(text: str, block: str, marks: tuple[str, str] = (START_MARK, END_MARK)) -> str:
@@ -49,20 +50,29 @@ def main(argv: Sequence[str] | None = None) -> str:
     parser.add_argument("--can-replay", nargs="*", default=(), help="JSON files from benchmarks/can_replay_parity.py")
     parser.add_argument("--recipe", nargs="*", default=(),
                         help="run folders for the recipe table, first = the reference row (own README block)")
+    parser.add_argument("--ladder", nargs="*", default=(),
+                        help="WAM run folders for the ladder table, whose expert and privileged rows come from "
+                             "--learnability (own README block)")
     parser.add_argument("--readme", default=None, help="markdown file whose marked block is replaced")
     parser.add_argument("--out", default=None, help="also write the report to this markdown file")
     args = parser.parse_args(argv)
     if not args.runs and not args.learnability and not args.recipe:
         parser.error("give --runs, --learnability and/or --recipe")
-    report = ""
+    if args.ladder and not args.learnability:
+        parser.error("--ladder: give --learnability too (the expert and privileged rows come from it)")
+    report, ladder = "", None
     if args.runs:
         report = build_report([Path(r) for r in args.runs], args.ablation, args.depth_probe, args.can_replay)
         print(report)
         if args.out:
             Path(args.out).write_text(report + "\n")
     if args.learnability:
-        ladder = learnability_table([json.loads(Path(p).read_text()) for p in args.learnability])
-        print(ladder)
+        docs = [json.loads(Path(p).read_text()) for p in args.learnability]
+        learnability = learnability_table(docs)
+        print(learnability)
+        ladder = ladder_table(docs, [Path(r) for r in args.ladder]) if args.ladder else None
+        if ladder:
+            print(ladder)
     if args.recipe:
         recipe = recipe_table([Path(r) for r in args.recipe])
         print(recipe)
@@ -72,7 +82,9 @@ def main(argv: Sequence[str] | None = None) -> str:
         if args.runs:
             text = replace_block(text, report)
         if args.learnability:
-            text = replace_block(text, ladder, LEARNABILITY_MARKS)
+            text = replace_block(text, learnability, LEARNABILITY_MARKS)
+        if ladder:
+            text = replace_block(text, ladder, LADDER_MARKS)
         if args.recipe:
             text = replace_block(text, recipe, RECIPE_MARKS)
         path.write_text(text)

@@ -8,8 +8,6 @@ and writes it into the README.
 """
 from __future__ import annotations
 
-from __future__ import annotations
-
 import json
 from collections import Counter
 from pathlib import Path
@@ -264,4 +262,53 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
         lines.append(f"| {s['run']} | {change} | {s['steps']} | {s['train_minutes']:.1f} | {n} | "
                      f"{res['success_rate']['mean']:.0f} | {res['progress_rate']['mean']:.0f} | "
                      f"{res['corrections']['mean']:.2f} |")
+    return "\n".join(lines)
+
+
+_RUNG = {"expert": 0, "privileged MLP": 1, "fastwam": 2, "meco": 3}
+
+
+def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) -> str:
+    """The ladder in one table, per env id: the scripted expert, the privileged MLP (1000 demonstrations, clean
+    data) from `benchmarks/learnability.py`, then each WAM run's evaluations (from pixels, and on the simulator's
+    cube poses where it was evaluated so). Each row names its held-out seeds, which differ between the two
+    sources."""
+    rows: list[tuple[str, int, str, str, str, str, float, float]] = []
+    seen: set[tuple[str, str]] = set()
+    for doc in learnability_docs:
+        seeds = f"{doc['eval_seeds'][0]}..{doc['eval_seeds'][1]}"
+        for name, row in doc["rows"].items():
+            if name != "expert" and (row.get("demos") != 1000 or row.get("noise", 0.0) != 0.0):
+                continue
+            policy = "expert" if name == "expert" else "privileged MLP"
+            if (doc["env_id"], policy) in seen:  # another file of the same env id (e.g. the DART one) repeats it
+                continue
+            seen.add((doc["env_id"], policy))
+            inputs = "simulator state" if name == "expert" else "exact cube poses + joints"
+            budget = "--" if row.get("train_s") is None else f"{row['train_steps']} steps, {row['train_s'] / 60:.0f} min"
+            rows.append((doc["env_id"], _RUNG[policy], policy, inputs, budget, seeds,
+                         row["success_rate"], row["progress_rate"]))
+    for run in run_dirs:
+        run, s = Path(run), run_summary(Path(run))
+        log = run / "localiser_log.json"
+        loc = json.loads(log.read_text()) if log.is_file() else None
+        for res_path in sorted(run.glob("eval/*/results.json")):
+            res = json.loads(res_path.read_text())
+            ecfg = eval_recipe(res)
+            inputs = "pixels + joints" if ecfg["object_source"] == "pixels" else "exact cube poses + pixels + joints"
+            if loc is not None and ecfg["object_source"] == "pixels":
+                inputs += f" (localiser {loc['train_s'] / 60:.0f} min, {loc['held_out_mm']['mean']:.1f} mm)"
+            seed = res.get("config", {}).get("seed")
+            n = len(res["success_rate"]["per_episode"])
+            seeds = "--" if seed is None else f"{seed}..{seed + n - 1}"
+            rows.append((res["env"], _RUNG.get(s["variant"], 4), f"{s['variant']} ({s['run']})", inputs,
+                         f"{s['steps']} steps, {s['train_minutes']:.0f} min", seeds,
+                         res["success_rate"]["mean"], res["progress_rate"]["mean"]))
+    if not rows:
+        return "(no ladder rows)"
+    lines = ["| env id | policy | reads | training | eval seeds | SR % | PR % |", "|---|---|---|---|---|---|---|"]
+    for env, _, policy, inputs, budget, seeds, sr, pr in sorted(rows, key=lambda r: (r[0], r[1])):
+        lines.append(f"| {env} | {policy} | {inputs} | {budget} | {seeds} | {sr:.0f} | {pr:.0f} |")
+    lines += ["", "50 held-out episodes per row. The WAM rows are the `tiny` preset on 1000 demonstrations, one "
+              "training seed each."]
     return "\n".join(lines)

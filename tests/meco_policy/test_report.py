@@ -96,3 +96,24 @@ def test_demo_verdict_names_the_closest_command_when_short():
     assert "at or above" in verdict(DEMO_TARGET_SR, 6)
     short = verdict(0.0, 6)
     assert "measured SR 0.0% over 6 episodes" in short and "python -m meco_policy.train --variant fastwam" in short
+
+
+def test_ladder_orders_expert_privileged_fastwam_meco_and_keeps_only_the_clean_1000_demo_mlp(tmp_path):
+    from meco_policy.pipeline.report_tables import ladder_table
+
+    def mlp(demos, noise, sr):
+        return {"success_rate": sr, "progress_rate": sr, "corrections": 0.0, "demos": demos, "noise": noise,
+                "train_s": 600.0, "train_steps": 16000}
+    doc = {"env_id": "MecoStackCubes-v0", "eval_seeds": [1000000, 1000049], "episodes": 50,
+           "rows": {"expert": {"success_rate": 100.0, "progress_rate": 100.0, "corrections": 0.0, "demos": None},
+                    "privileged-300": mlp(300, 0.0, 84.0), "privileged-1000": mlp(1000, 0.0, 96.0),
+                    "privileged-1000-noise": mlp(1000, 1.0, 99.0)}}
+    meco = _fake_run(tmp_path, "m", {}, sr=3)
+    cfg = json.loads((meco / "train_config.json").read_text())
+    (meco / "train_config.json").write_text(json.dumps({**cfg, "variant": "meco"}))
+    fast = _fake_run(tmp_path, "f", {}, sr=5)
+    (fast / "localiser_log.json").write_text(json.dumps({"train_s": 1800.0, "held_out_mm": {"mean": 3.75}}))
+    rows = ladder_table([doc], [meco, fast]).splitlines()[2:6]
+    assert [r.split(" | ")[1] for r in rows] == ["expert", "privileged MLP", "fastwam (f)", "meco (m)"]
+    assert "| 96 |" in rows[1]  # the clean 1000-demonstration MLP, not the 300 or the noisy one
+    assert "localiser 30 min, 3.8 mm" in rows[2] and "| 50 |" in rows[2] and "| 30 |" in rows[3]
