@@ -240,7 +240,9 @@ class EvalConfig:
 
 @dataclass
 class AblateConfig:
-    """One ablation sweep (defaults are a small CPU sweep; the paper's budget is far larger).
+    """One ablation sweep. Each run trains at `TrainConfig`'s budget (45 min on 2 CPU cores beside its localiser,
+    about 55 min with the evaluation), so the default 7 variants x 3 seeds take about 19 hours; the paper's
+    budget is far larger.
 
     Attributes:
         variants: comma-separated variant names.
@@ -263,13 +265,13 @@ class AblateConfig:
     env: str = "MecoStackCubes-v0"
     random_env: str = ""
     dataset: str | None = None
-    steps: int = 3000
-    batch_size: int = 32
-    time_budget_min: float | None = None
+    steps: int = TrainConfig.steps
+    batch_size: int = TrainConfig.batch_size
+    time_budget_min: float | None = TrainConfig.time_budget_min
     lr: float | None = None
-    model_overrides: str = json.dumps(CPU_RECIPE)
+    model_overrides: str = TrainConfig.model_overrides
     tokenizer_steps: int | None = None
-    eval_episodes: int = 20
+    eval_episodes: int = TrainConfig.eval_episodes
     eval_workers: int = 2
     eval_max_steps: int | None = None
     windows: int = 64
