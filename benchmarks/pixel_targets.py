@@ -8,6 +8,7 @@ reported as it happened.
 
     python benchmarks/pixel_targets.py [--envs MecoStackCubes-v0 MecoSortCubes-v0] [--variants fastwam meco]
         [--seeds 0 1 2] [--out benchmarks/results/targets] [--extra-args "--time-budget-min 30"]
+    python benchmarks/pixel_targets.py --record runs/RUN --wall-min 58.2 [--out benchmarks/results/targets]
     python benchmarks/pixel_targets.py --table benchmarks/results/targets/targets.json [--readme README.md]
         [--ladder benchmarks/results/learnability/*.json]
 
@@ -43,10 +44,14 @@ def run_one(env: str, variant: str, seed: int, out: Path, extra: list[str]) -> d
     print("$", shlex.join(cmd), flush=True)
     t0 = time.monotonic()
     proc = subprocess.run(cmd)
-    wall = time.monotonic() - t0
+    return run_row(env, variant, seed, run_dir, (time.monotonic() - t0) / 60, proc.returncode)
+
+
+def run_row(env: str, variant: str, seed: int, run_dir: Path, wall_min: float, exit_code: int) -> dict:
+    """The results-file row of one finished run: its wall time and its evaluation's SR / PR when present."""
     res_path = run_dir / "eval" / env / "results.json"
-    row = {"env": env, "variant": variant, "seed": seed, "run": str(run_dir), "wall_min": wall / 60,
-           "exit_code": proc.returncode}
+    row = {"env": env, "variant": variant, "seed": seed, "run": str(run_dir), "wall_min": wall_min,
+           "exit_code": exit_code}
     if res_path.is_file():
         res = json.loads(res_path.read_text())
         row.update(success_rate=res["success_rate"]["mean"], progress_rate=res["progress_rate"]["mean"],
@@ -113,7 +118,23 @@ def main() -> None:
     p.add_argument("--readme", default=None, help="with --table: write it into this file's targets block")
     p.add_argument("--ladder", nargs="*", default=[],
                    help="with --table: benchmarks/learnability.py JSON files whose expert and privileged rows lead")
+    p.add_argument("--record", default=None, metavar="RUN",
+                   help="add a run the training command made outside this script (its train_config.json names "
+                        "env, variant and seed) to OUT/targets.json, with --wall-min, and exit")
+    p.add_argument("--wall-min", type=float, default=None, help="with --record: the run's measured wall time")
     args = p.parse_args()
+    if args.record is not None:
+        if args.wall_min is None:
+            p.error("--record needs --wall-min, the run's measured wall time from nothing to results")
+        cfg_path = Path(args.record) / "train_config.json"
+        if not cfg_path.is_file():
+            p.error(f"--record {args.record}: no train_config.json there")
+        cfg = json.loads(cfg_path.read_text())
+        row = run_row(cfg["env"], cfg["variant"], cfg["seed"], Path(args.record), args.wall_min, 0)
+        if "success_rate" not in row:
+            p.error(f"--record {args.record}: no eval/{cfg['env']}/results.json there")
+        _store(Path(args.out), row)
+        return
     if args.table is not None:
         rows = [r for t in args.table for r in json.loads(Path(t).read_text())["rows"]]
         table = targets_table(rows, [json.loads(Path(f).read_text()) for f in args.ladder])
@@ -123,7 +144,6 @@ def main() -> None:
             readme.write_text(replace_block(readme.read_text(), table, MARKS))
         return
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     results_path = out / "targets.json"
     doc = json.loads(results_path.read_text()) if results_path.is_file() else {"rows": []}
     done = {(r["env"], r["variant"], r["seed"]) for r in doc["rows"] if "success_rate" in r}
@@ -132,11 +152,19 @@ def main() -> None:
             for variant in args.variants:
                 if (env, variant, seed) in done:
                     continue
-                row = run_one(env, variant, seed, out, shlex.split(args.extra_args))
-                doc["rows"] = [r for r in doc["rows"] if (r["env"], r["variant"], r["seed"]) != (env, variant, seed)]
-                doc["rows"].append(row)
-                results_path.write_text(json.dumps(doc, indent=2))  # after every run: a crash loses none
+                doc = _store(out, run_one(env, variant, seed, out, shlex.split(args.extra_args)))
                 print(targets_table(doc["rows"]), flush=True)
+
+
+def _store(out: Path, row: dict) -> dict:
+    """Put `row` into OUT/targets.json in place of any row of the same (env, variant, seed); the document."""
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "targets.json"
+    doc = json.loads(results_path.read_text()) if results_path.is_file() else {"rows": []}
+    key = (row["env"], row["variant"], row["seed"])
+    doc["rows"] = [r for r in doc["rows"] if (r["env"], r["variant"], r["seed"]) != key] + [row]
+    results_path.write_text(json.dumps(doc, indent=2))  # after every run: a crash loses none
+    return doc
 
 
 if __name__ == "__main__":

@@ -1,8 +1,13 @@
-"""benchmarks/pixel_targets.py: the targets table pairs seeds for meco - fastwam and skips runs without results."""
+"""benchmarks/pixel_targets.py: the targets table pairs seeds for meco - fastwam and skips runs without results;
+--record adds a finished run."""
 from __future__ import annotations
 
 import importlib.util
+import json
+import sys
 from pathlib import Path
+
+import pytest
 
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pixel_targets.py"
 _spec = importlib.util.spec_from_file_location("pixel_targets", _SCRIPT)
@@ -24,3 +29,37 @@ def test_difference_is_over_paired_seeds_only():
     assert "| MecoStackCubes-v0 | meco | 3 | 80, 90, 100 | 90.0 ± 24.8 |" in table
     assert "| MecoStackCubes-v0 | fastwam | 2 | 70, 86 |" in table
     assert "meco - fastwam = +7.0 ± 38.1 SR points over 2 paired seeds" in table
+
+
+def _finished_run(run: Path, env: str, variant: str, seed: int, sr: float) -> None:
+    (run / "eval" / env).mkdir(parents=True)
+    (run / "train_config.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed}))
+    per_episode = [100.0 if i < sr / 10 else 0.0 for i in range(10)]
+    (run / "eval" / env / "results.json").write_text(json.dumps(
+        {"success_rate": {"mean": sr, "per_episode": per_episode}, "progress_rate": {"mean": sr + 5}}))
+
+
+def test_record_adds_an_outside_run_and_replaces_its_earlier_row(tmp_path, monkeypatch):
+    run, out = tmp_path / "run", tmp_path / "targets"
+    _finished_run(run, "MecoStackCubes-v0", "meco", 0, 60.0)
+    out.mkdir()
+    (out / "targets.json").write_text(json.dumps({"rows": [_row("meco", 0, 10), _row("fastwam", 0, 50)]}))
+    monkeypatch.setattr(sys, "argv", ["pixel_targets.py", "--record", str(run), "--wall-min", "57.5",
+                                      "--out", str(out)])
+    targets.main()
+    rows = json.loads((out / "targets.json").read_text())["rows"]
+    meco = [r for r in rows if r["variant"] == "meco"]
+    assert len(rows) == 2 and len(meco) == 1
+    assert meco[0]["success_rate"] == 60.0 and meco[0]["wall_min"] == 57.5 and meco[0]["episodes"] == 10
+
+
+def test_record_refuses_a_run_without_results(tmp_path, monkeypatch, capsys):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "train_config.json").write_text(json.dumps({"env": "MecoStackCubes-v0", "variant": "meco",
+                                                                     "seed": 0}))
+    monkeypatch.setattr(sys, "argv", ["pixel_targets.py", "--record", str(tmp_path / "run"), "--wall-min", "5",
+                                      "--out", str(tmp_path / "targets")])
+    with pytest.raises(SystemExit) as exc:
+        targets.main()
+    assert exc.value.code == 2 and "no eval/MecoStackCubes-v0/results.json" in capsys.readouterr().err
+    assert not (tmp_path / "targets" / "targets.json").exists()
