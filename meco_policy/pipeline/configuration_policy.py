@@ -211,6 +211,8 @@ class EvalConfig:
             simulator's cube poses; see `PolicyConfig.object_source`).
         noise_scale: initial-noise std of the action flow (see `PolicyConfig.noise_scale`); None keeps the
             checkpoint's setting.
+        num_inference_steps: Euler steps of the action flow (see `PolicyConfig.num_inference_steps`); None
+            keeps the checkpoint's setting.
         label: method name in the printed table.
     """
 
@@ -227,6 +229,7 @@ class EvalConfig:
     chunked: bool = False
     object_source: str | None = None
     noise_scale: float | None = None
+    num_inference_steps: int | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:
@@ -236,6 +239,8 @@ class EvalConfig:
             raise ConfigError(f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}")
         if self.videos < 0:
             raise ConfigError(f"videos: expected >= 0, got {self.videos}")
+        if self.num_inference_steps is not None and self.num_inference_steps < 1:
+            raise ConfigError(f"num_inference_steps: expected None or >= 1, got {self.num_inference_steps}")
 
 
 @dataclass

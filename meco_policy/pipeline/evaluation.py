@@ -179,7 +179,8 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     if policy is None:
         policy = load_policy(cfg.ckpt, chunked=cfg.chunked, n_action_steps=cfg.n_action_steps,
                              ensemble_decay=cfg.ensemble_decay,
-                             object_source=cfg.object_source, noise_scale=cfg.noise_scale)
+                             object_source=cfg.object_source, noise_scale=cfg.noise_scale,
+                             num_inference_steps=cfg.num_inference_steps)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)

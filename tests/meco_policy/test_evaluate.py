@@ -85,9 +85,17 @@ def test_evaluate_cli_on_a_trained_checkpoint_writes_the_four_metrics(tmp_path):
     dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=40)
     run = train(small_train_config(dataset, tmp_path / "run", steps=4), quiet=True).run_dir
     main(["--ckpt", str(run), "--env", "MecoStackCubes-v0", "--episodes", "2", "--max-steps", "10",
-          "--videos", "1", "--seed", "7"])
+          "--videos", "1", "--seed", "7", "--num-inference-steps", "3"])
     saved = json.loads((run / "eval" / "MecoStackCubes-v0" / "results.json").read_text())
+    assert saved["policy_config"]["num_inference_steps"] == 3  # the override reached the policy
     assert {"success_rate", "progress_rate", "corrections", "completion_time"} <= set(saved)
     assert [e["seed"] for e in saved["episodes"]] == [7, 8]
     assert all(0.0 <= p <= 100.0 for p in saved["progress_rate"]["per_episode"])
     assert len(list((run / "eval" / "MecoStackCubes-v0").glob("*.mp4"))) == 1
+
+
+def test_eval_config_refuses_zero_euler_steps():
+    from meco_policy.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="num_inference_steps"):
+        EvalConfig(num_inference_steps=0)
