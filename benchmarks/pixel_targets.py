@@ -94,8 +94,8 @@ def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> s
         pr, _ = mean_ci95([r["progress_rate"] for r in rs])
         walls = ", ".join(f"{r['wall_min']:.0f}" for r in rs)
         per_seed = ", ".join(f"{r['success_rate']:.0f}" for r in rs)
-        lines.append(f"| {env} | {variant} | {len(rs)} | {per_seed} | "
-                     f"{sr:.1f} ± {ci:.1f} | {pr:.1f} | {walls} |")
+        spread = f"{sr:.1f} ± {ci:.1f}" if len(rs) > 1 else f"{sr:.1f} (one seed: no interval)"
+        lines.append(f"| {env} | {variant} | {len(rs)} | {per_seed} | {spread} | {pr:.1f} | {walls} |")
     diffs = []
     for env in sorted({e for e, _ in groups}):
         meco = {r["seed"]: r["success_rate"] for r in groups.get((env, "meco"), [])}
@@ -103,7 +103,8 @@ def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> s
         paired = [meco[s] - fast[s] for s in sorted(set(meco) & set(fast))]
         if paired:
             d, ci = mean_ci95(paired)
-            diffs.append(f"- {env}: meco - fastwam = {d:+.1f} ± {ci:.1f} SR points over {len(paired)} paired seeds")
+            spread = f"{d:+.1f} ± {ci:.1f}" if len(paired) > 1 else f"{d:+.1f} (no interval)"
+            diffs.append(f"- {env}: meco - fastwam = {spread} SR points over {len(paired)} paired seeds")
     return "\n".join(lines + ([""] + diffs if diffs else []))
 
 

@@ -63,3 +63,9 @@ def test_record_refuses_a_run_without_results(tmp_path, monkeypatch, capsys):
         targets.main()
     assert exc.value.code == 2 and "no eval/MecoStackCubes-v0/results.json" in capsys.readouterr().err
     assert not (tmp_path / "targets" / "targets.json").exists()
+
+
+def test_one_seed_has_no_interval():
+    table = targets.targets_table([_row("meco", 0, 50), _row("fastwam", 0, 54)])
+    assert "| 50.0 (one seed: no interval) |" in table and "± 0.0" not in table
+    assert "meco - fastwam = -4.0 (no interval) SR points over 1 paired seeds" in table
