@@ -91,10 +91,10 @@ def verdict(success_rate: float, episodes: int) -> str:
     head = f"measured SR {success_rate:.1f}% over {episodes} episodes on MecoStackCubes-v0"
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
-    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there, "
-            "the closest command is `python -m meco_policy.train --variant fastwam` (its defaults: 1000 "
-            "demonstrations, batch 16, 45 min beside a 30-min localiser; recipe row p19, that recipe in 26 min on "
-            "one core, measured 50% SR, one training seed). "
+    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there; "
+            "the closest command is `python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min "
+            "of MECo-WAM training beside a 30-min localiser: recipe row e1 measured 50% SR over 50 held-out "
+            "episodes, 56 min from nothing on 2 cores, one training seed). "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 

@@ -48,6 +48,9 @@ LOG = logging.getLogger(__name__)
 SCRIPTED_PREFIX = "scripted:"
 HOME_SPEED_RAD_S = 0.3
 MAX_START_DISTANCE_FROM_HOME_RAD = 0.3
+POLICY_THREADS = 1
+"""Torch threads of a trained policy: on 2 cores, 1 thread ran the demo's policy at 8.8 Hz beside a training
+job where 2 threads managed 2.6 Hz (20 s episodes of `drivers.run_arm --can sim`)."""
 MAX_SECONDS_RANGE = (0.1, 3600.0)
 """--max-seconds bounds (s): one episode; longer runs are several --episodes."""
 
@@ -109,8 +112,10 @@ def home_wave(hz: float, duration_s: float = 6.0) -> np.ndarray:
 SCRIPTS = {"home-wave": home_wave}
 
 
-def load_source(policy: str | None, trajectory: Path | None, hz: float) -> ActionSource:
-    """Build the action source named on the command line.
+def load_source(policy: str | None, trajectory: Path | None, hz: float,
+                policy_threads: int = POLICY_THREADS) -> ActionSource:
+    """Build the action source named on the command line (a trained policy infers on `policy_threads` torch
+    threads).
 
     Raises:
         SourceError: Unknown script, unreadable trajectory, missing or broken checkpoint.
@@ -129,10 +134,10 @@ def load_source(policy: str | None, trajectory: Path | None, hz: float) -> Actio
         if name not in SCRIPTS:
             raise SourceError(f"unknown scripted policy {name!r}; known: {sorted(SCRIPTS)}")
         return TrajectorySource(SCRIPTS[name](hz))
-    return _load_trained_policy(Path(policy))
+    return _load_trained_policy(Path(policy), policy_threads)
 
 
-def _load_trained_policy(run_dir: Path) -> ActionSource:
+def _load_trained_policy(run_dir: Path, threads: int) -> ActionSource:
     if not run_dir.exists():
         raise SourceError(f"policy checkpoint {run_dir} does not exist")
     try:  # imported here: torch is heavy, and scripted sources, --home and --dry-run never need it
@@ -140,6 +145,11 @@ def _load_trained_policy(run_dir: Path) -> ActionSource:
         from meco_policy.errors import MecoPolicyError
     except ImportError as exc:
         raise SourceError(f"meco_policy.load_policy is not available: {exc}") from exc
+    import torch
+
+    # The control loop, the CAN receive thread and (in sim) the physics need a core of their own: on 2 cores a
+    # 2-thread torch pool starves them, and a policy step can outlast the 1 s target watchdog.
+    torch.set_num_threads(threads)
     try:
         return load_policy(run_dir)
     except MecoPolicyError as exc:
@@ -211,6 +221,7 @@ class RunConfig:
     episodes: int = 1
     results_json: Path | None = None
     rt_priority: int | None = REALTIME_PRIORITY
+    policy_threads: int = POLICY_THREADS
 
 
 class EpisodeSummary(dict):
@@ -252,6 +263,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="override the target age (s) after which the arm goes to damping (slow policies)")
     parser.add_argument("--rt-priority", type=int, default=d.rt_priority,
                         help="SCHED_FIFO priority of the control and CAN receive threads; 0 = normal scheduling")
+    parser.add_argument("--policy-threads", type=int, default=d.policy_threads,
+                        help="torch threads of a trained policy's inference; the rest of the cores serve the "
+                             "control loop and the bus")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -267,6 +281,8 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
         )
     if ns.episodes < 1:
         raise ConfigError(f"--episodes must be >= 1, got {ns.episodes}")
+    if ns.policy_threads < 1:
+        parser.error(f"argument --policy-threads: expected >= 1, got {ns.policy_threads}")
     rt_priority = ns.rt_priority or None
     check_priority(rt_priority, "--rt-priority (0 = normal scheduling)")
     cfg = RunConfig(
@@ -275,7 +291,7 @@ def parse_args(argv: list[str] | None) -> tuple[RunConfig, bool]:
         max_seconds=ns.max_seconds, dry_run=ns.dry_run, home=ns.home, obs_type=ns.obs_type,
         cameras=tuple(c for c in ns.cameras.split(",") if c), image_size=ns.image_size,
         shutdown_damping_s=ns.shutdown_damping_s, watchdog_damp_s=ns.watchdog_damp_s, episodes=ns.episodes,
-        results_json=ns.results_json, rt_priority=rt_priority,
+        results_json=ns.results_json, rt_priority=rt_priority, policy_threads=ns.policy_threads,
     )
     return cfg, ns.verbose
 
@@ -397,7 +413,9 @@ def prepare_source(run: RunConfig) -> ActionSource | None:
         )
     if run.episodes > 1 and (run.can != "sim" or not wants_policy):
         raise ConfigError("--episodes > 1 needs --can sim and a policy (each episode is a fresh virtual scene)")
-    return load_source(run.policy, run.trajectory, run.hz) if wants_policy and not run.dry_run else None
+    if not wants_policy or run.dry_run:
+        return None
+    return load_source(run.policy, run.trajectory, run.hz, run.policy_threads)
 
 
 def execute(run: RunConfig, source: ActionSource | None, out=None) -> EpisodeSummary:

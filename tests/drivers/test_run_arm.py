@@ -60,12 +60,16 @@ def test_run_dir_goes_through_load_policy_with_env_observations(tmp_path, monkey
     import meco_policy
     from meco_envs.observations import ObsConfig, observation_space
 
+    import torch
+
     policy = RecordingPolicy()
-    seen = []
+    seen, threads = [], []
     monkeypatch.setattr(meco_policy, "load_policy", lambda path: seen.append(path) or policy)
+    monkeypatch.setattr(torch, "set_num_threads", threads.append)
     code = run_arm.main(["--can", "sim", "--policy", str(tmp_path), "--task", "sort", "--max-seconds", "1.5", *FAST])
     assert code == 0, capsys.readouterr().err
     assert seen == [tmp_path] and policy.resets == 3 and len(policy.observations) >= 5  # warm-up: 2 resets
+    assert threads == [run_arm.POLICY_THREADS] == [1]  # a core stays free for the control loop
     obs = policy.observations[-1]
     from meco_envs.tasks import INSTRUCTIONS
 

@@ -95,7 +95,7 @@ def test_demo_verdict_names_the_closest_command_when_short():
 
     assert "at or above" in verdict(DEMO_TARGET_SR, 6)
     short = verdict(0.0, 6)
-    assert "measured SR 0.0% over 6 episodes" in short and "python -m meco_policy.train --variant fastwam" in short
+    assert "measured SR 0.0% over 6 episodes" in short and "`python -m meco_policy.train` with its defaults" in short
 
 
 def test_ladder_orders_expert_privileged_fastwam_meco_and_keeps_only_the_clean_1000_demo_mlp(tmp_path):
