@@ -15,7 +15,7 @@ from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
-from meco_policy.pipeline.configuration_policy import AblateConfig
+from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
@@ -268,6 +268,13 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
 _RUNG = {"expert": 0, "privileged MLP": 1, "fastwam": 2, "meco": 3}
 
 
+def _off_default(ecfg: dict) -> str:
+    """", k=v" for each closed-loop setting of an evaluation that is not `PolicyConfig`'s default."""
+    default = PolicyConfig()
+    return "".join(f", {k}={v}" for k, v in ecfg.items()
+                   if k not in ("env", "object_source") and v != getattr(default, k))
+
+
 def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) -> str:
     """The ladder in one table, per env id: the scripted expert, the privileged MLP (1000 demonstrations, clean
     data) from `benchmarks/learnability.py`, then each WAM run's evaluations (from pixels, and on the simulator's
@@ -301,7 +308,8 @@ def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) ->
             seed = res.get("config", {}).get("seed")
             n = len(res["success_rate"]["per_episode"])
             seeds = "--" if seed is None else f"{seed}..{seed + n - 1}"
-            rows.append((res["env"], _RUNG.get(s["variant"], 4), f"{s['variant']} ({s['run']})", inputs,
+            rows.append((res["env"], _RUNG.get(s["variant"], 4), f"{s['variant']} ({s['run']}{_off_default(ecfg)})",
+                         inputs,
                          f"{s['steps']} steps, {s['train_minutes']:.0f} min", seeds,
                          res["success_rate"]["mean"], res["progress_rate"]["mean"]))
     if not rows:

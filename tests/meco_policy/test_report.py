@@ -108,12 +108,19 @@ def test_ladder_orders_expert_privileged_fastwam_meco_and_keeps_only_the_clean_1
            "rows": {"expert": {"success_rate": 100.0, "progress_rate": 100.0, "corrections": 0.0, "demos": None},
                     "privileged-300": mlp(300, 0.0, 84.0), "privileged-1000": mlp(1000, 0.0, 96.0),
                     "privileged-1000-noise": mlp(1000, 1.0, 99.0)}}
-    meco = _fake_run(tmp_path, "m", {}, sr=3)
+    meco = _fake_run(tmp_path, "m", {}, sr=3, ensemble=0.02)
     cfg = json.loads((meco / "train_config.json").read_text())
     (meco / "train_config.json").write_text(json.dumps({**cfg, "variant": "meco"}))
-    fast = _fake_run(tmp_path, "f", {}, sr=5)
+    fast = _fake_run(tmp_path, "f", {}, sr=5, ensemble=0.02)
     (fast / "localiser_log.json").write_text(json.dumps({"train_s": 1800.0, "held_out_mm": {"mean": 3.75}}))
     rows = ladder_table([doc], [meco, fast]).splitlines()[2:6]
     assert [r.split(" | ")[1] for r in rows] == ["expert", "privileged MLP", "fastwam (f)", "meco (m)"]
     assert "| 96 |" in rows[1]  # the clean 1000-demonstration MLP, not the 300 or the noisy one
     assert "localiser 30 min, 3.8 mm" in rows[2] and "| 50 |" in rows[2] and "| 30 |" in rows[3]
+
+
+def test_ladder_names_an_evaluation_run_off_the_policy_defaults(tmp_path):
+    from meco_policy.pipeline.report_tables import ladder_table
+
+    run = _fake_run(tmp_path, "r", {}, sr=6, ensemble=0.05)
+    assert "| fastwam (r, ensemble_decay=0.05) |" in ladder_table([], [run])
