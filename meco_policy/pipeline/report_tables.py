@@ -269,7 +269,7 @@ _RUNG = {"expert": 0, "privileged MLP": 1, "fastwam": 2, "meco": 3}
 
 
 def _off_default(ecfg: dict) -> str:
-    """", k=v" for each closed-loop setting of an evaluation that is not `PolicyConfig`'s default."""
+    """The label suffix ", k=v" for each closed-loop setting of an evaluation off `PolicyConfig`'s default."""
     default = PolicyConfig()
     return "".join(f", {k}={v}" for k, v in ecfg.items()
                    if k not in ("env", "object_source") and v != getattr(default, k))
