@@ -59,11 +59,11 @@ def _register_all() -> None:
 _register_all()
 
 
-def make_expert(env, noise: float = 0.0):
+def make_expert(env, noise: float = 0.0, place_noise_m: float = 0.0):
     """Scripted expert for `env` (a Meco env, wrapped or not); see `meco_envs.expert`."""
     from meco_envs.expert import make_expert as _make_expert  # here: the IK (mink, daqp) is heavy to import
 
-    return _make_expert(env, noise=noise)
+    return _make_expert(env, noise=noise, place_noise_m=place_noise_m)
 
 
 __all__ = [

@@ -72,6 +72,7 @@ class CollectConfig:
         seed: Seed of the first attempt.
         workers: Parallel worker processes (1 = in process).
         noise: Expert noise scale (see `meco_envs.expert`).
+        place_noise_m: Std (m) of the expert's placement offset, recovery data (see `meco_envs.expert`).
         image_size: Square image size (px).
         cameras: Cameras to record.
         max_attempts: Attempt budget of this run; default 2 * (episodes still missing) + 10.
@@ -85,6 +86,7 @@ class CollectConfig:
     seed: int = 0
     workers: int = 1
     noise: float = 0.0
+    place_noise_m: float = 0.0
     image_size: int = 96
     cameras: tuple[str, ...] = ("front",)
     max_attempts: int | None = None
@@ -101,6 +103,9 @@ class CollectConfig:
         if isinstance(self.noise, bool) or not isinstance(self.noise, (int, float)) \
                 or not math.isfinite(self.noise) or self.noise < 0:
             raise CollectError(f"noise must be a finite number >= 0, got {self.noise!r}")
+        if isinstance(self.place_noise_m, bool) or not isinstance(self.place_noise_m, (int, float)) \
+                or not math.isfinite(self.place_noise_m) or self.place_noise_m < 0:
+            raise CollectError(f"place_noise_m must be a finite number >= 0, got {self.place_noise_m!r}")
         if not isinstance(self.cameras, tuple) or not self.cameras \
                 or not all(isinstance(c, str) for c in self.cameras) or len(set(self.cameras)) != len(self.cameras):
             raise CollectError(f"cameras must be a non-empty tuple of distinct names, got {self.cameras!r}")
@@ -158,11 +163,11 @@ _WORKER_CACHE: dict[tuple, tuple] = {}
 
 
 def _env_and_expert(cfg: CollectConfig):
-    key = (cfg.env_id, cfg.cameras, cfg.image_size, cfg.noise)
+    key = (cfg.env_id, cfg.cameras, cfg.image_size, cfg.noise, cfg.place_noise_m)
     if key not in _WORKER_CACHE:
         env = gym.make(cfg.env_id, obs_type="all", cameras=cfg.cameras,
                        image_size=cfg.image_size)
-        _WORKER_CACHE[key] = (env, meco_envs.make_expert(env, noise=cfg.noise))
+        _WORKER_CACHE[key] = (env, meco_envs.make_expert(env, noise=cfg.noise, place_noise_m=cfg.place_noise_m))
     return _WORKER_CACHE[key]
 
 
@@ -183,7 +188,7 @@ def _run_attempt(cfg: CollectConfig, seed: int) -> _Attempt:
     if result.success:
         attrs = {"task": env.unwrapped.instruction, "episode_index": -1, "env_id": cfg.env_id,
                  "seed": seed, "success": True, "control_hz": CONTROL_HZ, "noise": cfg.noise,
-                 "stack_order": list(env.unwrapped.stack_order)}
+                 "place_noise_m": cfg.place_noise_m, "stack_order": list(env.unwrapped.stack_order)}
         image = buffer.to_bytes(attrs)
     info = result.final_info
     return _Attempt(seed, result.success, result.steps, image, time.perf_counter() - t0,
@@ -265,13 +270,16 @@ def _read_existing(cfg: CollectConfig, out: Path) -> _Existing:
             raise CollectError(f"resume: episode files in {out} are not numbered 0..{len(files) - 1} "
                                f"(expected {episode_filename(index)}, found {path.name})")
         with open_episode(path) as f:
-            got = (str(f.attrs.get("env_id")), float(f.attrs.get("noise", 0.0)))
+            got = (str(f.attrs.get("env_id")), float(f.attrs.get("noise", 0.0)),
+                   float(f.attrs.get("place_noise_m", 0.0)))
             shapes = [f[f"obs/pixels/{c}"].shape[1:3] if f"obs/pixels/{c}" in f else None for c in cfg.cameras]
             seeds.append(int(f.attrs["seed"]))
-        if got != (cfg.env_id, float(cfg.noise)) or any(s != (cfg.image_size,) * 2 for s in shapes):
+        if got != (cfg.env_id, float(cfg.noise), float(cfg.place_noise_m)) \
+                or any(s != (cfg.image_size,) * 2 for s in shapes):
             raise CollectError(
-                f"resume: {path.name} was recorded with env_id={got[0]!r}, noise={got[1]}, image shapes "
-                f"{dict(zip(cfg.cameras, shapes))}; this run asks for env_id={cfg.env_id!r}, noise={cfg.noise}, "
+                f"resume: {path.name} was recorded with env_id={got[0]!r}, noise={got[1]}, place_noise_m={got[2]}, "
+                f"image shapes {dict(zip(cfg.cameras, shapes))}; this run asks for env_id={cfg.env_id!r}, "
+                f"noise={cfg.noise}, place_noise_m={cfg.place_noise_m}, "
                 f"cameras {list(cfg.cameras)} at {cfg.image_size}x{cfg.image_size}")
     failed, prior = (), 0
     summary_path = out / SUMMARY_NAME
@@ -446,6 +454,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=d.workers, help="worker processes (1 = in process)")
     p.add_argument("--noise", type=float, default=d.noise,
                    help="expert DART noise scale (>= 0; 1 = 0.01 rad joint-target std)")
+    p.add_argument("--place-noise", dest="place_noise_m", type=float, default=d.place_noise_m,
+                   help="std (m) of the expert's tcp offset while placing, recovery data (>= 0)")
     p.add_argument("--image-size", type=int, default=d.image_size, help="square image side (px)")
     p.add_argument("--cameras", nargs="+", default=list(d.cameras), help="cameras to record (front, wrist)")
     p.add_argument("--max-attempts", type=int, default=d.max_attempts,
@@ -464,7 +474,7 @@ def parse_args(argv: Sequence[str] | None = None) -> CollectConfig:
     a = p.parse_args(argv)
     try:
         return CollectConfig(env_id=a.env_id, episodes=a.episodes, out=a.out, seed=a.seed,
-                             workers=a.workers, noise=a.noise, image_size=a.image_size,
+                             workers=a.workers, noise=a.noise, place_noise_m=a.place_noise_m, image_size=a.image_size,
                              cameras=tuple(a.cameras), max_attempts=a.max_attempts,
                              overwrite=a.overwrite, resume=a.resume)
     except CollectError as e:

@@ -19,6 +19,14 @@ into the executed action by adding Gaussian joint-target noise of std
 ``0.01 * noise`` rad in the free-space phases (approach, lift, transport,
 retreat; the contact phases stay precise). The expert's own command follows
 the clean trajectory, so after a perturbation its label pulls the arm back.
+Placement noise (`place_noise_m` >= 0, 0 = off) is recovery data for the
+place: when a `lower` phase starts, one tcp xy offset is drawn (Gaussian,
+std `place_noise_m` per axis) and the executed action follows the clean tcp
+command shifted by it through `lower`, `release` and `retreat`. The label
+stays the clean command, which points back at the true target, and a cube
+let go off its support fails the move's check, so the expert grasps it again:
+the demonstrations then show corrections while lowering and re-grasps of a
+misplaced cube, the states a learner's own placement error leads to.
 Random draws come from the env's ``np_random``.
 
 Plans follow from the instruction and the image (see `meco_envs.tasks`): the
@@ -44,6 +52,8 @@ from robots.arx_r5.ik import IKSolver, pose_errors
 JOINT_NOISE_RAD = 0.01
 """Joint-target noise std (rad) per unit of `noise`, in the free-space phases."""
 NOISY_PHASES = ("approach", "lift", "transport", "retreat")
+PLACE_NOISE_PHASES = ("lower", "release", "retreat")
+"""Phases whose executed tcp carries the placement offset drawn when `lower` starts."""
 LINEAR_SPEED_M_S = 0.4
 """Commanded tcp speed (m/s) in free space."""
 SLOW_SPEED_M_S = 0.2
@@ -150,15 +160,19 @@ class ScriptedExpert:
     Args:
         env: A Meco env (wrapped or not).
         noise: Noise scale (>= 0), see the module docstring.
+        place_noise_m: Std (m) of the placement offset (>= 0), see the module docstring.
     """
 
-    def __init__(self, env: gym.Env, noise: float = 0.0) -> None:
+    def __init__(self, env: gym.Env, noise: float = 0.0, place_noise_m: float = 0.0) -> None:
         if not (np.isfinite(noise) and noise >= 0.0):
             raise ExpertError(f"noise must be finite and >= 0, got {noise}")
+        if not (np.isfinite(place_noise_m) and place_noise_m >= 0.0):
+            raise ExpertError(f"place_noise_m must be finite and >= 0, got {place_noise_m}")
         self.env = env.unwrapped
         if not hasattr(self.env, "probe"):
             raise ExpertError(f"expected a Meco env, got {type(self.env).__name__}")
         self.noise = float(noise)
+        self.place_noise_m = float(place_noise_m)
         self.ik = IKSolver()
         self.dt = self.env.control_dt_s
         self.reset()
@@ -213,6 +227,8 @@ class ScriptedExpert:
         self._gripper_cmd = GRIPPER_STROKE_M
         self._last_width = None
         self._noisy_step = False
+        self._place_offset = np.zeros(2)
+        self._offset_step = False
         self._moves = self.plan()
         self._idle_steps = 0
 
@@ -239,6 +255,10 @@ class ScriptedExpert:
             self._idle_steps += 1
             if self._idle_steps > REPLAN_AFTER_STEPS and not self.env.evaluate_state().is_success:
                 self._replan()
+        phase = None if self.done else PHASES[self._phase_i]
+        if phase == "lower" and self._phase_steps == 0 and self.place_noise_m:
+            self._place_offset = self._rng.normal(0.0, self.place_noise_m, 2)
+        self._offset_step = bool(self.place_noise_m) and phase in PLACE_NOISE_PHASES
         goal, speed = self._phase_goal()
         self._pose_cmd = step_pose(self._pose_cmd, goal, speed * self.dt, ANGULAR_SPEED_RAD_S * self.dt)
         result = self.ik.solve(self._pose_cmd, self._q_cmd, max_iters=40, restarts=0)
@@ -253,9 +273,14 @@ class ScriptedExpert:
     def perturb(self, action: np.ndarray) -> np.ndarray:
         """The action to execute for the clean `action` of the latest `act` (a copy, float32 (7,)).
 
-        Adds joint noise in the free-space phases when `noise` > 0; returns `action` unchanged otherwise.
+        Adds joint noise in the free-space phases when `noise` > 0, and in the place phases follows the tcp
+        command shifted by the placement offset when `place_noise_m` > 0; returns `action` unchanged otherwise.
         """
         out = np.array(action, dtype=np.float64)
+        if self._moves is not None and self._offset_step:
+            shifted = self._pose_cmd.copy()
+            shifted[:2, 3] += self._place_offset
+            out[:6] = self.ik.solve(shifted, self._q_cmd, max_iters=40, restarts=0).q
         if self._moves is not None and self._noisy_step:
             out[:6] += self._rng.normal(0.0, JOINT_NOISE_RAD * self.noise, 6)
         space = self.env.action_space
@@ -424,12 +449,13 @@ class SortExpert(ScriptedExpert):
 EXPERTS = {"stack": StackExpert, "sort": SortExpert}
 
 
-def make_expert(env: gym.Env, noise: float = 0.0) -> ScriptedExpert:
+def make_expert(env: gym.Env, noise: float = 0.0, place_noise_m: float = 0.0) -> ScriptedExpert:
     """Scripted expert for the task of `env` (a Meco env, wrapped or not).
 
     Args:
         env: The env the expert acts in; call `expert.reset()` after each env reset.
         noise: Noise scale (>= 0); 0 gives the clean, deterministic expert.
+        place_noise_m: Std (m) of the placement offset (>= 0); 0 places at the clean target.
 
     Returns:
         An expert with ``reset()`` and ``act(obs) -> float32 (7,)``.
@@ -437,4 +463,4 @@ def make_expert(env: gym.Env, noise: float = 0.0) -> ScriptedExpert:
     task = getattr(env.unwrapped, "task", None)
     if task not in EXPERTS:
         raise ExpertError(f"no expert for task {task!r}; known: {tuple(EXPERTS)}")
-    return EXPERTS[task](env, noise=noise)
+    return EXPERTS[task](env, noise=noise, place_noise_m=place_noise_m)

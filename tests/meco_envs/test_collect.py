@@ -48,9 +48,9 @@ def test_collect_refuses_to_overwrite(tmp_path: Path) -> None:
 
 def test_cli_parses_into_config() -> None:
     cfg = parse_args(["--env", "MecoSortCubes-v0", "--episodes", "7", "--out", "d", "--seed", "3",
-                      "--workers", "2", "--noise", "0.5", "--image-size", "64"])
+                      "--workers", "2", "--noise", "0.5", "--place-noise", "0.004", "--image-size", "64"])
     assert cfg == CollectConfig(env_id="MecoSortCubes-v0", episodes=7, out="d", seed=3, workers=2,
-                                noise=0.5, image_size=64)
+                                noise=0.5, place_noise_m=0.004, image_size=64)
 
 
 def test_record_writes_readable_mp4(tmp_path: Path) -> None:
@@ -145,6 +145,7 @@ def test_bad_arguments_are_refused_before_the_disk_is_touched(tmp_path: Path) ->
                        (dict(image_size=4000), r"image_size must be <= 480"),
                        (dict(noise=float("nan")), "noise must be a finite number"),
                        (dict(noise=-1.0), "noise must be a finite number"),
+                       (dict(place_noise_m=float("inf")), "place_noise_m must be a finite number"),
                        (dict(workers=0), "workers must be an integer >= 1"),
                        (dict(seed=-1), "seed must be an integer >= 0"),
                        (dict(env_id="MecoStack-v9"), "unknown task id 'MecoStack-v9'"),
@@ -184,6 +185,8 @@ def test_resume_tops_up_keeping_episodes_and_seeds(tmp_path: Path) -> None:
     assert again["seeds"] == [10, 11] and again["timing"]["per_attempt_s"] is None
     with pytest.raises(CollectError, match=r"recorded with .*noise=0.0.*asks for .*noise=0.5"):
         collect(episodes=3, out=str(tmp_path), seed=10, resume=True, noise=0.5, **SMALL)
+    with pytest.raises(CollectError, match=r"recorded with .*place_noise_m=0.0.*asks for .*place_noise_m=0.004"):
+        collect(episodes=3, out=str(tmp_path), seed=10, resume=True, place_noise_m=0.004, **SMALL)
 
 
 def test_full_disk_is_one_collect_error_and_leaves_no_part_file(tmp_path: Path, monkeypatch) -> None:

@@ -123,3 +123,20 @@ def test_dart_labels_are_clean_and_executed_actions_are_perturbed() -> None:
     # ... and the labels do not: in free-space approach they equal the clean expert's labels exactly,
     # although the arm was pushed off the clean trajectory by the executed noise.
     np.testing.assert_allclose(labels[:8], clean_labels[:8], atol=1e-6)
+
+
+def test_placement_noise_shifts_only_the_executed_place_and_the_expert_re_grasps() -> None:
+    env = gym.make("MecoStackCubes-v0", obs_type="state")
+    expert = meco_envs.make_expert(env, place_noise_m=0.012)
+    labels, executed, placing = [], [], []
+    result = rollout_expert(env, expert, seed=3, on_step=lambda o, a, i, e: (
+        labels.append(a), executed.append(e), placing.append(expert._offset_step)))
+    labels, executed, placing = np.array(labels), np.array(executed), np.array(placing)
+    assert placing.any() and not placing[:10].any()
+    np.testing.assert_array_equal(labels[~placing], executed[~placing])  # the offset is only in the place phases
+    assert np.abs(executed - labels)[placing, :6].max() > 0.005
+    assert np.all(executed[:, 6] == labels[:, 6])  # the gripper is never shifted
+    # A 12 mm std misplaces some cubes beyond the 11 mm rule; the expert checks and places them again.
+    assert result.success and result.final_info["corrections"] >= 1
+    with pytest.raises(ExpertError, match="place_noise_m"):
+        meco_envs.make_expert(env, place_noise_m=float("nan"))
