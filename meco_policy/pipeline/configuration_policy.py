@@ -87,8 +87,10 @@ class TrainConfig:
 
     Attributes:
         env: env id; demonstrations are collected from it when the dataset is missing.
-        dataset: dataset folder; default `data/<env id>`.
+        dataset: dataset folder; default `data/<env id>`, or `data/<env id>-place<mm>mm` with placement noise.
         episodes: demonstrations to collect when the dataset is missing.
+        place_noise_m: std (m) of the expert's placement offset when the demonstrations are collected
+            (recovery data, `meco_envs.expert`); used only when the dataset is missing.
         preset: model preset (tiny / base / paper).
         variant: model variant (fastwam, +4d, +read, +geo, +tem, full-uniform, meco).
         model_overrides: JSON object of config overrides applied on top of the preset (tests shrink
@@ -131,6 +133,7 @@ class TrainConfig:
     env: str = "MecoStackCubes-v0"
     dataset: str | None = None
     episodes: int = 1000
+    place_noise_m: float = 0.0
     preset: str = "tiny"
     variant: str = "meco"
     model_overrides: str = json.dumps(CPU_RECIPE)
@@ -166,6 +169,8 @@ class TrainConfig:
                      getattr(self, name))
         _require("weight_decay", math.isfinite(self.weight_decay) and self.weight_decay >= 0, "finite and >= 0",
                  self.weight_decay)
+        _require("place_noise_m", math.isfinite(self.place_noise_m) and self.place_noise_m >= 0, "finite and >= 0",
+                 self.place_noise_m)
         _require("ema_decay", 0.0 <= self.ema_decay < 1.0, "in [0, 1)", self.ema_decay)
         _require("holdout_episodes", 0.0 <= self.holdout_episodes < 1.0, "in [0, 1)", self.holdout_episodes)
         _require("time_budget_min", self.time_budget_min is None
@@ -183,7 +188,9 @@ class TrainConfig:
         return json.loads(self.model_overrides)
 
     def dataset_dir(self) -> str:
-        return self.dataset or f"data/{self.env}"
+        if self.dataset:
+            return self.dataset
+        return f"data/{self.env}-place{self.place_noise_m * 1000:g}mm" if self.place_noise_m else f"data/{self.env}"
 
     def out_dir(self) -> str:
         slug = self.variant.replace("+", "plus")

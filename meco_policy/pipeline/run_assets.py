@@ -40,8 +40,11 @@ def episode_dir(dataset_dir: Path) -> Path:
     return converted_folder(dataset_dir) if is_lerobot_dataset(dataset_dir) else Path(dataset_dir)
 
 
-def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, quiet: bool = False) -> Path:
+def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, quiet: bool = False,
+                   place_noise_m: float = 0.0) -> Path:
     """Collect `episodes` expert demonstrations of `env_id` into `dataset_dir` unless it has episodes.
+
+    `place_noise_m` is the expert's placement noise (recovery data) for a collection.
 
     A LeRobot v3 dataset (``meta/info.json``) is converted once into `episode_dir` instead.
     Returns the episode folder.
@@ -53,7 +56,8 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
     if not quiet:
         print(f"collecting {episodes} demonstrations of {env_id} into {dataset_dir}")
     workers = max(1, min(2, os.cpu_count() or 1))
-    collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(dataset_dir), seed=seed, workers=workers))
+    collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(dataset_dir), seed=seed, workers=workers,
+                          place_noise_m=place_noise_m))
     return Path(dataset_dir)
 
 

@@ -340,7 +340,7 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     dataset = run_assets.episode_dir(source)  # a LeRobot v3 dataset trains from its converted copy
     camera = PolicyConfig().camera
     if info.is_main:
-        run_assets.ensure_dataset(source, cfg.env, cfg.episodes, cfg.seed, quiet=quiet)
+        run_assets.ensure_dataset(source, cfg.env, cfg.episodes, cfg.seed, quiet=quiet, place_noise_m=cfg.place_noise_m)
         run_assets.check_teacher_input(dataset, model_cfg, camera)  # before the tokenizer is trained
         run_assets.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
@@ -392,6 +392,8 @@ def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
              "weight_decay", "warmup_steps", "holdout_episodes")
     changed = [f"{k}: checkpoint {saved.get(k)!r} vs now {getattr(cfg, k)!r}" for k in fixed
                if saved.get(k) != getattr(cfg, k)]
+    if saved.get("place_noise_m", 0.0) != cfg.place_noise_m:  # runs before the field was added collected with 0
+        changed.append(f"place_noise_m: checkpoint {saved.get('place_noise_m', 0.0)!r} vs now {cfg.place_noise_m!r}")
     if changed:
         raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))
 

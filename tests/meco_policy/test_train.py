@@ -117,6 +117,8 @@ def test_ema_checkpoints_deploy_the_average_and_resume_exactly(dataset, tmp_path
         assert torch.equal(raw[k], resumed.training_state["raw_model"][k]), k
     with pytest.raises(CheckpointMismatch, match="ema_decay"):
         train(small_train_config(dataset, killed, resume=True, model_overrides=overrides), quiet=True)
+    with pytest.raises(CheckpointMismatch, match="place_noise_m: checkpoint 0.0 vs now 0.004"):
+        train(cfg(killed, resume=True, place_noise_m=0.004), quiet=True)
 
     from meco_policy import load_policy
 
@@ -316,3 +318,19 @@ def test_kill_9_at_a_random_moment_then_resume_finishes_and_keeps_complete_check
     for name, digest in complete.items():  # nothing complete before the kill was lost or rewritten
         assert _tree_digest(tmp_path / "run" / "checkpoints" / name) == digest, name
     assert not list((tmp_path / "run" / "checkpoints").glob(".tmp-*"))
+
+
+def test_placement_noise_names_its_own_dataset_and_reaches_the_collector(tmp_path, monkeypatch):
+    from meco_policy.errors import ConfigError
+    from meco_policy.pipeline import run_assets
+    from meco_policy.pipeline.configuration_policy import TrainConfig
+
+    assert TrainConfig().dataset_dir() == "data/MecoStackCubes-v0"
+    assert TrainConfig(place_noise_m=0.004).dataset_dir() == "data/MecoStackCubes-v0-place4mm"
+    assert TrainConfig(place_noise_m=0.004, dataset="d").dataset_dir() == "d"
+    with pytest.raises(ConfigError, match="place_noise_m"):
+        TrainConfig(place_noise_m=-0.001)
+    seen = []
+    monkeypatch.setattr(run_assets, "collect", lambda cfg: seen.append(cfg))
+    run_assets.ensure_dataset(tmp_path / "new", "MecoStackCubes-v0", 3, 0, quiet=True, place_noise_m=0.004)
+    assert seen[0].place_noise_m == 0.004 and seen[0].episodes == 3
