@@ -1,7 +1,8 @@
 """Collect scripted-expert demonstrations into an HDF5 episode dataset.
 
     python -m meco_envs.collect --env MecoStackCubes-v0 --episodes 100 --out data/stack \
-        [--seed S] [--workers N] [--noise X] [--place-noise M] [--image-size 96] [--cameras front wrist] [--overwrite | --resume]
+        [--seed S] [--workers N] [--noise X] [--place-noise M] [--image-size 96] [--cameras front wrist]
+        [--overwrite | --resume]
 
 ``--episodes`` counts *saved* (successful) episodes. Attempt k uses reset seed
 ``seed + k``; failed attempts are dropped and more seeds are tried, up to
