@@ -1,12 +1,13 @@
 """Training-step cost of the tiny preset on CPU: ms per optimisation step and windows per second.
 
-    python benchmarks/bench_train_step.py [--threads 1] [--batch-size 32] [--repeats 12]
+    python benchmarks/bench_train_step.py [--threads 1] [--batch-size 32] [--repeats 12] [--action-windows 16]
 
 Each row builds a fresh model, runs `--repeats` full steps (forward, backward, AdamW) on a random batch and
 reports the median of all but the first two. The rows are the recipe's levers that change the per-step cost:
-the variant, the horizon (16 or 32 action tokens), extra action noise draws (`flow.action_samples`) and the
-patch size (tokens per frame). Ratios are against the first row of the same run; on a shared machine only the
-ratios are meaningful.
+the variant, the horizon (16 or 32 action tokens), extra action noise draws (`flow.action_samples`), the
+patch size (tokens per frame) and action-only windows beside the joint batch (`TrainConfig.action_windows`,
+`--action-windows N` adds those rows). Ratios are against the first row of the same run; on a shared machine
+only the ratios are meaningful.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from meco_policy.model.modeling_meco import TrainBatch, build_model  # noqa: E402
+from meco_policy.pipeline.configuration_policy import CPU_RECIPE  # noqa: E402
 
 H16 = {"slots.horizon": 16, "slots.keyframes": [4, 8, 16]}
 ROWS: list[tuple[str, str, dict]] = [
@@ -47,16 +49,19 @@ def random_batch(model: torch.nn.Module, batch_size: int) -> TrainBatch:
         instruction_ids=torch.randint(2, 100, (batch_size, 16)))
 
 
-def step_seconds(variant: str, overrides: dict, batch_size: int, repeats: int, fused: bool = True) -> float:
-    """Median seconds of one full training step (`fused`: the fused AdamW kernel training uses, else foreach)."""
+def step_seconds(variant: str, overrides: dict, batch_size: int, repeats: int, fused: bool = True,
+                 action_windows: int = 0) -> float:
+    """Median seconds of one full training step (`fused`: the fused AdamW kernel training uses, else foreach),
+    with `action_windows` action-only windows beside the `batch_size` joint ones (read edge off)."""
     torch.manual_seed(0)
     model = build_model("tiny", variant, **overrides)
-    batch = random_batch(model, batch_size)
+    batch = random_batch(model, batch_size + action_windows)
     optimizer = torch.optim.AdamW(model.parameters(), 1e-3, fused=fused, foreach=None if fused else True)
     times = []
     for step in range(repeats):
         t0 = time.perf_counter()
-        out = model(batch, step=step)
+        out = model(batch, step=step, read_edge=False, action_only=action_windows) if action_windows \
+            else model(batch, step=step)
         optimizer.zero_grad(set_to_none=True)
         out.loss.backward()
         optimizer.step()
@@ -71,6 +76,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=12)
     parser.add_argument("--optimizer", choices=("fused", "foreach"), default="fused",
                         help="AdamW implementation (training uses fused; foreach was the default before)")
+    parser.add_argument("--action-windows", type=int, default=0,
+                        help="also time the CPU recipe with this many action-only windows beside the batch")
     args = parser.parse_args()
     if args.repeats < 3:
         parser.error("--repeats: need at least 3 (the first two are warm-up)")
@@ -80,8 +87,14 @@ def main() -> None:
     print("| setup | ms / step | windows / s | x first row |")
     print("|---|---|---|---|")
     first = None
-    for label, variant, overrides in ROWS:
-        s = step_seconds(variant, overrides, args.batch_size, args.repeats, args.optimizer == "fused")
+    rows = [(label, variant, overrides, 0) for label, variant, overrides in ROWS]
+    if args.action_windows:
+        for variant in ("fastwam", "meco"):
+            rows += [(f"{variant}, CPU recipe", variant, CPU_RECIPE, 0),
+                     (f"{variant}, CPU recipe, + {args.action_windows} action-only windows", variant, CPU_RECIPE,
+                      args.action_windows)]
+    for label, variant, overrides, extra in rows:
+        s = step_seconds(variant, overrides, args.batch_size, args.repeats, args.optimizer == "fused", extra)
         first = first or s
         print(f"| {label} | {1000 * s:.0f} | {args.batch_size / s:.0f} | {s / first:.2f} |", flush=True)
 

@@ -26,6 +26,7 @@ from meco_policy.model.configuration_meco import MecoConfig
 from meco_policy.model.deployed import DeployedMecoWAM
 from meco_policy.model.flow_matching import FlowMatching, flow_matching_loss, noise_like
 from meco_policy.model.losses import RelationalDistillation, total_loss
+from meco_policy.model.mask import token_mask
 from meco_policy.model.network import NetworkInputs, NetworkOutputs, WAMNetwork
 from meco_policy.model.read_schedule import read_prob, sample_read_edge
 from meco_policy.model.slots import SlotLayout, action_segment_bounds
@@ -60,6 +61,13 @@ class TrainBatch:
     def batch_size(self) -> int:
         """B."""
         return self.video_latents.shape[0]
+
+    def split(self, n: int) -> tuple["TrainBatch", "TrainBatch"]:
+        """The first `n` windows and the rest, as two batches."""
+        parts = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        head = {k: None if v is None else v[:n] for k, v in parts.items()}
+        tail = {k: None if v is None else v[n:] for k, v in parts.items()}
+        return TrainBatch(**head), TrainBatch(**tail)
 
     def to(self, device: torch.device | str) -> "TrainBatch":
         """Copy of the batch on ``device``."""
@@ -128,6 +136,11 @@ class MecoWAM(nn.Module):
         self.network = WAMNetwork(config, include_geo=config.variant.geo_expert)
         self.flow = FlowMatching(config.flow)
         self.action_flow = FlowMatching(config.flow, shift=config.flow.action_shift_value)
+        lay = self.network.layout
+        f0, a0 = lay.slot("f0"), lay.slot("a0")
+        anchors = list(range(f0.start, f0.stop)) + [a0.start]
+        self.register_buffer("anchor_mask", token_mask(lay, read_edge=False)[anchors][:, anchors].contiguous(),
+                             persistent=False)  # [f0, a0], as the deployed prefill encodes them
         v, t = config.variant, config.transformer
         self.distill = None
         if v.geo_expert and (v.geo_loss or v.tem_loss):
@@ -152,7 +165,7 @@ class MecoWAM(nn.Module):
         return self.config.variant.read_edge and sample_read_edge(step, self.config.read, generator)
 
     def forward(self, batch: TrainBatch, step: int = 0, generator: torch.Generator | None = None,
-                read_edge: bool | None = None) -> MecoOutput:
+                read_edge: bool | None = None, action_only: int = 0) -> MecoOutput:
         """Training loss of one batch.
 
         Args:
@@ -160,11 +173,17 @@ class MecoWAM(nn.Module):
             step: Optimisation step s (drives the read schedule p(s)).
             generator: Source of r, eps and gamma_s (CPU or on the batch's device); None = global RNG.
             read_edge: Force gamma_s instead of sampling it (tests, analysis).
+            action_only: How many of the batch's last windows train only the action path (`_action_only_loss`);
+                the others go through the joint pass.
 
         Returns:
             :class:`MecoOutput` with the total loss and its components.
         """
         validate_batch(batch, self.config)
+        if not 0 <= action_only < batch.batch_size:
+            raise ShapeError(f"action_only: expected 0 <= action_only < batch size {batch.batch_size}, "
+                             f"got {action_only}")
+        batch, action_batch = batch.split(batch.batch_size - action_only) if action_only else (batch, None)
         gamma = self.read_edge_for_step(step, generator) if read_edge is None else bool(read_edge)
         r = self.flow.sample_times(batch.batch_size, batch.video_latents.device, generator)
         clean_video, clean_actions = batch.video_latents[:, 1:], batch.actions
@@ -188,6 +207,9 @@ class MecoWAM(nn.Module):
         if extra:
             extra_loss = self._extra_action_loss(clean_actions, out, gamma, extra, generator)
             l_action = (l_action + extra * extra_loss) / (1 + extra)
+        if action_batch is not None and not (gamma and self.network.include_geo):  # they carry no g0 to read
+            only = self._action_only_loss(action_batch, generator)
+            l_action = (batch.batch_size * l_action + action_only * only) / (batch.batch_size + action_only)
         parts = self._four_d_terms(batch, out, eps_geo)
         loss = total_loss(l_video, l_action, parts["loss_4d"], self.config.loss)
         if self.state_head is not None:
@@ -209,6 +231,26 @@ class MecoWAM(nn.Module):
         eps = noise_like(clean, generator)
         velocity = self.network.action_velocity_from_context(context, self.flow.interpolate(clean, eps, r), r,
                                                              out.language.repeat(extra, 1))
+        return flow_matching_loss(velocity, self.flow.target(clean, eps))
+
+    def action_only_velocity(self, batch: TrainBatch, noisy_actions: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        """Velocity (B, H, action_dim) of `noisy_actions` at time r (B,) through the deployed graph: f0 and a0
+        encoded self-only at time 0, then the chunk reads their keys and values (no future video or 4D tokens).
+        With the read edge off it equals the joint pass's action velocity for the same inputs."""
+        net = self.network
+        language = net.language(batch.instruction_ids)
+        cond = net.flow_condition(torch.zeros_like(r), language)
+        tokens = {"video": net.embed_video(batch.video_latents[:, :1], 0), "action": net.embed_state(batch.state)}
+        mods = {e: net.mot.modulation(e, cond, None) for e in tokens}
+        context = net.mot(tokens, mods, self.anchor_mask, return_kv=True).kv
+        return net.action_velocity_from_context(context, noisy_actions, r, language)
+
+    def _action_only_loss(self, batch: TrainBatch, generator: torch.Generator | None) -> torch.Tensor:
+        """Action flow-matching loss of windows trained through `action_only_velocity`."""
+        clean = batch.actions
+        r = self.action_flow.sample_times(batch.batch_size, clean.device, generator)
+        eps = noise_like(clean, generator)
+        velocity = self.action_only_velocity(batch, self.flow.interpolate(clean, eps, r), r)
         return flow_matching_loss(velocity, self.flow.target(clean, eps))
 
     def _four_d_terms(self, batch: TrainBatch, out: NetworkOutputs, eps_geo: torch.Tensor | None) -> dict:

@@ -101,6 +101,10 @@ class TrainConfig:
             16 took 26 min on one core), so the 45 minutes, not this cap, set the run's length there.
         batch_size: windows per step per process (the global batch is batch_size x world size). At a fixed
             time budget on CPU, 16 beat 32 (recipe rows p16 and p15: more, cheaper steps).
+        action_windows: windows per step per process, beyond `batch_size`, that train only the action path,
+            through the deployed graph (f0 and a0, then the chunk; `MecoWAM.action_only_velocity`). Each costs
+            a small share of a joint window, since it has no future video or 4D tokens. They are skipped on
+            steps where meco's g0 read edge is on. Not in the paper.
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
             tiny preset trains from scratch on CPU for a few thousand steps, where 1e-4 barely moves
             the loss, so the default is 1e-3 (a standard small-transformer rate).
@@ -139,6 +143,7 @@ class TrainConfig:
     model_overrides: str = json.dumps(CPU_RECIPE)
     steps: int = 40000
     batch_size: int = 16
+    action_windows: int = 0
     lr: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
@@ -162,7 +167,7 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes",
                      "tokenizer_batch_size"):
             _require(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
-        for name in ("eval_episodes", "warmup_steps", "num_threads", "tokenizer_steps"):
+        for name in ("eval_episodes", "warmup_steps", "num_threads", "tokenizer_steps", "action_windows"):
             _require(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
         for name in ("lr", "grad_clip"):  # nan and inf fail these comparisons or the isfinite
             _require(name, math.isfinite(getattr(self, name)) and getattr(self, name) > 0, "finite and > 0",

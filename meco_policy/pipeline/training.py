@@ -222,7 +222,7 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
                                                   s.assets.keyframe_offsets, s.assets.horizon, s.assets.objects),
                                    info.device)
             with _autocast(info.device):
-                loss, logs = model_step(s.wrapped, batch, schedule_step(step, cfg.steps, s.clock))
+                loss, logs = model_step(s.wrapped, batch, schedule_step(step, cfg.steps, s.clock), cfg.action_windows)
             s.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(s.model.parameters(), cfg.grad_clip)
@@ -381,9 +381,12 @@ def checkpoint_config(assets: TrainingAssets, cfg: TrainConfig, step: int) -> di
     }
 
 
-def model_step(model: torch.nn.Module, batch: TrainBatch, step: int) -> tuple[torch.Tensor, dict[str, float]]:
-    """One forward pass: the total loss and the scalars to log (loss components, read probability)."""
-    out = model(batch, step)
+def model_step(model: torch.nn.Module, batch: TrainBatch, step: int,
+               action_only: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
+    """One forward pass: the total loss and the scalars to log (loss components, read probability).
+
+    The batch's last `action_only` windows train only the action path."""
+    out = model(batch, step, action_only=action_only) if action_only else model(batch, step)
     return out.loss, {k: float(v) for k, v in out.components.items()}
 
 
@@ -392,8 +395,9 @@ def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
              "weight_decay", "warmup_steps", "holdout_episodes")
     changed = [f"{k}: checkpoint {saved.get(k)!r} vs now {getattr(cfg, k)!r}" for k in fixed
                if saved.get(k) != getattr(cfg, k)]
-    if saved.get("place_noise_m", 0.0) != cfg.place_noise_m:  # runs before the field was added collected with 0
-        changed.append(f"place_noise_m: checkpoint {saved.get('place_noise_m', 0.0)!r} vs now {cfg.place_noise_m!r}")
+    for k, before in (("place_noise_m", 0.0), ("action_windows", 0)):  # fields added later: older runs had `before`
+        if saved.get(k, before) != getattr(cfg, k):
+            changed.append(f"{k}: checkpoint {saved.get(k, before)!r} vs now {getattr(cfg, k)!r}")
     if changed:
         raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))
 
@@ -419,7 +423,8 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
     clock = BudgetClock()
     optimizer, scheduler = build_optimizer(model, cfg, clock)
     train_index = window_index(assets.cache, assets.train_episodes)
-    sampler = ShardedSampler(len(train_index), cfg.batch_size, cfg.seed, info.rank, info.world_size)
+    sampler = ShardedSampler(len(train_index), cfg.batch_size + cfg.action_windows, cfg.seed, info.rank,
+                             info.world_size)
     seed_process(cfg.seed, info.rank)
     start_step, elapsed = 0, 0.0
     ema = None

@@ -1,5 +1,6 @@
 """MECo-WAM by behaviour: the mask proven by perturbation, deploy-graph equality, parameter counts, overfitting."""
 
+import dataclasses
 import time
 
 import pytest
@@ -167,6 +168,42 @@ def test_extra_action_draws_see_what_the_joint_pass_sees(meco, read_edge):
     torch.testing.assert_close(again, joint.action_velocity, rtol=1e-5, atol=1e-5)
     g0 = meco.layout.slot("g0")
     assert context[0][0].shape[2] == meco.config.tokens_per_frame + 1 + (g0.num_tokens if read_edge else 0)
+
+
+def test_action_only_windows_run_the_joint_pass_action_path(meco):
+    # With the read edge off, the action-only path (f0 and a0 alone, then the chunk) gives the joint pass's
+    # action velocity for the same window, noisy actions and r: the windows train the graph that is deployed.
+    x = _inputs(meco)
+    batch = TrainBatch(video_latents=x.video, geometry_tokens=x.geometry, geometry_valid=None, state=x.state,
+                       actions=x.actions, instruction_ids=x.instruction_ids)
+    with torch.no_grad():
+        joint = meco.network.denoise(x, False)
+        only = meco.action_only_velocity(batch, x.actions, x.r)
+        perturbed = x.video.clone()
+        perturbed[:, 1:] += 1.0  # future video: the action-only path never reads it
+        same = meco.action_only_velocity(dataclasses.replace(batch, video_latents=perturbed), x.actions, x.r)
+        perturbed[:, :1] += 1.0  # f0: it does
+        moved = meco.action_only_velocity(dataclasses.replace(batch, video_latents=perturbed), x.actions, x.r)
+    torch.testing.assert_close(only, joint.action_velocity, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(same, only)
+    assert not torch.allclose(moved, only, atol=1e-4)
+
+
+def test_action_only_windows_join_the_action_loss_and_leave_the_joint_terms():
+    torch.manual_seed(0)
+    model = build_model("tiny", "fastwam")
+    joint, extra = _batch(model.config, batch=2, seed=0), _batch(model.config, batch=3, seed=1)
+    both = TrainBatch(**{f.name: None if getattr(joint, f.name) is None
+                         else torch.cat([getattr(joint, f.name), getattr(extra, f.name)])
+                         for f in dataclasses.fields(TrainBatch)})
+    plain = model(joint, generator=torch.Generator().manual_seed(7))
+    mixed = model(both, generator=torch.Generator().manual_seed(7), action_only=3)
+    # Same generator: the joint pass draws the same r and noise first, so the video loss is that of `joint`.
+    torch.testing.assert_close(mixed.components["loss_video"], plain.components["loss_video"])
+    assert not torch.allclose(mixed.components["loss_action"], plain.components["loss_action"])
+    for bad in (-1, 5):
+        with pytest.raises(ShapeError, match="action_only"):
+            model(both, action_only=bad)
 
 
 def test_action_samples_add_draws_to_the_action_loss_only():

@@ -334,3 +334,21 @@ def test_placement_noise_names_its_own_dataset_and_reaches_the_collector(tmp_pat
     monkeypatch.setattr(run_assets, "collect", lambda cfg: seen.append(cfg))
     run_assets.ensure_dataset(tmp_path / "new", "MecoStackCubes-v0", 3, 0, quiet=True, place_noise_m=0.004)
     assert seen[0].place_noise_m == 0.004 and seen[0].episodes == 3
+
+
+def test_action_windows_widen_the_batch_and_only_the_action_loss(dataset, tmp_path, monkeypatch):
+    from meco_policy.model.modeling_meco import MecoWAM
+
+    seen = []
+    forward = MecoWAM.forward
+
+    def spy(self, batch, step=0, generator=None, read_edge=None, action_only=0):
+        seen.append((batch.batch_size, action_only))
+        return forward(self, batch, step, generator, read_edge, action_only)
+
+    monkeypatch.setattr(MecoWAM, "forward", spy)
+    run = train(small_train_config(dataset, tmp_path / "a", variant="fastwam", action_windows=3, steps=4), quiet=True)
+    assert seen and all(s == (4 + 3, 3) for s in seen)  # batch_size joint windows plus 3 action-only ones
+    assert load_checkpoint(run.checkpoint) is not None
+    with pytest.raises(CheckpointMismatch, match="action_windows: checkpoint 3 vs now 0"):
+        train(small_train_config(dataset, tmp_path / "a", variant="fastwam", steps=6, resume=True), quiet=True)
