@@ -19,6 +19,7 @@ into the executed action by adding Gaussian joint-target noise of std
 ``0.01 * noise`` rad in the free-space phases (approach, lift, transport,
 retreat; the contact phases stay precise). The expert's own command follows
 the clean trajectory, so after a perturbation its label pulls the arm back.
+
 Placement noise (`place_noise_m` >= 0, 0 = off) is recovery data for the
 place: when a `lower` phase starts, one tcp xy offset is drawn (Gaussian,
 std `place_noise_m` per axis) and the executed action follows the clean tcp
@@ -27,6 +28,7 @@ stays the clean command, which points back at the true target, and a cube
 let go off its support fails the move's check, so the expert grasps it again:
 the demonstrations then show corrections while lowering and re-grasps of a
 misplaced cube, the states a learner's own placement error leads to.
+
 Random draws come from the env's ``np_random``.
 
 Plans follow from the instruction and the image (see `meco_envs.tasks`): the
