@@ -8,6 +8,7 @@ and writes it into the README.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
@@ -15,7 +16,7 @@ from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
-from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig
+from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig, TrainConfig
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
@@ -227,9 +228,12 @@ def learnability_table(docs: Sequence[dict]) -> str:
 
 
 def _recipe_changes(base: dict, cfg: dict) -> str:
-    """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked."""
+    """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked. A `TrainConfig` field
+    missing from a run's config (the run predates it) counts as its default."""
+    later = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
     def flat(c: dict) -> dict:
-        out = {k: v for k, v in c.items() if k not in _NOT_RECIPE and k != "model_overrides"}
+        out = {k: v for k, v in (later | c).items() if k not in _NOT_RECIPE and k != "model_overrides"}
         out.update(json.loads(c.get("model_overrides") or "{}"))
         return out
     a, b = flat(base), flat(cfg)

@@ -78,6 +78,20 @@ def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
     assert "ensemble_decay=0.05" in rows[2] and "lr=0.0003" in rows[2] and "loss.state" not in rows[2]
 
 
+def test_recipe_table_reads_a_field_a_run_predates_as_its_default(tmp_path):
+    from meco_policy.pipeline.report_tables import recipe_table
+
+    old = _fake_run(tmp_path, "old", {}, sr=2)  # its train_config.json has no place_noise_m / action_windows
+    new = _fake_run(tmp_path, "new", {}, sr=2)
+    cfg = json.loads((new / "train_config.json").read_text())
+    (new / "train_config.json").write_text(json.dumps({**cfg, "place_noise_m": 0.0, "action_windows": 0}))
+    moved = _fake_run(tmp_path, "moved", {}, sr=2)
+    (moved / "train_config.json").write_text(json.dumps({**cfg, "out": str(moved), "action_windows": 8}))
+    rows = recipe_table([old, new, moved]).splitlines()[2:]
+    assert rows[1].startswith("| new | baseline |")
+    assert "action_windows=8" in rows[2] and "place_noise_m" not in rows[2]
+
+
 def test_recipe_settings_prefer_the_policys_effective_config():
     from meco_policy.pipeline.report_tables import eval_recipe
 
