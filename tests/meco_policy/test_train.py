@@ -163,8 +163,8 @@ def test_a_non_finite_loss_ends_the_run_naming_the_step_and_keeps_the_last_good_
 
     real = train_mod.model_step
 
-    def diverges_at_step_6(model, batch, step):
-        loss, logs = real(model, batch, step)
+    def diverges_at_step_6(model, batch, step, action_only=0):
+        loss, logs = real(model, batch, step, action_only)
         return (loss * float("nan") if step == 5 else loss), logs
 
     monkeypatch.setattr(train_mod, "model_step", diverges_at_step_6)
