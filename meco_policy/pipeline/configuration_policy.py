@@ -102,9 +102,10 @@ class TrainConfig:
         batch_size: windows per step per process (the global batch is batch_size x world size). At a fixed
             time budget on CPU, 16 beat 32 (recipe rows p16 and p15: more, cheaper steps).
         action_windows: windows per step per process, beyond `batch_size`, that train only the action path,
-            through the deployed graph (f0 and a0, then the chunk; `MecoWAM.action_only_velocity`). Each costs
-            a small share of a joint window, since it has no future video or 4D tokens. They are skipped on
-            steps where meco's g0 read edge is on. Not in the paper.
+            through the deployed graph (f0 and a0, then the chunk; `MecoWAM.action_only_velocity`). With no
+            future video or 4D tokens, each costs roughly half a joint window at `CPU_RECIPE`'s 4 tokens a frame
+            (`benchmarks/bench_train_step.py --action-windows`). They are skipped on steps where meco's g0 read
+            edge is on. Not in the paper; not yet measured in closed loop.
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
             tiny preset trains from scratch on CPU for a few thousand steps, where 1e-4 barely moves
             the loss, so the default is 1e-3 (a standard small-transformer rate).
