@@ -101,12 +101,8 @@ class CollectConfig:
         _require_int("seed", self.seed, 0)
         _require_int("workers", self.workers, 1)
         _require_int("image_size", self.image_size, 1)
-        if isinstance(self.noise, bool) or not isinstance(self.noise, (int, float)) \
-                or not math.isfinite(self.noise) or self.noise < 0:
-            raise CollectError(f"noise must be a finite number >= 0, got {self.noise!r}")
-        if isinstance(self.place_noise_m, bool) or not isinstance(self.place_noise_m, (int, float)) \
-                or not math.isfinite(self.place_noise_m) or self.place_noise_m < 0:
-            raise CollectError(f"place_noise_m must be a finite number >= 0, got {self.place_noise_m!r}")
+        _require_nonnegative("noise", self.noise)
+        _require_nonnegative("place_noise_m", self.place_noise_m)
         if not isinstance(self.cameras, tuple) or not self.cameras \
                 or not all(isinstance(c, str) for c in self.cameras) or len(set(self.cameras)) != len(self.cameras):
             raise CollectError(f"cameras must be a non-empty tuple of distinct names, got {self.cameras!r}")
@@ -122,6 +118,11 @@ class CollectConfig:
     def attempt_budget(self, missing: int) -> int:
         """Largest number of attempts the run may make when `missing` episodes are still to be saved."""
         return self.max_attempts if self.max_attempts is not None else 2 * missing + 10
+
+
+def _require_nonnegative(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise CollectError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 def _require_int(name: str, value: object, minimum: int) -> None:
