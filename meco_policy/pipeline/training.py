@@ -392,12 +392,10 @@ def model_step(model: torch.nn.Module, batch: TrainBatch, step: int,
 
 def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
     fixed = ("preset", "variant", "model_overrides", "batch_size", "seed", "dataset", "env", "lr", "ema_decay",
-             "weight_decay", "warmup_steps", "holdout_episodes")
-    changed = [f"{k}: checkpoint {saved.get(k)!r} vs now {getattr(cfg, k)!r}" for k in fixed
-               if saved.get(k) != getattr(cfg, k)]
-    for k, before in (("place_noise_m", 0.0), ("action_windows", 0)):  # fields added later: older runs had `before`
-        if saved.get(k, before) != getattr(cfg, k):
-            changed.append(f"{k}: checkpoint {saved.get(k, before)!r} vs now {getattr(cfg, k)!r}")
+             "weight_decay", "warmup_steps", "holdout_episodes", "place_noise_m", "action_windows")
+    # a run that predates a field trained with its default
+    saved = {f.name: f.default for f in dataclasses.fields(TrainConfig)} | saved
+    changed = [f"{k}: checkpoint {saved[k]!r} vs now {getattr(cfg, k)!r}" for k in fixed if saved[k] != getattr(cfg, k)]
     if changed:
         raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))
 
