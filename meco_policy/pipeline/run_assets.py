@@ -9,6 +9,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -123,7 +124,8 @@ class LocaliserJob:
     """The dataset's localiser, trained in a second process while the WAM trains (or already there).
 
     `wait()` joins it and returns the folder. The child runs on one torch thread, so on a 2-core machine the
-    WAM keeps the other core.
+    WAM keeps the other core. Runs on one dataset and seed share one training: the first claims a lock file
+    beside the folder, and the others wait for its weights instead of training a copy on the same cores.
 
     Args:
         dataset_dir, model_cfg, camera, seed: as for `ensure_localiser`.
@@ -131,19 +133,29 @@ class LocaliserJob:
 
     def __init__(self, dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int) -> None:
         self.folder = localiser_dir(dataset_dir, model_cfg, seed)
+        self._args = (str(dataset_dir), model_cfg.to_dict(), camera, seed)
         self._process = None
-        if not (self.folder / LOCALISER_FILE).is_file():
+        self._lock = self.folder.with_name(self.folder.name + ".lock")
+        self.trained_by: int | None = None  # pid of another run's localiser process this job waits for
+        if (self.folder / LOCALISER_FILE).is_file():
+            return
+        self.trained_by = _claim_lock(self._lock)
+        if self.trained_by is None:
             ctx = multiprocessing.get_context("spawn")  # no fork of a process holding torch threads
-            self._process = ctx.Process(target=_localiser_worker, name="meco-localiser",
-                                        args=(str(dataset_dir), model_cfg.to_dict(), camera, seed), daemon=True)
+            self._process = ctx.Process(target=_localiser_worker, name="meco-localiser", args=self._args,
+                                        daemon=True)
             self._process.start()
+            self._lock.write_text(str(self._process.pid))  # waiters watch the process that does the work
 
     @property
     def running(self) -> bool:
+        """Whether this job's own training process is alive (another run's is not counted)."""
         return self._process is not None and self._process.is_alive()
 
-    def wait(self) -> Path:
-        """Join the training process; the localiser's folder.
+    def wait(self, poll_s: float = 5.0) -> Path:
+        """Join the training process (or wait for the run that trains it); the localiser's folder.
+
+        When the other run's process ends without weights, this one trains the localiser in the foreground.
 
         Raises:
             CacheError: the process failed (its traceback is on stderr above) or left no weights.
@@ -151,9 +163,19 @@ class LocaliserJob:
         if self._process is not None:
             self._process.join()
             code, self._process = self._process.exitcode, None
+            self._release()
             if code != 0:
                 raise CacheError(f"localiser training failed (exit code {code}); its error is printed above. "
                                  f"Train it alone with localiser.train_beside_wam false to see it in the foreground")
+        elif self.trained_by is not None:
+            while not (self.folder / LOCALISER_FILE).is_file() and _pid_alive(self.trained_by):
+                time.sleep(poll_s)
+            if not (self.folder / LOCALISER_FILE).is_file():
+                print(f"localiser: the process training it (pid {self.trained_by}) ended without weights; "
+                      "training it here")
+                dataset_dir, model_dict, camera, seed = self._args
+                ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed)
+            self.trained_by = None
         if not (self.folder / LOCALISER_FILE).is_file():
             raise CacheError(f"{self.folder}: localiser training ended without writing {LOCALISER_FILE}")
         return self.folder
@@ -163,7 +185,44 @@ class LocaliserJob:
         if self._process is not None and self._process.is_alive():
             self._process.terminate()
             self._process.join()
+        if self._process is not None:
+            self._release()
         self._process = None
+        self.trained_by = None
+
+    def _release(self) -> None:
+        self._lock.unlink(missing_ok=True)
+
+
+def _claim_lock(lock: Path) -> int | None:
+    """Take `lock` for this process (None), or the pid of the live process that holds it."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                owner = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                owner = 0
+            if owner and _pid_alive(owner):
+                return owner
+            lock.unlink(missing_ok=True)  # stale: its owner died without releasing it
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return None
+    raise CacheError(f"{lock}: could not claim the localiser lock (another run keeps replacing it)")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # alive, owned by another user
+    return True
 
 
 def _localiser_worker(dataset_dir: str, model_dict: dict, camera: str, seed: int) -> None:
@@ -189,7 +248,10 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
     folder = localiser_dir(dataset_dir, model_cfg, seed)
     if (folder / LOCALISER_FILE).is_file():
         return folder
-    train_files, held_files = split_paths(list_episodes(dataset_dir), seed)
+    episodes = list_episodes(dataset_dir)
+    if not episodes:
+        raise CacheError(f"{dataset_dir}: no episodes to train the localiser on")
+    train_files, held_files = split_paths(episodes, seed)
     stride = model_cfg.localiser.frame_stride
     try:
         train = load_localiser_frames(train_files, camera, stride)

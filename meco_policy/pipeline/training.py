@@ -285,6 +285,8 @@ def _finish_localiser(job: run_assets.LocaliserJob, interrupted: bool, quiet: bo
         return
     if job.running and not quiet:
         print("waiting for the localiser, training beside the WAM, to finish its budget")
+    elif job.trained_by is not None and not quiet:
+        print(f"waiting for the localiser another run is training (pid {job.trained_by})")
     folder = job.wait()
     log = json.loads((folder / LOCALISER_LOG_FILE).read_text())
     if not quiet and log.get("held_out_mm"):

@@ -155,3 +155,73 @@ def test_the_wam_takes_the_localisers_core_back_when_it_is_done():
         assert session.threads_after_localiser is None and not reclaim_localiser_core(session)
     finally:
         torch.set_num_threads(before)
+
+
+def _lock_case(tmp_path):
+    from meco_policy.pipeline.run_assets import localiser_dir
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cfg = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, "localiser.train_minutes": 0.01})
+    folder = localiser_dir(empty, cfg, 0)
+    return empty, cfg, folder, folder.with_name(folder.name + ".lock")
+
+
+def test_a_second_run_waits_for_the_localiser_another_run_trains(tmp_path):
+    import subprocess
+    import sys
+
+    from meco_policy.model.localiser import WEIGHTS_FILE as LOCALISER_FILE
+    from meco_policy.pipeline.run_assets import LocaliserJob
+
+    empty, cfg, folder, lock = _lock_case(tmp_path)
+    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        lock.parent.mkdir(parents=True)
+        lock.write_text(str(owner.pid))
+        job = LocaliserJob(empty, cfg, "front", seed=0)
+        assert job.trained_by == owner.pid and not job.running  # no second training process
+        folder.mkdir()
+        (folder / LOCALISER_FILE).write_bytes(b"weights")  # the other run finishes
+        assert job.wait(poll_s=0.01) == folder
+        assert lock.read_text() == str(owner.pid)  # the owner's lock is the owner's to release
+    finally:
+        owner.kill()
+        owner.wait()
+
+
+def test_a_stale_localiser_lock_is_taken_over_and_released(tmp_path):
+    import subprocess
+    import sys
+
+    from meco_policy.pipeline.frame_cache import CacheError
+    from meco_policy.pipeline.run_assets import LocaliserJob
+
+    empty, cfg, folder, lock = _lock_case(tmp_path)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock.parent.mkdir(parents=True)
+    lock.write_text(str(dead.pid))
+    job = LocaliserJob(empty, cfg, "front", seed=0)
+    assert job.trained_by is None and job._process is not None  # it trains the localiser itself
+    with pytest.raises(CacheError, match="localiser training failed"):
+        job.wait()  # no episodes: the child raises
+    assert not lock.exists()
+
+
+def test_when_the_other_runs_localiser_dies_the_waiter_trains_it(tmp_path):
+    import subprocess
+    import sys
+
+    from meco_policy.pipeline.frame_cache import CacheError
+    from meco_policy.pipeline.run_assets import LocaliserJob
+
+    empty, cfg, folder, lock = _lock_case(tmp_path)
+    owner = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.5)"])
+    lock.parent.mkdir(parents=True)
+    lock.write_text(str(owner.pid))
+    job = LocaliserJob(empty, cfg, "front", seed=0)
+    assert job.trained_by == owner.pid
+    owner.wait()
+    with pytest.raises(CacheError, match="no episodes"):  # trained here, in the foreground
+        job.wait(poll_s=0.01)
