@@ -7,8 +7,8 @@
    and its cube localiser side by side (one core each) for a short wall-clock budget,
 3. evaluate the policy in closed loop (SR/PR/CR/CT, mp4 rollouts),
 4. write a report folder: report.md with the tables, the loss curve and the videos,
-5. drive the simulated arm through the CAN driver stack with `drivers.run_arm --can sim` when that
-   module exists (skipped with a message otherwise).
+5. drive the simulated arm through the CAN driver stack with `drivers.run_arm --can sim` on a few held-out
+   layouts (seeds after the evaluation's), when that module exists (skipped with a message otherwise).
 
 The demo's budget is far below the results runs of the README, so its success rate is not the
 method's: it shows that every stage runs and connects.
@@ -31,25 +31,37 @@ from meco_policy.pipeline.report_tables import build_report
 from meco_policy.pipeline.training import train
 
 
-def _run_arm(run_dir: Path, out: Path, timeout_s: float) -> str:
-    """Run `python -m drivers.run_arm --can sim --policy RUN`; returns a one-line outcome."""
+def _run_arm(run_dir: Path, out: Path, timeout_s: float, episodes: int, seed: int) -> str:
+    """Run `python -m drivers.run_arm --can sim --policy RUN` for `episodes` held-out layouts; a one-line outcome."""
     if importlib.util.find_spec("drivers.run_arm") is None:
         return "skipped: drivers.run_arm does not exist yet"
+    results = out / "run_arm.json"
+    results.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "drivers.run_arm", "--can", "sim", "--policy", str(run_dir), "--task", "stack",
-           "--max-seconds", "20"]
+           "--max-seconds", "20", "--episodes", str(episodes), "--seed", str(seed), "--results-json", str(results)]
     log = out / "run_arm.log"
     try:
         with open(log, "w") as f:
             proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return f"stopped after {timeout_s:.0f} s (log: {log})"
-    ends = [line.strip() for line in log.read_text().splitlines() if line.startswith("end:")]
-    outcome = ends[-1] if ends else "no episode summary"
-    return f"exit code {proc.returncode}, {outcome} (log: {log})"
+    return arm_outcome(proc.returncode, results, log, seed)
+
+
+def arm_outcome(code: int, results: Path, log: Path, seed: int) -> str:
+    """One line on a `run_arm` stage: episodes that succeeded, on which seeds, and how each ended."""
+    if not results.is_file():
+        return f"exit code {code}, no results written (log: {log})"
+    eps = json.loads(results.read_text())["episodes"]
+    won = [seed + i for i, e in enumerate(eps) if e.get("success")]
+    ends = ", ".join(sorted({str(e.get("end", "?")) for e in eps}))
+    head = f"{len(won)} of {len(eps)} episodes succeeded (held-out seeds {seed}..{seed + len(eps) - 1}"
+    head += f"; success on {', '.join(map(str, won))})" if won else ")"
+    return f"{head}, exit code {code}, episodes ended by: {ends} (log: {log})"
 
 
 def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int, steps: int,
-             arm_timeout_s: float) -> Path:
+             arm_timeout_s: float, arm_episodes: int = 3) -> Path:
     """Run the demo pipeline; returns the report file."""
     out.mkdir(parents=True, exist_ok=True)
     run_dir = out / "run"
@@ -61,7 +73,8 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
     result = train(cfg)
     results = evaluate(EvalConfig(ckpt=str(run_dir), env=cfg.env, episodes=eval_episodes, workers=2,
                                   videos=2, label="MECo-WAM tiny (demo)", ensemble_decay=ENSEMBLE_DECAY))
-    arm = _run_arm(run_dir, out, arm_timeout_s)
+    # The arm's layouts follow the evaluation's, so both are held out from the data and from each other.
+    arm = _run_arm(run_dir, out, arm_timeout_s, arm_episodes, EvalConfig.seed + eval_episodes)
     report = build_report([run_dir])
     media = sorted((run_dir / "eval" / cfg.env).glob("*.mp4"))
     shutil.copyfile(run_dir / "loss_curve.png", out / "loss_curve.png")
@@ -106,10 +119,14 @@ def main(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--steps", type=int, default=TrainConfig.steps,
                         help="step cap; the LR anneals over the training budget when that ends first")
     parser.add_argument("--eval-episodes", type=int, default=10, help="closed-loop evaluation episodes")
-    parser.add_argument("--arm-timeout-s", type=float, default=120.0, help="cap on the drivers.run_arm stage")
+    parser.add_argument("--arm-episodes", type=int, default=3,
+                        help="drivers.run_arm --can sim episodes (20 s each) on held-out layouts")
+    parser.add_argument("--arm-timeout-s", type=float, default=300.0, help="cap on the drivers.run_arm stage")
     args = parser.parse_args(argv)
+    if args.arm_episodes < 1:
+        parser.error(f"argument --arm-episodes: expected >= 1, got {args.arm_episodes}")
     return run_demo(Path(args.out), args.episodes, args.train_minutes, args.eval_episodes, args.steps,
-                    args.arm_timeout_s)
+                    args.arm_timeout_s, args.arm_episodes)
 
 
 if __name__ == "__main__":

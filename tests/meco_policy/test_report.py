@@ -112,6 +112,22 @@ def test_demo_verdict_names_the_closest_command_when_short():
     assert "measured SR 0.0% over 6 episodes" in short and "`python -m meco_policy.train` with its defaults" in short
 
 
+def test_demo_arm_outcome_counts_successes_on_their_seeds(tmp_path):
+    from meco_policy.demo import arm_outcome
+
+    results = tmp_path / "run_arm.json"
+    log = tmp_path / "run_arm.log"
+    assert "no results written" in arm_outcome(2, results, log, 100010)
+    eps = [{"success": False, "end": "max-seconds"}, {"success": True, "end": "task success"},
+           {"success": False, "end": "max-seconds"}]
+    results.write_text(json.dumps({"episodes": eps}))
+    line = arm_outcome(0, results, log, 100010)
+    assert line.startswith("1 of 3 episodes succeeded (held-out seeds 100010..100012; success on 100011)")
+    assert "max-seconds, task success" in line and "exit code 0" in line
+    results.write_text(json.dumps({"episodes": eps[:1]}))
+    assert arm_outcome(0, results, log, 7).startswith("0 of 1 episodes succeeded (held-out seeds 7..7)")
+
+
 def test_ladder_orders_expert_privileged_fastwam_meco_and_keeps_only_the_clean_1000_demo_mlp(tmp_path):
     from meco_policy.pipeline.report_tables import ladder_table
 
