@@ -29,9 +29,21 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from meco_policy.pipeline.confidence import mean_ci95  # noqa: E402
+from meco_policy.pipeline.report_tables import recipe_changes  # noqa: E402
 from meco_policy.report import replace_block  # noqa: E402
 
 MARKS = ("<!-- meco-targets:start -->", "<!-- meco-targets:end -->")
+# What a row is keyed by already, or what changes the run's speed but not its recipe.
+_NOT_A_RECIPE = frozenset({"env", "variant", "seed", "num_threads", "dataset"})
+
+
+def recipe_label(row: dict) -> str:
+    """How a row's run differs from today's `TrainConfig` defaults: "defaults", the changed fields, or
+    "not recorded" for a row stored before rows kept their run's config."""
+    if "train" not in row:
+        return "not recorded"
+    change = recipe_changes({}, row["train"], ignore=_NOT_A_RECIPE)
+    return "defaults" if change == "baseline" else change
 
 
 def run_one(env: str, variant: str, seed: int, out: Path, extra: list[str]) -> dict:
@@ -52,6 +64,9 @@ def run_row(env: str, variant: str, seed: int, run_dir: Path, wall_min: float, e
     res_path = run_dir / "eval" / env / "results.json"
     row = {"env": env, "variant": variant, "seed": seed, "run": str(run_dir), "wall_min": wall_min,
            "exit_code": exit_code}
+    cfg_path = run_dir / "train_config.json"
+    if cfg_path.is_file():  # the recipe it ran, so a later change of the defaults does not relabel it
+        row["train"] = json.loads(cfg_path.read_text())
     if res_path.is_file():
         res = json.loads(res_path.read_text())
         row.update(success_rate=res["success_rate"]["mean"], progress_rate=res["progress_rate"]["mean"],
@@ -69,23 +84,27 @@ def ladder_rows(learnability: list[dict], env: str) -> list[str]:
                             ("privileged-1000", "privileged MLP on the cube poses, 1000 demos")):
             if name in doc["rows"]:
                 r = doc["rows"][name]
-                lines.append(f"| {env} | {label} | 1 | {r['success_rate']:.0f} | {r['success_rate']:.1f} | "
+                lines.append(f"| {env} | {label} | -- | 1 | {r['success_rate']:.0f} | {r['success_rate']:.1f} | "
                              f"{r['progress_rate']:.1f} | -- |")
     return lines
 
 
 def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> str:
-    """Markdown: one line per (env, variant) with per-seed SR, mean ± CI, wall time; then meco - fastwam.
+    """Markdown: one line per (env, variant, recipe) with per-seed SR, mean ± CI, wall time; then meco - fastwam
+    per env and recipe. A recipe is how the runs differ from today's training defaults, so runs made before a
+    default changed are never pooled with runs made after.
 
     With `learnability` documents, each env id's expert and privileged rows come first (the ladder)."""
-    lines = ["| env id | policy | seeds | SR % per seed | SR % mean ± 95 % CI | PR % mean | wall min per run |",
-             "|---|---|---|---|---|---|---|"]
-    groups: dict[tuple[str, str], list[dict]] = {}
+    lines = ["| env id | policy | recipe vs today's defaults | seeds | SR % per seed | SR % mean ± 95 % CI | "
+             "PR % mean | wall min per run |",
+             "|---|---|---|---|---|---|---|---|"]
+    groups: dict[tuple[str, str, str], list[dict]] = {}
     for r in rows:
         if "success_rate" in r:
-            groups.setdefault((r["env"], r["variant"]), []).append(r)
+            groups.setdefault((r["env"], r["variant"], recipe_label(r)), []).append(r)
     shown: set[str] = set()
-    for (env, variant), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1] != "fastwam")):
+    order = sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][2] != "defaults", kv[0][2], kv[0][1] != "fastwam"))
+    for (env, variant, recipe), rs in order:
         if env not in shown:
             lines += ladder_rows(learnability or [], env)
             shown.add(env)
@@ -95,16 +114,17 @@ def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> s
         walls = ", ".join(f"{r['wall_min']:.0f}" for r in rs)
         per_seed = ", ".join(f"{r['success_rate']:.0f}" for r in rs)
         spread = f"{sr:.1f} ± {ci:.1f}" if len(rs) > 1 else f"{sr:.1f} (one seed: no interval)"
-        lines.append(f"| {env} | {variant} | {len(rs)} | {per_seed} | {spread} | {pr:.1f} | {walls} |")
+        lines.append(f"| {env} | {variant} | {recipe} | {len(rs)} | {per_seed} | {spread} | {pr:.1f} | {walls} |")
     diffs = []
-    for env in sorted({e for e, _ in groups}):
-        meco = {r["seed"]: r["success_rate"] for r in groups.get((env, "meco"), [])}
-        fast = {r["seed"]: r["success_rate"] for r in groups.get((env, "fastwam"), [])}
+    for env, recipe in sorted({(e, rc) for e, _, rc in groups}, key=lambda k: (k[0], k[1] != "defaults", k[1])):
+        meco = {r["seed"]: r["success_rate"] for r in groups.get((env, "meco", recipe), [])}
+        fast = {r["seed"]: r["success_rate"] for r in groups.get((env, "fastwam", recipe), [])}
         paired = [meco[s] - fast[s] for s in sorted(set(meco) & set(fast))]
         if paired:
             d, ci = mean_ci95(paired)
             spread = f"{d:+.1f} ± {ci:.1f}" if len(paired) > 1 else f"{d:+.1f} (no interval)"
-            diffs.append(f"- {env}: meco - fastwam = {spread} SR points over {len(paired)} paired seeds")
+            diffs.append(f"- {env}, recipe {recipe}: meco - fastwam = {spread} SR points over {len(paired)} "
+                         "paired seeds")
     return "\n".join(lines + ([""] + diffs if diffs else []))
 
 
@@ -147,7 +167,9 @@ def main() -> None:
     out = Path(args.out)
     results_path = out / "targets.json"
     doc = json.loads(results_path.read_text()) if results_path.is_file() else {"rows": []}
-    done = {(r["env"], r["variant"], r["seed"]) for r in doc["rows"] if "success_rate" in r}
+    # Done means a result with today's defaults; a grid with --extra-args runs every configuration.
+    done = set() if args.extra_args else {(r["env"], r["variant"], r["seed"]) for r in doc["rows"]
+                                          if "success_rate" in r and recipe_label(r) == "defaults"}
     for env in args.envs:
         for seed in args.seeds:
             for variant in args.variants:
@@ -157,13 +179,18 @@ def main() -> None:
                 print(targets_table(doc["rows"]), flush=True)
 
 
+def _row_key(row: dict) -> tuple[str, str, int, str]:
+    return row["env"], row["variant"], row["seed"], recipe_label(row)
+
+
 def _store(out: Path, row: dict) -> dict:
-    """Put `row` into OUT/targets.json in place of any row of the same (env, variant, seed); the document."""
+    """Put `row` into OUT/targets.json in place of any row of the same (env, variant, seed, recipe); the
+    document."""
     out.mkdir(parents=True, exist_ok=True)
     results_path = out / "targets.json"
     doc = json.loads(results_path.read_text()) if results_path.is_file() else {"rows": []}
-    key = (row["env"], row["variant"], row["seed"])
-    doc["rows"] = [r for r in doc["rows"] if (r["env"], r["variant"], r["seed"]) != key] + [row]
+    key = _row_key(row)
+    doc["rows"] = [r for r in doc["rows"] if _row_key(r) != key] + [row]
     results_path.write_text(json.dumps(doc, indent=2))  # after every run: a crash loses none
     return doc
 

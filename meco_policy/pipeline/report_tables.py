@@ -227,14 +227,18 @@ def learnability_table(docs: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-def _recipe_changes(base: dict, cfg: dict) -> str:
-    """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked. A `TrainConfig` field
-    missing from a run's config (the run predates it) counts as its default."""
+def recipe_changes(base: dict, cfg: dict, ignore: frozenset[str] = frozenset()) -> str:
+    """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked ("baseline" if none).
+
+    A `TrainConfig` field missing from a run's config (the run predates it) counts as its default; `ignore`
+    names more fields to leave out besides the bookkeeping ones."""
     later = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    skip = _NOT_RECIPE | ignore
 
     def flat(c: dict) -> dict:
-        out = {k: v for k, v in (later | c).items() if k not in _NOT_RECIPE and k != "model_overrides"}
-        out.update(json.loads(c.get("model_overrides") or "{}"))
+        full = later | c
+        out = {k: v for k, v in full.items() if k not in skip and k != "model_overrides"}
+        out.update(json.loads(full["model_overrides"] or "{}"))
         return out
     a, b = flat(base), flat(cfg)
     diffs = [f"{k}={b.get(k)}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
@@ -261,7 +265,7 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
     lines = ["| run | change vs first row | steps | train min | eval episodes | SR % | PR % | CR |",
              "|---|---|---|---|---|---|---|---|"]
     for cfg, ecfg, res, s in rows:
-        change = _recipe_changes(base_cfg | base_eval, cfg | ecfg)
+        change = recipe_changes(base_cfg | base_eval, cfg | ecfg)
         n = len(res["success_rate"]["per_episode"])
         lines.append(f"| {s['run']} | {change} | {s['steps']} | {s['train_minutes']:.1f} | {n} | "
                      f"{res['success_rate']['mean']:.0f} | {res['progress_rate']['mean']:.0f} | "

@@ -15,8 +15,9 @@ targets = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(targets)
 
 
-def _row(variant: str, seed: int, sr: float | None) -> dict:
-    row = {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "wall_min": 50.0}
+def _row(variant: str, seed: int, sr: float | None, **train) -> dict:
+    row = {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "wall_min": 50.0,
+           "train": {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "num_threads": 1, **train}}
     if sr is not None:
         row.update(success_rate=sr, progress_rate=sr)
     return row
@@ -26,9 +27,21 @@ def test_difference_is_over_paired_seeds_only():
     rows = [_row("meco", 0, 80), _row("meco", 1, 90), _row("meco", 2, 100),
             _row("fastwam", 0, 70), _row("fastwam", 1, 86), _row("fastwam", 2, None)]  # seed 2 failed
     table = targets.targets_table(rows)
-    assert "| MecoStackCubes-v0 | meco | 3 | 80, 90, 100 | 90.0 ± 24.8 |" in table
-    assert "| MecoStackCubes-v0 | fastwam | 2 | 70, 86 |" in table
-    assert "meco - fastwam = +7.0 ± 38.1 SR points over 2 paired seeds" in table
+    assert "| MecoStackCubes-v0 | meco | defaults | 3 | 80, 90, 100 | 90.0 ± 24.8 |" in table
+    assert "| MecoStackCubes-v0 | fastwam | defaults | 2 | 70, 86 |" in table
+    assert "recipe defaults: meco - fastwam = +7.0 ± 38.1 SR points over 2 paired seeds" in table
+
+
+def test_runs_of_another_recipe_are_neither_pooled_nor_paired_with_the_defaults():
+    rows = [_row("meco", 0, 80), _row("meco", 1, 90), _row("meco", 0, 40, lr=0.003),
+            _row("fastwam", 0, 70), {**_row("fastwam", 1, 20), "train": None}]
+    del rows[-1]["train"]  # a row stored before rows kept their run's config
+    table = targets.targets_table(rows)
+    assert "| MecoStackCubes-v0 | meco | defaults | 2 | 80, 90 |" in table
+    assert "| MecoStackCubes-v0 | meco | lr=0.003 | 1 | 40 |" in table
+    assert "| MecoStackCubes-v0 | fastwam | not recorded | 1 | 20 |" in table
+    assert "recipe defaults: meco - fastwam = +10.0 (no interval) SR points over 1 paired seeds" in table
+    assert "recipe lr=0.003: meco" not in table
 
 
 def _finished_run(run: Path, env: str, variant: str, seed: int, sr: float) -> None:
@@ -69,3 +82,15 @@ def test_one_seed_has_no_interval():
     table = targets.targets_table([_row("meco", 0, 50), _row("fastwam", 0, 54)])
     assert "| 50.0 (one seed: no interval) |" in table and "± 0.0" not in table
     assert "meco - fastwam = -4.0 (no interval) SR points over 1 paired seeds" in table
+
+
+def test_a_recorded_row_keeps_its_runs_config(tmp_path, monkeypatch):
+    run, out = tmp_path / "run", tmp_path / "targets"
+    _finished_run(run, "MecoStackCubes-v0", "meco", 0, 60.0)
+    monkeypatch.setattr(sys, "argv", ["pixel_targets.py", "--record", str(run), "--wall-min", "50",
+                                      "--out", str(out)])
+    targets.main()
+    (row,) = json.loads((out / "targets.json").read_text())["rows"]
+    assert row["train"] == {"env": "MecoStackCubes-v0", "variant": "meco", "seed": 0}
+    assert targets.recipe_label(row) == "defaults"
+    assert targets.recipe_label({**row, "train": {**row["train"], "action_windows": 48}}) == "action_windows=48"
