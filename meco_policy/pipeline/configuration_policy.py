@@ -6,6 +6,7 @@ Invalid values raise `ConfigError`.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -201,6 +202,16 @@ class TrainConfig:
     def out_dir(self) -> str:
         slug = self.variant.replace("+", "plus")
         return self.out or f"runs/{self.env}-{slug}-{self.preset}-s{self.seed}"
+
+
+# What a field meant in a run made before it existed, where that differs from today's default.
+_BEFORE_THE_FIELD: dict[str, Any] = {"action_windows": 0}
+
+
+def absent_field_values() -> dict[str, Any]:
+    """The value of every `TrainConfig` field for a run whose config predates it: what the code did before
+    the field existed, which is not today's default for a field whose default has changed since."""
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig)} | _BEFORE_THE_FIELD
 
 
 @dataclass

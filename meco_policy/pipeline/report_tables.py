@@ -8,7 +8,6 @@ and writes it into the README.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
@@ -16,7 +15,7 @@ from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
-from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig, TrainConfig
+from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig, TrainConfig, absent_field_values
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
@@ -230,9 +229,9 @@ def learnability_table(docs: Sequence[dict]) -> str:
 def recipe_changes(base: dict, cfg: dict, ignore: frozenset[str] = frozenset()) -> str:
     """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked ("baseline" if none).
 
-    A `TrainConfig` field missing from a run's config (the run predates it) counts as its default; `ignore`
-    names more fields to leave out besides the bookkeeping ones."""
-    later = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    A `TrainConfig` field missing from a run's config (the run predates it) counts as what the code did before
+    it (`absent_field_values`); `ignore` names more fields to leave out besides the bookkeeping ones."""
+    later = absent_field_values()
     skip = _NOT_RECIPE | ignore
 
     def flat(c: dict) -> dict:

@@ -31,7 +31,7 @@ from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.pipeline import checkpoint as ckpt_io
 from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
-from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig
+from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig, absent_field_values
 from meco_policy.pipeline.distributed import (
     DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state,
     set_threads, setup_distributed, unpack_rng,
@@ -395,8 +395,7 @@ def model_step(model: torch.nn.Module, batch: TrainBatch, step: int,
 def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
     fixed = ("preset", "variant", "model_overrides", "batch_size", "seed", "dataset", "env", "lr", "ema_decay",
              "weight_decay", "warmup_steps", "holdout_episodes", "place_noise_m", "action_windows")
-    # a run that predates a field trained with its default
-    saved = {f.name: f.default for f in dataclasses.fields(TrainConfig)} | saved
+    saved = absent_field_values() | saved  # a run that predates a field trained as the code did then
     changed = [f"{k}: checkpoint {saved[k]!r} vs now {getattr(cfg, k)!r}" for k in fixed if saved[k] != getattr(cfg, k)]
     if changed:
         raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))

@@ -94,3 +94,13 @@ def test_a_recorded_row_keeps_its_runs_config(tmp_path, monkeypatch):
     assert row["train"] == {"env": "MecoStackCubes-v0", "variant": "meco", "seed": 0}
     assert targets.recipe_label(row) == "defaults"
     assert targets.recipe_label({**row, "train": {**row["train"], "action_windows": 48}}) == "action_windows=48"
+
+
+def test_a_run_from_before_a_field_keeps_what_the_code_did_then_when_its_default_changes(monkeypatch):
+    from meco_policy.pipeline.configuration_policy import TrainConfig, absent_field_values
+
+    monkeypatch.setattr(TrainConfig.__dataclass_fields__["action_windows"], "default", 48)
+    assert absent_field_values()["action_windows"] == 0  # the field came in at 0: older runs trained without
+    old = _row("meco", 0, 50)  # its config has no action_windows
+    assert targets.recipe_label(old) == "action_windows=0"
+    assert targets.recipe_label(_row("meco", 0, 50, action_windows=48)) == "defaults"
