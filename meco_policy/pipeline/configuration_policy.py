@@ -106,7 +106,8 @@ class TrainConfig:
             through the deployed graph (f0 and a0, then the chunk; `MecoWAM.action_only_velocity`). With no
             future video or 4D tokens, each costs roughly half a joint window at `CPU_RECIPE`'s 4 tokens a frame
             (`benchmarks/bench_train_step.py --action-windows`). They are skipped on steps where meco's g0 read
-            edge is on. Not in the paper; not yet measured in closed loop.
+            edge is on. Not in the paper. At the default budget 48 raised stacking SR from 50 and 40 % to 72 and
+            72 % (meco seeds 0 and 1, recipe rows a1 and a2) and fastwam's from 56 to 68 % (seed 0, a3).
         lr: peak AdamW learning rate. The paper trains with 1e-4 from a pretrained video prior; the
             tiny preset trains from scratch on CPU for a few thousand steps, where 1e-4 barely moves
             the loss, so the default is 1e-3 (a standard small-transformer rate).
@@ -145,7 +146,7 @@ class TrainConfig:
     model_overrides: str = json.dumps(CPU_RECIPE)
     steps: int = 40000
     batch_size: int = 16
-    action_windows: int = 0
+    action_windows: int = 48
     lr: float = 1e-3
     weight_decay: float = 0.01
     warmup_steps: int = 100
