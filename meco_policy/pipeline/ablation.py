@@ -22,7 +22,8 @@ def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
     extra = {k: v for k, v in (("lr", cfg.lr), ("tokenizer_steps", cfg.tokenizer_steps)) if v is not None}
     run = Path(cfg.out) / variant.replace("+", "plus") / f"s{seed}"
     return TrainConfig(env=cfg.env, dataset=cfg.dataset, variant=variant, seed=seed, steps=cfg.steps,
-                       batch_size=cfg.batch_size, time_budget_min=cfg.time_budget_min, out=str(run),
+                       batch_size=cfg.batch_size, action_windows=cfg.action_windows,
+                       time_budget_min=cfg.time_budget_min, out=str(run),
                        model_overrides=cfg.model_overrides, ckpt_every=max(1, cfg.steps // 4),
                        resume=(run / "checkpoints" / "latest").is_file(), num_threads=cfg.num_threads, **extra)
 

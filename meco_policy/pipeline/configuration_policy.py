@@ -280,8 +280,8 @@ class AblateConfig:
         env: clean env id (training data and the "Clean" column).
         random_env: randomized env id for the "Random" column; "" derives `<env minus -v0>Randomized-v0`.
         dataset: dataset folder (collected when missing); default `data/<env>`.
-        steps, batch_size, time_budget_min, lr, model_overrides, tokenizer_steps: training budget,
-            identical for every run (see TrainConfig).
+        steps, batch_size, action_windows, time_budget_min, lr, model_overrides, tokenizer_steps: training
+            budget, identical for every run (see TrainConfig).
         eval_episodes: closed-loop episodes per env per run.
         eval_workers: parallel envs during evaluation.
         eval_max_steps: per-episode step cap; None = the env's limit.
@@ -297,6 +297,7 @@ class AblateConfig:
     dataset: str | None = None
     steps: int = TrainConfig.steps
     batch_size: int = TrainConfig.batch_size
+    action_windows: int = TrainConfig.action_windows
     time_budget_min: float | None = TrainConfig.time_budget_min
     lr: float | None = None
     model_overrides: str = TrainConfig.model_overrides

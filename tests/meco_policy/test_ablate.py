@@ -32,10 +32,12 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path):
 
     dataset = write_synthetic_dataset(tmp_path / "ds", episodes=4, length=40)
     cfg = AblateConfig(variants="fastwam,meco", seeds="0", dataset=str(dataset), steps=3, batch_size=4,
-                       model_overrides=json.dumps(SMALL_MODEL), tokenizer_steps=4, eval_episodes=1,
+                       action_windows=2, model_overrides=json.dumps(SMALL_MODEL), tokenizer_steps=4, eval_episodes=1,
                        eval_workers=1, eval_max_steps=4, windows=6, out=str(tmp_path / "abl"))
     out = ablate(cfg)
     assert [r["variant"] for r in out["runs"]] == ["fastwam", "meco"]
+    saved = json.loads((tmp_path / "abl" / "meco" / "s0" / "train_config.json").read_text())
+    assert saved["action_windows"] == 2  # the sweep's training budget reaches every run
     for r in out["runs"]:
         assert np.isfinite(r["video_psnr"]) and 0 < r["video_psnr"] < 60 and -1 <= r["video_ssim"] <= 1
         assert r["action_mse_x10"] > 0 and r["windows"] == 6 and r["sr_clean"] == 0.0
