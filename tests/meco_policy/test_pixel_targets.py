@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from meco_policy.pipeline.configuration_policy import TrainConfig
+
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pixel_targets.py"
 _spec = importlib.util.spec_from_file_location("pixel_targets", _SCRIPT)
 targets = importlib.util.module_from_spec(_spec)
@@ -17,7 +19,8 @@ _spec.loader.exec_module(targets)
 
 def _row(variant: str, seed: int, sr: float | None, **train) -> dict:
     row = {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "wall_min": 50.0,
-           "train": {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "num_threads": 1, **train}}
+           "train": {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "num_threads": 1,
+                     "action_windows": TrainConfig.action_windows, **train}}  # a run made at today's defaults
     if sr is not None:
         row.update(success_rate=sr, progress_rate=sr)
     return row
@@ -46,7 +49,8 @@ def test_runs_of_another_recipe_are_neither_pooled_nor_paired_with_the_defaults(
 
 def _finished_run(run: Path, env: str, variant: str, seed: int, sr: float) -> None:
     (run / "eval" / env).mkdir(parents=True)
-    (run / "train_config.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed}))
+    (run / "train_config.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed,
+                                                       "action_windows": TrainConfig.action_windows}))
     per_episode = [100.0 if i < sr / 10 else 0.0 for i in range(10)]
     (run / "eval" / env / "results.json").write_text(json.dumps(
         {"success_rate": {"mean": sr, "per_episode": per_episode}, "progress_rate": {"mean": sr + 5}}))
@@ -91,16 +95,18 @@ def test_a_recorded_row_keeps_its_runs_config(tmp_path, monkeypatch):
                                       "--out", str(out)])
     targets.main()
     (row,) = json.loads((out / "targets.json").read_text())["rows"]
-    assert row["train"] == {"env": "MecoStackCubes-v0", "variant": "meco", "seed": 0}
+    assert row["train"] == {"env": "MecoStackCubes-v0", "variant": "meco", "seed": 0,
+                            "action_windows": TrainConfig.action_windows}
     assert targets.recipe_label(row) == "defaults"
-    assert targets.recipe_label({**row, "train": {**row["train"], "action_windows": 48}}) == "action_windows=48"
+    assert targets.recipe_label({**row, "train": {**row["train"], "action_windows": 7}}) == "action_windows=7"
 
 
 def test_a_run_from_before_a_field_keeps_what_the_code_did_then_when_its_default_changes(monkeypatch):
-    from meco_policy.pipeline.configuration_policy import TrainConfig, absent_field_values
+    from meco_policy.pipeline.configuration_policy import absent_field_values
 
     monkeypatch.setattr(TrainConfig.__dataclass_fields__["action_windows"], "default", 48)
     assert absent_field_values()["action_windows"] == 0  # the field came in at 0: older runs trained without
-    old = _row("meco", 0, 50)  # its config has no action_windows
+    old = _row("meco", 0, 50)
+    del old["train"]["action_windows"]  # a config from before the field
     assert targets.recipe_label(old) == "action_windows=0"
     assert targets.recipe_label(_row("meco", 0, 50, action_windows=48)) == "defaults"
