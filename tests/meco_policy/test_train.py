@@ -142,7 +142,8 @@ def test_sigterm_checkpoints_and_exits_cleanly(dataset, tmp_path):
 
     cfg = small_train_config(dataset, tmp_path / "run", steps=100000, ckpt_every=100000)
     cmd = [sys.executable, "-m", "meco_policy.train", "--dataset", cfg.dataset, "--out", cfg.out, "--steps",
-           "100000", "--ckpt-every", "100000", "--batch-size", "4", "--log-every", "1", "--tokenizer-steps", "4",
+           "100000", "--ckpt-every", "100000", "--batch-size", "4", "--action-windows", str(cfg.action_windows),
+           "--log-every", "1", "--tokenizer-steps", "4",
            "--num-threads", "1", "--model-overrides", cfg.model_overrides]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     metrics = tmp_path / "run" / "metrics.jsonl"
@@ -293,7 +294,8 @@ def test_kill_9_at_a_random_moment_then_resume_finishes_and_keeps_complete_check
     kw = KILL_RUN
     cfg = small_train_config(dataset, tmp_path / "run", **kw)
     cmd = [sys.executable, "-m", "meco_policy.train", "--dataset", cfg.dataset, "--out", cfg.out, "--steps", "10",
-           "--ckpt-every", "2", "--keep-checkpoints", "100", "--batch-size", "4", "--log-every", "2",
+           "--ckpt-every", "2", "--keep-checkpoints", "100", "--batch-size", "4",
+           "--action-windows", str(cfg.action_windows), "--log-every", "2",
            "--warmup-steps", "2", "--holdout-episodes", "0.3", "--tokenizer-steps", "4", "--num-threads", "1",
            "--eval-episodes", "0", "--time-budget-min", "none", "--model-overrides", cfg.model_overrides]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
