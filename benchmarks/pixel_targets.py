@@ -19,7 +19,6 @@ the mean of the per-seed differences with its interval.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shlex
 import subprocess
@@ -30,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from meco_policy.pipeline.confidence import mean_ci95  # noqa: E402
-from meco_policy.pipeline.configuration_policy import TrainConfig  # noqa: E402
+from meco_policy.pipeline.configuration_policy import default_values  # noqa: E402
 from meco_policy.pipeline.report_tables import recipe_changes  # noqa: E402
 from meco_policy.report import replace_block  # noqa: E402
 
@@ -44,8 +43,7 @@ def recipe_label(row: dict) -> str:
     "not recorded" for a row stored before rows kept their run's config."""
     if "train" not in row:
         return "not recorded"
-    today = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
-    change = recipe_changes(today, row["train"], ignore=_NOT_A_RECIPE)
+    change = recipe_changes(default_values(), row["train"], ignore=_NOT_A_RECIPE)
     return "defaults" if change == "baseline" else change
 
 

@@ -209,10 +209,15 @@ class TrainConfig:
 _BEFORE_THE_FIELD: dict[str, Any] = {"action_windows": 0}
 
 
+def default_values() -> dict[str, Any]:
+    """Today's default of every `TrainConfig` field."""
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
+
 def absent_field_values() -> dict[str, Any]:
     """The value of every `TrainConfig` field for a run whose config predates it: what the code did before
     the field existed, which is not today's default for a field whose default has changed since."""
-    return {f.name: f.default for f in dataclasses.fields(TrainConfig)} | _BEFORE_THE_FIELD
+    return default_values() | _BEFORE_THE_FIELD
 
 
 @dataclass
