@@ -52,13 +52,18 @@ def run_summary(run_dir: Path) -> dict:
 
 
 def collect_eval_results(run_dirs: Sequence[Path]) -> dict[str, dict[str, dict]]:
-    """env id -> method label -> results dict, from RUN/eval/*/results.json."""
+    """env id -> method label -> results dict, from RUN/eval/*/results.json.
+
+    A label names the variant, the run and its training env, and the evaluation's inputs when they are not the
+    pixels, so two runs of one variant, or one run evaluated on the exact cube poses, each keep their row."""
     table: dict[str, dict[str, dict]] = {}
     for run in run_dirs:
+        summary = run_summary(Path(run))
         for res_path in sorted(Path(run).glob("eval/*/results.json")):
             res = json.loads(res_path.read_text())
-            summary = run_summary(Path(run))
-            label = f"{summary['variant'] or Path(run).name} (train {summary['env']})"
+            label = f"{summary['variant'] or Path(run).name} ({Path(run).name}, train {summary['env']})"
+            if ((res.get("config") or {}).get("object_source") or "pixels") != "pixels":
+                label += ", exact cube poses"
             table.setdefault(res["env"], {})[label] = res
     return table
 

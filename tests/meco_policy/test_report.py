@@ -61,9 +61,24 @@ def _fake_run(root, name, overrides, sr, ensemble=None, lr=1e-3):
     res = {"env": "MecoStackCubes-v0", "config": {"env": "MecoStackCubes-v0", "ensemble_decay": ensemble,
                                                   "n_action_steps": None},
            "success_rate": {"mean": 10.0 * sr, "per_episode": per}, "progress_rate": {"mean": 50.0},
-           "corrections": {"mean": 0.1}}
+           "corrections": {"mean": 0.1}, "completion_time": {"mean": None}}
     (run / "eval" / "MecoStackCubes-v0" / "results.json").write_text(json.dumps(res))
     return run
+
+
+def test_closed_loop_summary_keeps_a_row_per_run_and_per_evaluation_input(tmp_path):
+    from meco_policy.pipeline.report_tables import collect_eval_results, summary_table
+
+    first, second = _fake_run(tmp_path, "s0", {}, sr=7), _fake_run(tmp_path, "s1", {}, sr=3)
+    priv = json.loads((first / "eval" / "MecoStackCubes-v0" / "results.json").read_text())
+    priv["config"]["object_source"] = "privileged"
+    priv["success_rate"]["mean"] = 90.0
+    _write(first / "eval" / "MecoStackCubes-v0-priv" / "results.json", priv)
+    labels = list(collect_eval_results([first, second])["MecoStackCubes-v0"])
+    assert labels == ["fastwam (s0, train MecoStackCubes-v0)", "fastwam (s0, train MecoStackCubes-v0), exact cube poses",
+                      "fastwam (s1, train MecoStackCubes-v0)"]
+    rows = summary_table(collect_eval_results([first, second])).splitlines()[2:]
+    assert [r.split(" | ")[3] for r in rows] == ["70.0", "90.0", "30.0"]
 
 
 def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
