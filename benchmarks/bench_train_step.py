@@ -1,12 +1,12 @@
 """Training-step cost of the tiny preset on CPU: ms per optimisation step and windows per second.
 
-    python benchmarks/bench_train_step.py [--threads 1] [--batch-size 32] [--repeats 12] [--action-windows 16]
+    python benchmarks/bench_train_step.py [--threads 1] [--batch-size 32] [--repeats 12] [--action-windows 48 192]
 
 Each row builds a fresh model, runs `--repeats` full steps (forward, backward, AdamW) on a random batch and
 reports the median of all but the first two. The rows are the recipe's levers that change the per-step cost:
 the variant, the horizon (16 or 32 action tokens), extra action noise draws (`flow.action_samples`), the
 patch size (tokens per frame) and action-only windows beside the joint batch (`TrainConfig.action_windows`,
-`--action-windows N` adds those rows). Ratios are against the first row of the same run; on a shared machine
+`--action-windows N [N ...]` adds those rows). Ratios are against the first row of the same run; on a shared machine
 only the ratios are meaningful.
 """
 
@@ -76,8 +76,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=12)
     parser.add_argument("--optimizer", choices=("fused", "foreach"), default="fused",
                         help="AdamW implementation (training uses fused; foreach was the default before)")
-    parser.add_argument("--action-windows", type=int, default=0,
-                        help="also time the CPU recipe with this many action-only windows beside the batch")
+    parser.add_argument("--action-windows", type=int, nargs="*", default=[],
+                        help="also time the CPU recipe with each of these counts of action-only windows beside "
+                             "the batch")
     args = parser.parse_args()
     if args.repeats < 3:
         parser.error("--repeats: need at least 3 (the first two are warm-up)")
@@ -90,9 +91,9 @@ def main() -> None:
     rows = [(label, variant, overrides, 0) for label, variant, overrides in ROWS]
     if args.action_windows:
         for variant in ("fastwam", "meco"):
-            rows += [(f"{variant}, CPU recipe", variant, CPU_RECIPE, 0),
-                     (f"{variant}, CPU recipe, + {args.action_windows} action-only windows", variant, CPU_RECIPE,
-                      args.action_windows)]
+            rows.append((f"{variant}, CPU recipe", variant, CPU_RECIPE, 0))
+            rows += [(f"{variant}, CPU recipe, + {n} action-only windows", variant, CPU_RECIPE, n)
+                     for n in args.action_windows]
     for label, variant, overrides, extra in rows:
         s = step_seconds(variant, overrides, args.batch_size, args.repeats, args.optimizer == "fused", extra)
         first = first or s
