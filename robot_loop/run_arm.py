@@ -445,6 +445,7 @@ def _drive_started(
         missed_feedback_cycles=stats.missed_feedback_cycles,
         fault=None if arm.fault is None else f"{arm.fault.rule.value}: {arm.fault.message}",
         final_mode=arm.mode.value,
+        stopped_by=arm.stop_requested,
     )
     return result
 
@@ -476,10 +477,13 @@ def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
             print(f"episode: {i} seed {run.seed + i}")
         for key, value in result.items():
             print(f"{key}: {value}")
+        if result.get("stopped_by"):  # Ctrl-C / SIGTERM ends the run, not only the episode: no re-enable
+            print(f"run stopped ({result['stopped_by']}) after {i + 1} of {run.episodes} episodes")
+            break
     successes = sum(bool(r.get("success")) for r in results)
     if run.episodes > 1:
         if _has_task_metric(results):
-            print(f"success_rate: {successes / run.episodes:.3f} ({successes}/{run.episodes})")
+            print(f"success_rate: {successes / len(results):.3f} ({successes}/{len(results)})")
         else:
             print("success_rate: None (no task metric: run with --task under --can sim)")
     if run.results_json is not None:

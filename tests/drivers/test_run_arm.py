@@ -137,6 +137,31 @@ def test_several_sim_episodes_report_a_success_rate(tmp_path, capsys):
     assert "success_rate: 0.000 (0/2)" in out  # holding at home stacks nothing
 
 
+def test_a_signal_ends_the_whole_run_not_only_its_episode(tmp_path, monkeypatch, capsys):
+    import os
+    import signal
+
+    class SignallingSource(run_arm.TrajectorySource):
+        """Holds home; its third action arrives with a SIGTERM, as from `kill` or a closed terminal."""
+
+        def select_action(self, obs):
+            if self._step == 2:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return super().select_action(obs)
+
+    source = SignallingSource(np.tile(np.append(HOME_QPOS_RAD, 0.08), (50, 1)))
+    monkeypatch.setattr(run_arm, "load_source", lambda *args: source)
+    results = tmp_path / "can_sim.json"
+    argv = ["--can", "sim", "--policy", "unused", "--obs-type", "state", "--task", "stack", "--episodes", "3",
+            "--hz", "20", "--results-json", str(results), *FAST]
+    assert run_arm.main(argv) == run_arm.EXIT_SAFETY_STOP
+    doc = json.loads(results.read_text())
+    assert len(doc["episodes"]) == 1  # episodes 2 and 3 never enabled the motors
+    assert doc["episodes"][0]["end"] == "safety stop: SIGTERM received"
+    assert doc["episodes"][0]["stopped_by"] == "SIGTERM received"
+    assert "run stopped (SIGTERM received) after 1 of 3 episodes" in capsys.readouterr().out
+
+
 def test_several_episodes_need_the_simulator(capsys):
     argv = ["--can", "can0", "--policy", "scripted:home-wave", "--episodes", "3"]
     assert run_arm.main(argv) == run_arm.EXIT_ERROR
