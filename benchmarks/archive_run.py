@@ -25,15 +25,15 @@ def archive(run: Path, into: Path) -> list[Path]:
         raise FileNotFoundError(f"{run}: not a finished training run (missing {', '.join(missing)})")
     sources = [run / n for n in REQUIRED + OPTIONAL if (run / n).is_file()]
     sources += [p for pattern in GLOBS for p in sorted(run.glob(pattern))]
+    copies = {src: src.relative_to(run) for src in sources}  # source -> path inside the archived run
     latest = run / "checkpoints" / "latest"
     if latest.is_file():  # the localiser's training log travels with each checkpoint
         log = run / "checkpoints" / latest.read_text().strip() / "localiser_log.json"
         if log.is_file():
-            sources.append(log)
+            copies[log] = Path(log.name)
     dest = into / run.name
     written = []
-    for src in sources:
-        rel = Path(src.name) if src.parent.parent.name == "checkpoints" else src.relative_to(run)
+    for src, rel in copies.items():
         target = dest / rel
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(src, target)

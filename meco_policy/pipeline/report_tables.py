@@ -15,7 +15,7 @@ from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
-from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig, TrainConfig, absent_field_values
+from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig, absent_field_values
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
