@@ -48,10 +48,12 @@ from meco_envs.dataset import (
     episode_filename,
     list_episodes,
     open_episode,
+    recorded_expert_version,
     set_episode_index,
     write_bytes_atomic,
 )
 from meco_envs.errors import CollectError, MecoEnvError
+from meco_envs.expert import EXPERT_VERSION
 from meco_envs.rollout import rollout_expert
 from meco_envs.scene import CONTROL_HZ, build_scene_spec
 
@@ -190,7 +192,8 @@ def _run_attempt(cfg: CollectConfig, seed: int) -> _Attempt:
     if result.success:
         attrs = {"task": env.unwrapped.instruction, "episode_index": -1, "env_id": cfg.env_id,
                  "seed": seed, "success": True, "control_hz": CONTROL_HZ, "noise": cfg.noise,
-                 "place_noise_m": cfg.place_noise_m, "stack_order": list(env.unwrapped.stack_order)}
+                 "place_noise_m": cfg.place_noise_m, "stack_order": list(env.unwrapped.stack_order),
+                 "expert_version": EXPERT_VERSION}
         image = buffer.to_bytes(attrs)
     info = result.final_info
     return _Attempt(seed, result.success, result.steps, image, time.perf_counter() - t0,
@@ -273,15 +276,16 @@ def _read_existing(cfg: CollectConfig, out: Path) -> _Existing:
                                f"(expected {episode_filename(index)}, found {path.name})")
         with open_episode(path) as f:
             got = (str(f.attrs.get("env_id")), float(f.attrs.get("noise", 0.0)),
-                   float(f.attrs.get("place_noise_m", 0.0)))
+                   float(f.attrs.get("place_noise_m", 0.0)), recorded_expert_version(f.attrs))
             shapes = [f[f"obs/pixels/{c}"].shape[1:3] if f"obs/pixels/{c}" in f else None for c in cfg.cameras]
             seeds.append(int(f.attrs["seed"]))
-        if got != (cfg.env_id, float(cfg.noise), float(cfg.place_noise_m)) \
+        if got != (cfg.env_id, float(cfg.noise), float(cfg.place_noise_m), EXPERT_VERSION) \
                 or any(s != (cfg.image_size,) * 2 for s in shapes):
             raise CollectError(
                 f"resume: {path.name} was recorded with env_id={got[0]!r}, noise={got[1]}, place_noise_m={got[2]}, "
-                f"image shapes {dict(zip(cfg.cameras, shapes))}; this run asks for env_id={cfg.env_id!r}, "
-                f"noise={cfg.noise}, place_noise_m={cfg.place_noise_m}, "
+                f"expert version {got[3]}, image shapes {dict(zip(cfg.cameras, shapes))}; this run asks for "
+                f"env_id={cfg.env_id!r}, noise={cfg.noise}, place_noise_m={cfg.place_noise_m}, "
+                f"expert version {EXPERT_VERSION}, "
                 f"cameras {list(cfg.cameras)} at {cfg.image_size}x{cfg.image_size}")
     failed, prior = (), 0
     summary_path = out / SUMMARY_NAME
@@ -423,6 +427,7 @@ def _summary(cfg: CollectConfig, out: Path, existing: _Existing, attempts: list[
         "resumed_episodes": len(existing.seeds),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "control_hz": CONTROL_HZ,
+        "expert_version": EXPERT_VERSION,
         "mean_steps": float(np.mean([a.steps for a in ok])) if ok else None,
         "mean_corrections": float(np.mean([a.corrections for a in ok])) if ok else None,
         "timing": {

@@ -281,6 +281,11 @@ class EpisodeInfo(NamedTuple):
     attrs: dict[str, Any]
 
 
+def recorded_expert_version(attrs) -> int:
+    """The `meco_envs.expert.EXPERT_VERSION` an episode's attributes record (1 before versions were recorded)."""
+    return int(attrs.get("expert_version", 1))
+
+
 def episode_info(path: str | os.PathLike) -> EpisodeInfo:
     """Length, cameras and attributes of episode file `path`.
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from meco_envs.collect import CollectConfig, collect
-from meco_envs.dataset import DatasetError, episode_info, list_episodes, read_episode
+from meco_envs.dataset import DatasetError, episode_info, list_episodes, read_episode, recorded_expert_version
+from meco_envs.expert import EXPERT_VERSION
 from meco_envs.export_lerobot import converted_folder, ensure_converted, is_lerobot_dataset
 from meco_policy.model.configuration_meco import MecoConfig
 from meco_policy.model.localiser import WEIGHTS_FILE as LOCALISER_FILE
@@ -49,10 +50,14 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
 
     A LeRobot v3 dataset (``meta/info.json``) is converted once into `episode_dir` instead.
     Returns the episode folder.
+
+    Raises:
+        DatasetError: The episodes were collected by another version of the scripted expert.
     """
     if is_lerobot_dataset(dataset_dir):
         return ensure_converted(dataset_dir, quiet=quiet)
-    if Path(dataset_dir).is_dir() and list_episodes(dataset_dir):
+    if Path(dataset_dir).is_dir() and (files := list_episodes(dataset_dir)):
+        check_expert_version(files)
         return Path(dataset_dir)
     if not quiet:
         print(f"collecting {episodes} demonstrations of {env_id} into {dataset_dir}")
@@ -60,6 +65,19 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
     collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(dataset_dir), seed=seed, workers=workers,
                           place_noise_m=place_noise_m))
     return Path(dataset_dir)
+
+
+def check_expert_version(files: list[Path]) -> None:
+    """Raise `DatasetError` unless the first and last of `files` were collected by this code's expert."""
+    for path in {files[0], files[-1]}:
+        attrs = episode_info(path).attrs
+        version = recorded_expert_version(attrs)
+        if version != EXPERT_VERSION:
+            raise DatasetError(
+                f"{path} was collected by scripted expert version {version}; this code's expert is version "
+                f"{EXPERT_VERSION} (meco_envs.expert.EXPERT_VERSION), whose demonstrations differ. Move the "
+                f"folder {path.parent} aside and rerun to collect a new one, or collect with "
+                f"`python -m meco_envs.collect --env {attrs.get('env_id')} --out {path.parent} --overwrite`")
 
 
 def _sample_frames(dataset_dir: Path, camera: str, max_frames: int, seed: int) -> np.ndarray:

@@ -12,6 +12,7 @@ import pytest
 from meco_envs.collect import CollectConfig, collect, parse_args
 from meco_envs.dataset import EpisodeDataset, list_episodes
 from meco_envs.errors import CollectError
+from meco_envs.expert import EXPERT_VERSION
 from meco_envs.record import record_expert
 
 
@@ -187,6 +188,11 @@ def test_resume_tops_up_keeping_episodes_and_seeds(tmp_path: Path) -> None:
         collect(episodes=3, out=str(tmp_path), seed=10, resume=True, noise=0.5, **SMALL)
     with pytest.raises(CollectError, match=r"recorded with .*place_noise_m=0.0.*asks for .*place_noise_m=0.004"):
         collect(episodes=3, out=str(tmp_path), seed=10, resume=True, place_noise_m=0.004, **SMALL)
+    with h5py.File(tmp_path / "episode_000001.h5", "r+") as f:
+        assert f.attrs["expert_version"] == EXPERT_VERSION
+        del f.attrs["expert_version"]  # as an episode from before versions were recorded
+    with pytest.raises(CollectError, match=rf"recorded with .*expert version 1.*asks for .*expert version {EXPERT_VERSION}"):
+        collect(episodes=3, out=str(tmp_path), seed=10, resume=True, **SMALL)
 
 
 def test_full_disk_is_one_collect_error_and_leaves_no_part_file(tmp_path: Path, monkeypatch) -> None:

@@ -26,6 +26,21 @@ def test_expert_succeeds_in_short_episodes(env_id: str, seed: int) -> None:
     assert all(env.action_space.contains(a) for a in actions)
 
 
+@pytest.mark.parametrize("seed", [100000, 100007])
+def test_stack_expert_places_each_cube_within_a_third_of_the_success_tolerance(seed: int) -> None:
+    # The learner's margin is the success rule minus the expert's own error; expert version 1 left 6-9 mm here.
+    from meco_envs.tasks import STACK_XY_TOL_FRAC
+
+    env = gym.make("MecoStackCubes-v0", obs_type="state")
+    assert rollout_expert(env, meco_envs.make_expert(env), seed=seed).success
+    u = env.unwrapped
+    p, half = u.probe.cube_state(u.data).positions_m, u.probe.half_sizes_m
+    order = np.argsort(p[:, 2])
+    for lower, upper in zip(order[:-1], order[1:]):
+        offset = float(np.hypot(*(p[upper, :2] - p[lower, :2])))
+        assert offset <= STACK_XY_TOL_FRAC * half[lower] / 3, (lower, upper, offset)
+
+
 def test_noisy_expert_is_seeded_and_differs_from_clean() -> None:
     def actions(noise: float, seed: int) -> np.ndarray:
         env = gym.make("MecoStackCubes-v0", obs_type="state")

@@ -338,6 +338,26 @@ def test_placement_noise_names_its_own_dataset_and_reaches_the_collector(tmp_pat
     assert seen[0].place_noise_m == 0.004 and seen[0].episodes == 3
 
 
+def test_a_dataset_from_another_expert_version_is_refused_and_kept(tmp_path, monkeypatch):
+    import h5py
+
+    from meco_envs.collect import collect
+    from meco_envs.dataset import DatasetError
+    from meco_envs.expert import EXPERT_VERSION
+    from meco_policy.pipeline import run_assets
+
+    out = tmp_path / "old"
+    collect(episodes=2, out=str(out), seed=3, image_size=16)
+    assert run_assets.ensure_dataset(out, "MecoStackCubes-v0", 2, 0, quiet=True) == out
+    with h5py.File(out / "episode_000001.h5", "r+") as f:
+        f.attrs["expert_version"] = EXPERT_VERSION - 1
+    before = sorted((p.name, p.stat().st_size) for p in out.iterdir())
+    monkeypatch.setattr(run_assets, "collect", lambda cfg: pytest.fail("must not collect over it"))
+    with pytest.raises(DatasetError, match=rf"expert version {EXPERT_VERSION - 1}.*version {EXPERT_VERSION}.*--overwrite"):
+        run_assets.ensure_dataset(out, "MecoStackCubes-v0", 2, 0, quiet=True)
+    assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
+
+
 def test_action_windows_widen_the_batch_and_only_the_action_loss(dataset, tmp_path, monkeypatch):
     from meco_policy.model.modeling_meco import MecoWAM
 
