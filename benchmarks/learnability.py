@@ -28,6 +28,7 @@ import meco_envs  # noqa: E402
 from meco_envs.collect import SUMMARY_NAME, CollectConfig, collect  # noqa: E402
 from meco_envs.dataset import list_episodes, load_low_dim  # noqa: E402
 from meco_envs.rollout import rollout_expert  # noqa: E402
+from meco_envs.expert import EXPERT_VERSION  # noqa: E402
 from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate  # noqa: E402
 from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # noqa: E402
 from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402
@@ -53,8 +54,9 @@ def dataset_for(env_id: str, root: Path, episodes: int, noise: float, workers: i
     out = root / (env_id if noise == 0 else f"{env_id}-noise{noise:g}")
     summary = out / SUMMARY_NAME
     if summary.exists():
-        cfg = json.loads(summary.read_text())["config"]
-        if len(list_episodes(out)) >= episodes and float(cfg["noise"]) == noise:
+        old = json.loads(summary.read_text())
+        if (len(list_episodes(out)) >= episodes and float(old["config"]["noise"]) == noise
+                and int(old.get("expert_version", 1)) == EXPERT_VERSION):
             return out
     collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(out), workers=workers, noise=noise,
                           image_size=32, overwrite=out.exists()))
