@@ -27,8 +27,8 @@ import torch  # noqa: E402
 import meco_envs  # noqa: E402
 from meco_envs.collect import SUMMARY_NAME, CollectConfig, collect  # noqa: E402
 from meco_envs.dataset import list_episodes, load_low_dim  # noqa: E402
-from meco_envs.rollout import rollout_expert  # noqa: E402
 from meco_envs.expert import EXPERT_VERSION  # noqa: E402
+from meco_envs.rollout import rollout_expert  # noqa: E402
 from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate  # noqa: E402
 from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # noqa: E402
 from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402
