@@ -2,7 +2,7 @@
 
     python benchmarks/archive_run.py runs/a1-meco-aw48 [runs/...] [--into benchmarks/results/recipe]
 
-Copied: train_config.json, metrics.jsonl, loss_curve.png, every eval/*/results.json, every can_sim/*.json and
+Copied: train_config.json, metrics.jsonl, loss_curve.png, dataset.json, every eval/*/results.json, every can_sim/*.json and
 the localiser's log from the newest checkpoint. Files already in the destination are replaced; others stay.
 """
 
@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 REQUIRED = ("train_config.json", "metrics.jsonl")
-OPTIONAL = ("loss_curve.png",)
+OPTIONAL = ("loss_curve.png", "dataset.json")
 GLOBS = ("eval/*/results.json", "can_sim/*.json")
 
 

@@ -281,8 +281,12 @@ class EpisodeInfo(NamedTuple):
     attrs: dict[str, Any]
 
 
-def recorded_expert_version(attrs) -> int:
-    """The `meco_envs.expert.EXPERT_VERSION` an episode's attributes record (1 before versions were recorded)."""
+def recorded_expert_version(attrs) -> int | None:
+    """The `meco_envs.expert.EXPERT_VERSION` an episode's attributes record: 1 for a collection from before
+    versions were recorded, None for an episode no scripted expert made (seed -1: recorded on the arm, or
+    converted from a LeRobot dataset)."""
+    if int(attrs.get("seed", 0)) < 0:
+        return None
     return int(attrs.get("expert_version", 1))
 
 

@@ -21,6 +21,11 @@ def _require(name: str, ok: bool, expected: str, got: Any) -> None:
         raise ConfigError(f"{name}: expected {expected}, got {got!r}")
 
 
+DATASET_FILE = "dataset.json"
+"""Written into a run folder beside its config: the episode folder trained on and the expert version that
+collected it (`run_assets.dataset_record`)."""
+
+
 @dataclass
 class PolicyConfig:
     """How the deployed model is run as a closed-loop policy.

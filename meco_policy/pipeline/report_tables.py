@@ -15,7 +15,7 @@ from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
-from meco_policy.pipeline.configuration_policy import AblateConfig, PolicyConfig, absent_field_values
+from meco_policy.pipeline.configuration_policy import DATASET_FILE, AblateConfig, PolicyConfig, absent_field_values
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
@@ -249,6 +249,18 @@ def recipe_changes(base: dict, cfg: dict, ignore: frozenset[str] = frozenset()) 
     return ", ".join(diffs) or "baseline"
 
 
+def run_expert_version(run_dir: Path) -> int | None:
+    """The scripted expert's version that collected a run's data, from its `dataset.json` (None: no scripted
+    expert made the data); 1 for a run from before the file was written."""
+    record = Path(run_dir) / DATASET_FILE
+    return json.loads(record.read_text()).get("expert_version") if record.is_file() else 1
+
+
+def _data_label(run_dir: Path) -> str:
+    version = run_expert_version(run_dir)
+    return ", recorded data" if version is None else f", expert v{version}"
+
+
 def recipe_table(run_dirs: Sequence[Path]) -> str:
     """One row per (run, evaluation): what differs from the first row's recipe, the budget, and SR / PR / CR.
 
@@ -259,6 +271,7 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
     for run in run_dirs:
         run = Path(run)
         cfg, summary = json.loads((run / "train_config.json").read_text()), run_summary(run)
+        cfg["expert_version"] = run_expert_version(run)
         for res_path in sorted(run.glob("eval/*/results.json")):
             res = json.loads(res_path.read_text())
             ecfg = eval_recipe(res)
@@ -322,7 +335,8 @@ def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) ->
             seeds = "--" if seed is None else f"{seed}..{seed + n - 1}"
             rows.append((res["env"], _RUNG.get(s["variant"], 4), f"{s['variant']} ({s['run']}{_off_default(ecfg)})",
                          inputs,
-                         f"{s['steps']} steps, {s['train_minutes']:.0f} min", seeds,
+                         f"{s['steps']} steps, {s['train_minutes']:.0f} min{_data_label(run)}",
+                         seeds,
                          res["success_rate"]["mean"], res["progress_rate"]["mean"]))
     if not rows:
         return "(no ladder rows)"

@@ -68,16 +68,25 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
 
 
 def check_expert_version(files: list[Path]) -> None:
-    """Raise `DatasetError` unless the first and last of `files` were collected by this code's expert."""
+    """Raise `DatasetError` if the first or last of `files` was collected by another version of the scripted
+    expert (episodes recorded on the arm have no version and pass)."""
     for path in {files[0], files[-1]}:
         attrs = episode_info(path).attrs
         version = recorded_expert_version(attrs)
-        if version != EXPERT_VERSION:
+        if version not in (None, EXPERT_VERSION):
             raise DatasetError(
                 f"{path} was collected by scripted expert version {version}; this code's expert is version "
                 f"{EXPERT_VERSION} (meco_envs.expert.EXPERT_VERSION), whose demonstrations differ. Move the "
                 f"folder {path.parent} aside and rerun to collect a new one, or collect with "
                 f"`python -m meco_envs.collect --env {attrs.get('env_id')} --out {path.parent} --overwrite`")
+
+
+def dataset_record(dataset_dir: Path) -> dict:
+    """What a run records of its episode folder: the path, the episode count and the scripted expert's version
+    that the first episode records (`recorded_expert_version`)."""
+    files = list_episodes(dataset_dir)
+    version = recorded_expert_version(episode_info(files[0]).attrs) if files else None
+    return {"dataset": str(dataset_dir), "episodes": len(files), "expert_version": version}
 
 
 def _sample_frames(dataset_dir: Path, camera: str, max_frames: int, seed: int) -> np.ndarray:

@@ -31,7 +31,7 @@ from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.pipeline import checkpoint as ckpt_io
 from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
-from meco_policy.pipeline.configuration_policy import PolicyConfig, TrainConfig, absent_field_values
+from meco_policy.pipeline.configuration_policy import DATASET_FILE, PolicyConfig, TrainConfig, absent_field_values
 from meco_policy.pipeline.distributed import (
     DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state,
     set_threads, setup_distributed, unpack_rng,
@@ -456,6 +456,8 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
+        episodes = run_assets.episode_dir(Path(cfg.dataset_dir()))
+        atomic_write_json(run_dir / DATASET_FILE, run_assets.dataset_record(episodes))
     if cfg.time_budget_min is not None:
         clock.fraction = elapsed / (60.0 * cfg.time_budget_min)
     return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, clock, sampler, train_index,

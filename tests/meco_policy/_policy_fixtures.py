@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from meco_envs.dataset import EpisodeBuffer, episode_filename
+from meco_envs.expert import EXPERT_VERSION
 
 TASK = "Stack the three sponge cubes vertically."
 HW = 96
@@ -50,7 +51,7 @@ def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 40, see
             buf.add(obs, action, info)
         buf.write(root / episode_filename(e), {
             "task": TASK, "episode_index": e, "env_id": "MecoStackCubes-v0", "seed": e, "success": True,
-            "control_hz": 10})
+            "control_hz": 10, "expert_version": EXPERT_VERSION})
     return root
 
 

@@ -107,6 +107,19 @@ def test_recipe_table_reads_a_field_a_run_predates_as_its_default(tmp_path):
     assert "action_windows=8" in rows[2] and "place_noise_m" not in rows[2]
 
 
+def test_recipe_table_and_ladder_name_the_expert_version_of_the_data(tmp_path):
+    from meco_policy.pipeline.report_tables import ladder_table, recipe_table
+
+    old = _fake_run(tmp_path, "old", {}, sr=2)  # no dataset.json: trained before versions were recorded
+    new = _fake_run(tmp_path, "new", {}, sr=8)
+    _write(new / "dataset.json", {"dataset": "d", "episodes": 10, "expert_version": 2})
+    rows = recipe_table([old, new]).splitlines()[2:]
+    assert rows[0].startswith("| old | baseline |") and rows[1].startswith("| new | expert_version=2 |")
+    ladder = ladder_table([], [old, new])
+    assert "| pixels + joints | 100 steps, 2 min, expert v1 |" in ladder
+    assert "| pixels + joints | 100 steps, 2 min, expert v2 |" in ladder
+
+
 def test_recipe_settings_prefer_the_policys_effective_config():
     from meco_policy.pipeline.report_tables import eval_recipe
 

@@ -65,6 +65,9 @@ def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
     assert [r["step"] for r in lines] == [3, 6, 9, 12]
     assert all(np.isfinite(r["loss"]) and "read_prob" in r for r in lines)
     assert (run / "loss_curve.png").stat().st_size > 1000
+    from meco_envs.expert import EXPERT_VERSION
+    assert json.loads((run / "dataset.json").read_text()) == {
+        "dataset": str(dataset), "episodes": 4, "expert_version": EXPERT_VERSION}
 
     from meco_policy import load_policy
 
@@ -356,6 +359,10 @@ def test_a_dataset_from_another_expert_version_is_refused_and_kept(tmp_path, mon
     with pytest.raises(DatasetError, match=rf"expert version {EXPERT_VERSION - 1}.*version {EXPERT_VERSION}.*--overwrite"):
         run_assets.ensure_dataset(out, "MecoStackCubes-v0", 2, 0, quiet=True)
     assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
+    with h5py.File(out / "episode_000001.h5", "r+") as f:  # as recorded on the arm: no scripted expert, no version
+        del f.attrs["expert_version"]
+        f.attrs["seed"] = -1
+    assert run_assets.ensure_dataset(out, "MecoStackCubes-v0", 2, 0, quiet=True) == out
 
 
 def test_action_windows_widen_the_batch_and_only_the_action_loss(dataset, tmp_path, monkeypatch):
