@@ -28,9 +28,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from meco_envs.expert import EXPERT_VERSION  # noqa: E402
 from meco_policy.pipeline.confidence import mean_ci95  # noqa: E402
 from meco_policy.pipeline.configuration_policy import default_values  # noqa: E402
-from meco_policy.pipeline.report_tables import recipe_changes  # noqa: E402
+from meco_policy.pipeline.report_tables import recipe_changes, run_expert_version  # noqa: E402
 from meco_policy.report import replace_block  # noqa: E402
 
 MARKS = ("<!-- meco-targets:start -->", "<!-- meco-targets:end -->")
@@ -43,7 +44,8 @@ def recipe_label(row: dict) -> str:
     "not recorded" for a row stored before rows kept their run's config."""
     if "train" not in row:
         return "not recorded"
-    change = recipe_changes(default_values(), row["train"], ignore=_NOT_A_RECIPE)
+    today = default_values() | {"expert_version": EXPERT_VERSION}
+    change = recipe_changes(today, {"expert_version": 1} | row["train"], ignore=_NOT_A_RECIPE)
     return "defaults" if change == "baseline" else change
 
 
@@ -67,7 +69,7 @@ def run_row(env: str, variant: str, seed: int, run_dir: Path, wall_min: float, e
            "exit_code": exit_code}
     cfg_path = run_dir / "train_config.json"
     if cfg_path.is_file():  # the recipe it ran, so a later change of the defaults does not relabel it
-        row["train"] = json.loads(cfg_path.read_text())
+        row["train"] = json.loads(cfg_path.read_text()) | {"expert_version": run_expert_version(run_dir)}
     if res_path.is_file():
         res = json.loads(res_path.read_text())
         row.update(success_rate=res["success_rate"]["mean"], progress_rate=res["progress_rate"]["mean"],

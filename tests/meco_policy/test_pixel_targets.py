@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from meco_envs.expert import EXPERT_VERSION
 from meco_policy.pipeline.configuration_policy import TrainConfig
 
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pixel_targets.py"
@@ -20,7 +21,8 @@ _spec.loader.exec_module(targets)
 def _row(variant: str, seed: int, sr: float | None, **train) -> dict:
     row = {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "wall_min": 50.0,
            "train": {"env": "MecoStackCubes-v0", "variant": variant, "seed": seed, "num_threads": 1,
-                     "action_windows": TrainConfig.action_windows, **train}}  # a run made at today's defaults
+                     "action_windows": TrainConfig.action_windows, "expert_version": EXPERT_VERSION,
+                     **train}}  # a run made at today's defaults
     if sr is not None:
         row.update(success_rate=sr, progress_rate=sr)
     return row
@@ -51,6 +53,7 @@ def _finished_run(run: Path, env: str, variant: str, seed: int, sr: float) -> No
     (run / "eval" / env).mkdir(parents=True)
     (run / "train_config.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed,
                                                        "action_windows": TrainConfig.action_windows}))
+    (run / "dataset.json").write_text(json.dumps({"dataset": "d", "episodes": 10, "expert_version": EXPERT_VERSION}))
     per_episode = [100.0 if i < sr / 10 else 0.0 for i in range(10)]
     (run / "eval" / env / "results.json").write_text(json.dumps(
         {"success_rate": {"mean": sr, "per_episode": per_episode}, "progress_rate": {"mean": sr + 5}}))
@@ -96,9 +99,13 @@ def test_a_recorded_row_keeps_its_runs_config(tmp_path, monkeypatch):
     targets.main()
     (row,) = json.loads((out / "targets.json").read_text())["rows"]
     assert row["train"] == {"env": "MecoStackCubes-v0", "variant": "meco", "seed": 0,
-                            "action_windows": TrainConfig.action_windows}
+                            "action_windows": TrainConfig.action_windows, "expert_version": EXPERT_VERSION}
     assert targets.recipe_label(row) == "defaults"
     assert targets.recipe_label({**row, "train": {**row["train"], "action_windows": 7}}) == "action_windows=7"
+    older_data = {k: v for k, v in row["train"].items() if k != "expert_version"}  # a row from before versions
+    assert targets.recipe_label({**row, "train": older_data}) == "expert_version=1"
+    (run / "dataset.json").unlink()  # a run from before dataset.json: its data came from expert version 1
+    assert targets.run_row("MecoStackCubes-v0", "meco", 0, run, 50, 0)["train"]["expert_version"] == 1
 
 
 def test_a_run_from_before_a_field_keeps_what_the_code_did_then_when_its_default_changes(monkeypatch):
