@@ -106,8 +106,8 @@ def verdict(success_rate: float, episodes: int) -> str:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
     return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there; "
             "the closest command is `python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min "
-            "of MECo-WAM training beside a 30-min localiser: recipe rows a1 and a2 measured 72% SR over 50 "
-            "held-out episodes for each of two training seeds, about 54 min from nothing on 2 cores). "
+            "of MECo-WAM training beside a 30-min localiser: recipe row n3 measured 80% SR over 50 held-out "
+            "episodes for one training seed, 51 min from nothing on 2 cores). "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 
