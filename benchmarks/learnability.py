@@ -85,7 +85,7 @@ def ladder(env_id: str, args: argparse.Namespace) -> dict:
         rows[f"privileged-{n}"] = row
         print(f"{env_id} privileged {n} demos: {row}", flush=True)
     return {"env_id": env_id, "eval_seeds": [seeds[0], seeds[-1]], "episodes": args.eval_episodes,
-            "dataset": str(data), "rows": rows}
+            "dataset": str(data), "expert_version": EXPERT_VERSION, "rows": rows}
 
 
 def plot(out: Path) -> Path | None:

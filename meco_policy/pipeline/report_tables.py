@@ -313,11 +313,13 @@ def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) ->
             if name != "expert" and (row.get("demos") != 1000 or row.get("noise", 0.0) != 0.0):
                 continue
             policy = "expert" if name == "expert" else "privileged MLP"
-            if (doc["env_id"], policy) in seen:  # another file of the same env id (e.g. the DART one) repeats it
+            version = doc.get("expert_version", 1)  # files from before it was recorded: version 1
+            if (doc["env_id"], policy, version) in seen:  # another file of the same data (e.g. the DART one)
                 continue
-            seen.add((doc["env_id"], policy))
+            seen.add((doc["env_id"], policy, version))
             inputs = "simulator state" if name == "expert" else "exact cube poses + joints"
-            budget = "--" if row.get("train_s") is None else f"{row['train_steps']} steps, {row['train_s'] / 60:.0f} min"
+            budget = (f"expert v{version}" if row.get("train_s") is None
+                      else f"{row['train_steps']} steps, {row['train_s'] / 60:.0f} min, expert v{version}")
             rows.append((doc["env_id"], _RUNG[policy], policy, inputs, budget, seeds,
                          row["success_rate"], row["progress_rate"]))
     for run in run_dirs:

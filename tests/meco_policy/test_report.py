@@ -175,6 +175,10 @@ def test_ladder_orders_expert_privileged_fastwam_meco_and_keeps_only_the_clean_1
     assert [r.split(" | ")[1] for r in rows] == ["expert", "privileged MLP", "fastwam (f)", "meco (m)"]
     assert "| 96 |" in rows[1]  # the clean 1000-demonstration MLP, not the 300 or the noisy one
     assert "localiser 30 min, 3.8 mm" in rows[2] and "| 50 |" in rows[2] and "| 30 |" in rows[3]
+    newer = {**doc, "expert_version": 2, "rows": {"privileged-1000": mlp(1000, 0.0, 98.0)}}
+    both = ladder_table([doc, newer], []).splitlines()[2:]
+    assert "| 16000 steps, 10 min, expert v1 |" in both[1] and "| 96 |" in both[1]
+    assert "| 16000 steps, 10 min, expert v2 |" in both[2] and "| 98 |" in both[2]  # other data: not deduplicated
 
 
 def test_ladder_names_an_evaluation_run_off_the_policy_defaults(tmp_path):
