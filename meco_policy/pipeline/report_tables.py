@@ -213,16 +213,17 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
 
 def learnability_table(docs: Sequence[dict]) -> str:
     """The ladder of `benchmarks/learnability.py`: expert and privileged baseline per env id and data size."""
-    lines = ["| env id | policy | demos | data noise | SR % | PR % | CR | train steps | train min |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| env id | policy | expert version | demos | data noise | SR % | PR % | CR | train steps | train min |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for doc in docs:
+        version = doc.get("expert_version", 1)  # files from before it was recorded: version 1
         for name, row in doc["rows"].items():
             policy = "expert" if name == "expert" else "privileged MLP"
             steps = "--" if row.get("train_steps") is None else str(row["train_steps"])
             minutes = "--" if row.get("train_s") is None else f"{row['train_s'] / 60:.1f}"
             demos = "--" if row.get("demos") is None else str(row["demos"])
             noise = "--" if name == "expert" else f"{row.get('noise', 0.0):g}"
-            lines.append(f"| {doc['env_id']} | {policy} | {demos} | {noise} | {row['success_rate']:.0f} | "
+            lines.append(f"| {doc['env_id']} | {policy} | {version} | {demos} | {noise} | {row['success_rate']:.0f} | "
                          f"{row['progress_rate']:.0f} | {row['corrections']:.2f} | {steps} | {minutes} |")
     n = sorted({doc["episodes"] for doc in docs})
     seeds = sorted({tuple(doc["eval_seeds"]) for doc in docs})

@@ -186,3 +186,16 @@ def test_ladder_names_an_evaluation_run_off_the_policy_defaults(tmp_path):
 
     run = _fake_run(tmp_path, "r", {}, sr=6, ensemble=0.05)
     assert "| fastwam (r, ensemble_decay=0.05) |" in ladder_table([], [run])
+
+
+def test_learnability_table_names_the_expert_version_of_each_file():
+    from meco_policy.pipeline.report_tables import learnability_table
+
+    row = {"success_rate": 96.0, "progress_rate": 98.0, "corrections": 0.0, "demos": 1000, "noise": 0.0,
+           "train_s": 600.0, "train_steps": 16000}
+    old = {"env_id": "MecoStackCubes-v0", "eval_seeds": [1000000, 1000049], "episodes": 50,
+           "rows": {"privileged-1000": row}}
+    new = {**old, "expert_version": 2, "rows": {"privileged-1000": {**row, "success_rate": 98.0}}}
+    lines = learnability_table([old, new]).splitlines()
+    assert lines[2].startswith("| MecoStackCubes-v0 | privileged MLP | 1 | 1000 | 0 | 96 |")
+    assert lines[3].startswith("| MecoStackCubes-v0 | privileged MLP | 2 | 1000 | 0 | 98 |")
