@@ -2,8 +2,9 @@
 
     python benchmarks/archive_run.py runs/a1-meco-aw48 [runs/...] [--into benchmarks/results/recipe]
 
-Copied: train_config.json, metrics.jsonl, loss_curve.png, dataset.json, every eval/*/results.json, every can_sim/*.json and
-the localiser's log from the newest checkpoint. Files already in the destination are replaced; others stay.
+Copied: train_config.json, metrics.jsonl, loss_curve.png, dataset.json, every eval/*/results.json, every
+can_sim/*.json and the localiser's log from the newest checkpoint. Files already in the destination are
+replaced; others stay.
 """
 
 from __future__ import annotations

@@ -211,12 +211,17 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
     return "\n".join(parts)
 
 
+def _doc_expert_version(doc: dict) -> int:
+    """The expert version of a `benchmarks/learnability.py` file (1 for files from before it was recorded)."""
+    return doc.get("expert_version", 1)
+
+
 def learnability_table(docs: Sequence[dict]) -> str:
     """The ladder of `benchmarks/learnability.py`: expert and privileged baseline per env id and data size."""
     lines = ["| env id | policy | expert version | demos | data noise | SR % | PR % | CR | train steps | train min |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for doc in docs:
-        version = doc.get("expert_version", 1)  # files from before it was recorded: version 1
+        version = _doc_expert_version(doc)
         for name, row in doc["rows"].items():
             policy = "expert" if name == "expert" else "privileged MLP"
             steps = "--" if row.get("train_steps") is None else str(row["train_steps"])
@@ -314,7 +319,7 @@ def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) ->
             if name != "expert" and (row.get("demos") != 1000 or row.get("noise", 0.0) != 0.0):
                 continue
             policy = "expert" if name == "expert" else "privileged MLP"
-            version = doc.get("expert_version", 1)  # files from before it was recorded: version 1
+            version = _doc_expert_version(doc)
             if (doc["env_id"], policy, version) in seen:  # another file of the same data (e.g. the DART one)
                 continue
             seen.add((doc["env_id"], policy, version))

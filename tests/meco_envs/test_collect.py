@@ -191,7 +191,8 @@ def test_resume_tops_up_keeping_episodes_and_seeds(tmp_path: Path) -> None:
     with h5py.File(tmp_path / "episode_000001.h5", "r+") as f:
         assert f.attrs["expert_version"] == EXPERT_VERSION
         del f.attrs["expert_version"]  # as an episode from before versions were recorded
-    with pytest.raises(CollectError, match=rf"recorded with .*expert version 1.*asks for .*expert version {EXPERT_VERSION}"):
+    mismatch = rf"recorded with .*expert version 1.*asks for .*expert version {EXPERT_VERSION}"
+    with pytest.raises(CollectError, match=mismatch):
         collect(episodes=3, out=str(tmp_path), seed=10, resume=True, **SMALL)
 
 

@@ -356,7 +356,8 @@ def test_a_dataset_from_another_expert_version_is_refused_and_kept(tmp_path, mon
         f.attrs["expert_version"] = EXPERT_VERSION - 1
     before = sorted((p.name, p.stat().st_size) for p in out.iterdir())
     monkeypatch.setattr(run_assets, "collect", lambda cfg: pytest.fail("must not collect over it"))
-    with pytest.raises(DatasetError, match=rf"expert version {EXPERT_VERSION - 1}.*version {EXPERT_VERSION}.*--overwrite"):
+    refusal = rf"expert version {EXPERT_VERSION - 1}.*version {EXPERT_VERSION}.*--overwrite"
+    with pytest.raises(DatasetError, match=refusal):
         run_assets.ensure_dataset(out, "MecoStackCubes-v0", 2, 0, quiet=True)
     assert sorted((p.name, p.stat().st_size) for p in out.iterdir()) == before
     with h5py.File(out / "episode_000001.h5", "r+") as f:  # as recorded on the arm: no scripted expert, no version
