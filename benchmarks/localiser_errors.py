@@ -1,0 +1,128 @@
+"""Where a trained cube localiser errs: its held-out position error split by what each cube is doing.
+
+Mean error alone hides where it comes from (n3's localiser: mean 3.0 mm, median 1.5, p90 5.8). Each
+(frame, cube) of the held-out episodes falls in one class, from the simulator's `environment_state`:
+
+- ``on table``: resting on the table, no carried cube above it;
+- ``on a cube``: resting on another cube, no carried cube above it;
+- ``under the carried cube``: on the table or a cube, with a carried cube within `ABOVE_XY_M` above it
+  (the target while the policy aligns and lowers; the gripper hides part of it from the front camera);
+- ``carried``: neither on the table nor on a cube (in the gripper or falling).
+
+Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
+       [--seed 0] [--camera front] [--stride 2] [--out benchmarks/results/localiser_errors/NAME.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
+from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
+from meco_policy.model.localiser import WEIGHTS_FILE, load_localiser  # noqa: E402
+from meco_policy.model.state_targets import CUBE_FIELDS, FEATURES_PER_CUBE, WORKSPACE_SCALE_M  # noqa: E402
+from meco_policy.pipeline.localiser_training import split_paths  # noqa: E402
+
+RESTING_TOL_M = 0.003
+"""A cube rests on a surface when its centre is within this of the height resting there puts it."""
+ABOVE_XY_M = 0.04
+"""A carried cube this close in xy counts as above a resting cube."""
+CLASSES = ("on table", "on a cube", "under the carried cube", "carried")
+
+
+def cube_classes(environment_state: np.ndarray) -> np.ndarray:
+    """(T, 24) environment_state -> (T, 3) indices into `CLASSES`."""
+    s = np.asarray(environment_state, dtype=np.float64).reshape(len(environment_state), 3, CUBE_FIELDS)
+    pos, half = s[..., :3], s[..., 7] / 2.0
+    on_table = np.abs(pos[..., 2] - half) <= RESTING_TOL_M
+    on_cube = np.zeros_like(on_table)
+    for i in range(3):
+        for j in range(3):
+            if i == j:
+                continue
+            xy = np.linalg.norm(pos[:, i, :2] - pos[:, j, :2], axis=-1)
+            dz = pos[:, i, 2] - pos[:, j, 2] - half[:, i] - half[:, j]
+            on_cube[:, i] |= (xy < half[:, j]) & (np.abs(dz) <= RESTING_TOL_M)
+    resting = on_table | on_cube
+    carried = ~resting
+    under = np.zeros_like(on_table)
+    for i in range(3):
+        for j in range(3):
+            if i != j:
+                xy = np.linalg.norm(pos[:, i, :2] - pos[:, j, :2], axis=-1)
+                under[:, i] |= resting[:, i] & carried[:, j] & (xy < ABOVE_XY_M) & (pos[:, j, 2] > pos[:, i, 2])
+    cls = np.where(on_cube, 1, 0)
+    cls = np.where(under, 2, cls)
+    return np.where(carried, 3, cls)
+
+
+def errors_mm(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
+    """(T, 15) localiser features and (T, 24) environment_state -> (T, 3) position errors (mm)."""
+    from meco_policy.model.state_targets import state_head_targets
+
+    target = state_head_targets(target_state).numpy()
+    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
+    p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    return np.linalg.norm(p - t, axis=-1)
+
+
+def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
+    """One row per class: share of (frame, cube) samples, mean, median and p90 error (mm)."""
+    rows = []
+    for k, name in enumerate(CLASSES + ("all",)):
+        e = err if name == "all" else err[cls == k]
+        row = {"class": name, "samples": int(e.size), "share": float(e.size / err.size)}
+        if e.size:
+            row.update(mean=float(e.mean()), median=float(np.median(e)), p90=float(np.percentile(e, 90)))
+        rows.append(row)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--localiser", required=True, help="localiser.safetensors or a folder holding it")
+    parser.add_argument("--dataset", default="data/MecoStackCubes-v0")
+    parser.add_argument("--seed", type=int, default=0, help="the seed of the held-out split the localiser used")
+    parser.add_argument("--camera", default="front")
+    parser.add_argument("--stride", type=int, default=2)
+    parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    args = parser.parse_args(argv)
+    path = Path(args.localiser)
+    path = path / WEIGHTS_FILE if path.is_dir() else path
+    if not path.is_file():
+        parser.error(f"--localiser: no {WEIGHTS_FILE} at {path}")
+    episodes = list_episodes(args.dataset)
+    if not episodes:
+        parser.error(f"--dataset: no episodes in {args.dataset}")
+    net = load_localiser(path, LocaliserConfig())
+    _, held = split_paths(episodes, args.seed)
+    errs, classes = [], []
+    with torch.no_grad():
+        for ep in held:
+            a = read_episode(ep, ("pixels", "environment_state"), args.camera, steps=slice(None, None, args.stride))
+            errs.append(errors_mm(net.locate(a["pixels"]).numpy(), a["environment_state"]))
+            classes.append(cube_classes(a["environment_state"]))
+    rows = summarise(np.concatenate(errs), np.concatenate(classes))
+    print(f"{path} on {len(held)} held-out episodes of {args.dataset}")
+    print(f"| class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|")
+    for r in rows:
+        if r["samples"]:
+            print(f"| {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | {r['median']:.2f} | {r['p90']:.2f} |")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"localiser": str(path), "dataset": args.dataset,
+                                              "held_out_episodes": len(held), "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
