@@ -49,6 +49,8 @@ class PolicyConfig:
         noise_scale: std of the initial noise of the action flow. 1 samples the learned distribution; 0
             starts every chunk from the noise mean, so the same observation always gives the same chunk
             (temporal ensembling then averages chunks of one mode, not samples of several).
+        cube_memory: with ``object_source='pixels'``, give the WAM each resting cube's running-mean localiser
+            estimate since it last moved instead of this frame's (`meco_policy.pipeline.object_memory`).
     """
 
     n_action_steps: int = 8
@@ -59,6 +61,7 @@ class PolicyConfig:
     ensemble_decay: float | None = 0.02
     object_source: str = "pixels"
     noise_scale: float = 1.0
+    cube_memory: bool = False
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
@@ -248,6 +251,7 @@ class EvalConfig:
             checkpoint's setting.
         num_inference_steps: Euler steps of the action flow (see `PolicyConfig.num_inference_steps`); None
             keeps the checkpoint's setting.
+        cube_memory: see `PolicyConfig.cube_memory`; None keeps the checkpoint's setting.
         label: method name in the printed table.
     """
 
@@ -265,6 +269,7 @@ class EvalConfig:
     object_source: str | None = None
     noise_scale: float | None = None
     num_inference_steps: int | None = None
+    cube_memory: bool | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:

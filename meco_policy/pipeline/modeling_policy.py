@@ -35,6 +35,7 @@ from meco_policy.pipeline.checkpoint import load_checkpoint
 from meco_policy.pipeline.configuration_policy import PolicyConfig
 from meco_policy.pipeline.normalization import Normalizer
 from meco_policy.pipeline.object_inputs import role_ordered
+from meco_policy.pipeline.object_memory import CubeMemory
 from meco_policy.pipeline.restore import load_run_encoders, load_run_localiser, rebuild_model
 from meco_policy.pipeline.temporal_ensemble import ensembled_action
 
@@ -71,6 +72,7 @@ class MecoPolicy:
             (None: only the planning calls check it, through `encode_frames`).
         locate: uint8 (B, H, W, 3) frames -> (B, 15) cube features in environment order (the frozen
             localiser); needed when the model has the localiser and `config.object_source` is ``pixels``.
+        tcp_position: (7,) agent_pos -> (3,) tcp position (m); needed with `config.cube_memory`.
     """
 
     def __init__(
@@ -83,6 +85,7 @@ class MecoPolicy:
         default_task: str | None,
         image_hw: tuple[int, int] | None = None,
         locate: Callable[[np.ndarray], torch.Tensor] | None = None,
+        tcp_position: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.deployed = deployed.eval()
         self.locate = locate
@@ -90,6 +93,11 @@ class MecoPolicy:
         if self.uses_objects and config.object_source == "pixels" and locate is None:
             raise ConfigError("locate: the model reads cube features from its localiser; pass one "
                               "(or object_source='privileged')")
+        self._memory = None
+        if config.cube_memory and config.object_source == "pixels" and self.uses_objects:
+            if tcp_position is None:
+                raise ConfigError("tcp_position: cube_memory needs the arm's forward kinematics")
+            self._memory = CubeMemory(tcp_position)
         self.encode_frames = encode_frames
         self.tokenize = tokenize
         self.normalizer = normalizer
@@ -106,6 +114,8 @@ class MecoPolicy:
         """Forget queued actions and past chunks; call at every episode start."""
         self._queue.clear()
         self._chunks.clear()
+        if self._memory is not None:
+            self._memory.reset()
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: Mapping[str, Any]) -> np.ndarray:
@@ -201,7 +211,7 @@ class MecoPolicy:
         ids = torch.stack([torch.as_tensor(self.tokenize(t), dtype=torch.long).reshape(-1) for t in tasks])
         anchor = self.normalizer.normalize_state(torch.from_numpy(state))
         if self.uses_objects:
-            anchor = torch.cat([anchor, role_ordered(self._cube_features(obs, frames), tasks)], dim=1)
+            anchor = torch.cat([anchor, role_ordered(self._cube_features(obs, frames, state), tasks)], dim=1)
         return PolicyInputs(
             frame_tokens=self.encode_frames(frames).to(self.device),
             state=anchor.to(self.device),
@@ -209,10 +219,11 @@ class MecoPolicy:
             batched=batched,
         )
 
-    def _cube_features(self, obs: Mapping[str, Any], frames: np.ndarray) -> torch.Tensor:
+    def _cube_features(self, obs: Mapping[str, Any], frames: np.ndarray, state: np.ndarray) -> torch.Tensor:
         """(B, 15) cube features in environment order, from the localiser or the simulator's state."""
         if self.config.object_source == "pixels":
-            return self.locate(frames).float().cpu()
+            located = self.locate(frames).float().cpu()
+            return located if self._memory is None else self._memory(located, state)
         if "environment_state" not in obs:
             raise ShapeError("obs: object_source 'privileged' reads obs['environment_state'], which is missing")
         env_state = np.asarray(obs["environment_state"], dtype=np.float32)
@@ -258,9 +269,15 @@ def load_policy(path: str | Path, device: str = "cpu", chunked: bool = False, **
     encoders = load_run_encoders(ckpt, model_cfg, with_teacher=False)
     tasks = sorted(set(ckpt.config.get("tasks", [])))
     deployed = model.deploy().to(config.device)
-    locate = None
+    locate = tcp_position = None
     if model_cfg.localiser.enabled and config.object_source == "pixels":
         locate = load_run_localiser(ckpt, model_cfg).locate
+        if config.cube_memory:
+            from robots.arx_r5.kinematics import ArmKinematics  # Pinocchio, only when the memory is on
+
+            fk = ArmKinematics().fk_tcp
+            tcp_position = lambda q: fk(q[:6])[:3, 3]  # noqa: E731
     return MecoPolicy(deployed, encoders.encode, encoders.tokenize, Normalizer.from_dict(ckpt.normalization),
                       config, default_task=tasks[0] if len(tasks) == 1 else None,
-                      image_hw=tuple(encoders.tokenizer.config.image_hw), locate=locate)
+                      image_hw=tuple(encoders.tokenizer.config.image_hw), locate=locate,
+                      tcp_position=tcp_position)

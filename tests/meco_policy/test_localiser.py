@@ -97,6 +97,24 @@ def test_trained_run_carries_its_localiser_and_a0_reads_it(run_dir):
     assert not np.allclose(a, policy.predict_action_chunk(obs))  # the chunk depends on the cube features
 
 
+def test_cube_memory_averages_a_resting_cube_across_frames_until_reset(run_dir):
+    policy = load_policy(run_dir, cube_memory=True)
+    obs = _obs()
+    obs["agent_pos"] = np.zeros(7, dtype=np.float32)  # tcp far above the cubes of `_fixed`
+    fixed = state_head_targets(obs["environment_state"])[None]
+    wobble = torch.zeros(1, 15)
+    wobble[0, 0] = 0.02  # cube 0 x: +2 mm in workspace units
+
+    policy.locate = lambda frames: fixed.clone()
+    first = policy.prepare_inputs(obs).state[:, 7:]
+    policy.locate = lambda frames: fixed + wobble
+    second = policy.prepare_inputs(obs).state[:, 7:]
+    torch.testing.assert_close(second - first, wobble / 2)  # the mean of the two frames
+    policy.reset()
+    torch.testing.assert_close(policy.prepare_inputs(obs).state[:, 7:] - first, wobble)  # forgotten
+    assert load_policy(run_dir).config.cube_memory is False
+
+
 def test_privileged_source_reads_the_simulator_state(run_dir):
     policy = load_policy(run_dir, object_source="privileged")
     obs = _obs()
