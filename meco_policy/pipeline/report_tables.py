@@ -24,9 +24,11 @@ from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 _NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device",
                          "episodes"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
-_EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "num_inference_steps", "env")
+_EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "num_inference_steps", "cube_memory",
+                "env")
 # What an unset field meant in results written before the policy's own config was stored beside them.
-_EVAL_UNSET = {"noise_scale": 1.0, "n_action_steps": 8, "object_source": "pixels", "num_inference_steps": 10}
+_EVAL_UNSET = {"noise_scale": 1.0, "n_action_steps": 8, "object_source": "pixels", "num_inference_steps": 10,
+               "cube_memory": False}
 
 
 def eval_recipe(res: dict) -> dict:

@@ -125,11 +125,11 @@ def test_recipe_settings_prefer_the_policys_effective_config():
 
     old = {"config": {"env": "E", "ensemble_decay": None, "n_action_steps": None}}
     assert eval_recipe(old) == {"n_action_steps": 8, "ensemble_decay": None, "object_source": "pixels",
-                                "noise_scale": 1.0, "num_inference_steps": 10, "env": "E"}
+                                "noise_scale": 1.0, "num_inference_steps": 10, "cube_memory": False, "env": "E"}
     new = {**old, "policy_config": {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
-                                    "noise_scale": 0.0, "num_inference_steps": 20}}
+                                    "noise_scale": 0.0, "num_inference_steps": 20, "cube_memory": True}}
     assert eval_recipe(new) == {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
-                                "noise_scale": 0.0, "num_inference_steps": 20, "env": "E"}
+                                "noise_scale": 0.0, "num_inference_steps": 20, "cube_memory": True, "env": "E"}
 
 
 def test_demo_verdict_names_the_closest_command_when_short():
