@@ -70,12 +70,22 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: Type, skip: tuple[s
         help_text = f"{doc} (default: %(default)s)" if doc else "(default: %(default)s)"
         if kind == "bool":
             parser.add_argument(flag, action="store_true", default=default, help=help_text)
+        elif kind.startswith("bool"):  # bool | None: an explicit true / false, or none for "keep"
+            parser.add_argument(flag, type=_boolean, default=default, metavar="{true,false,none}", help=help_text)
         elif kind.startswith("int"):
             parser.add_argument(flag, type=_number(int, "None" in kind), default=default, help=help_text)
         elif kind.startswith("float"):
             parser.add_argument(flag, type=_number(float, "None" in kind), default=default, help=help_text)
         else:
             parser.add_argument(flag, type=str, default=default, help=help_text)
+
+
+def _boolean(text: str) -> bool | None:
+    """An argparse type for an optional bool: true / false (also 1 / 0, yes / no) or none."""
+    value = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False, "none": None}.get(text.lower())
+    if value is None and text.lower() != "none":
+        raise argparse.ArgumentTypeError(f"expected true, false or none, got {text!r}")
+    return value
 
 
 def _number(conv, optional: bool):

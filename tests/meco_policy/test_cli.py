@@ -111,3 +111,20 @@ def test_help_describes_every_flag_with_its_default(module, flag, words, capsys)
     flags = {tok.strip("[]|") for tok in out.split()}
     flags = {f for f in flags if re.fullmatch(r"--[a-z][a-z-]*", f)} - {"--help"}
     assert out.count("(default:") == len(flags), sorted(flags)  # one default per flag
+
+
+def test_an_optional_bool_flag_parses_true_false_none_and_rejects_the_rest(capsys):
+    import argparse
+
+    from meco_policy.cli import add_dataclass_args, parse_config
+    from meco_policy.pipeline.configuration_policy import EvalConfig
+
+    parser = argparse.ArgumentParser(prog="p")
+    add_dataclass_args(parser, EvalConfig)
+    assert parse_config(parser, EvalConfig, ["--cube-memory", "false"]).cube_memory is False
+    assert parse_config(parser, EvalConfig, ["--cube-memory", "True"]).cube_memory is True
+    assert parse_config(parser, EvalConfig, ["--cube-memory", "none"]).cube_memory is None
+    assert parse_config(parser, EvalConfig, []).cube_memory is None
+    with pytest.raises(SystemExit) as info:
+        parse_config(parser, EvalConfig, ["--cube-memory", "maybe"])
+    assert info.value.code == 2 and "expected true, false or none" in capsys.readouterr().err
