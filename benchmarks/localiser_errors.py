@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from safetensors import safe_open  # noqa: E402
 
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
 from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
@@ -103,23 +104,26 @@ def main(argv: list[str] | None = None) -> int:
     episodes = list_episodes(args.dataset)
     if not episodes:
         parser.error(f"--dataset: no episodes in {args.dataset}")
-    net = load_localiser(path, LocaliserConfig())
+    frame = "camera" if "reference_extrinsics" in safe_open(str(path), "pt").keys() else "world"
+    net = load_localiser(path, LocaliserConfig(frame=frame))
     _, held = split_paths(episodes, args.seed)
     errs, classes = [], []
+    fields = ("pixels", "environment_state") + (("extrinsics",) if frame == "camera" else ())
     with torch.no_grad():
         for ep in held:
-            a = read_episode(ep, ("pixels", "environment_state"), args.camera, steps=slice(None, None, args.stride))
-            errs.append(errors_mm(net.locate(a["pixels"]).numpy(), a["environment_state"]))
+            a = read_episode(ep, fields, args.camera, steps=slice(None, None, args.stride))
+            located = net.locate(a["pixels"], a.get("extrinsics"))
+            errs.append(errors_mm(located.numpy(), a["environment_state"]))
             classes.append(cube_classes(a["environment_state"]))
     rows = summarise(np.concatenate(errs), np.concatenate(classes))
-    print(f"{path} on {len(held)} held-out episodes of {args.dataset}")
-    print(f"| class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|")
+    print(f"{path} ({frame} frame) on {len(held)} held-out episodes of {args.dataset}")
+    print("| class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|")
     for r in rows:
         if r["samples"]:
             print(f"| {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | {r['median']:.2f} | {r['p90']:.2f} |")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"localiser": str(path), "dataset": args.dataset,
+        Path(args.out).write_text(json.dumps({"localiser": str(path), "frame": frame, "dataset": args.dataset,
                                               "held_out_episodes": len(held), "rows": rows}, indent=2))
     return 0
 

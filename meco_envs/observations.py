@@ -5,6 +5,7 @@ obs_type                   keys
 =========================  ==================================================
 ``pixels_agent_pos``       ``pixels``, ``agent_pos`` (default)
 ``pixels_agent_pos_state`` ``pixels``, ``agent_pos``, ``environment_state``
+``pixels_camera_agent_pos`` ``pixels``, ``camera``, ``agent_pos``
 ``pixels_depth_agent_pos`` ``pixels``, ``depth``, ``camera``, ``agent_pos``
 ``all``                    ``pixels``, ``depth``, ``camera``, ``agent_pos``, ``environment_state``
 ``state``                  ``agent_pos``, ``environment_state`` (no rendering)
@@ -34,6 +35,7 @@ from robots.arx_r5 import GRIPPER_STROKE_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
 OBS_TYPES: dict[str, tuple[str, ...]] = {
     "pixels_agent_pos": ("pixels", "agent_pos"),
     "pixels_agent_pos_state": ("pixels", "agent_pos", "environment_state"),
+    "pixels_camera_agent_pos": ("pixels", "camera", "agent_pos"),
     "pixels_depth_agent_pos": ("pixels", "depth", "camera", "agent_pos"),
     "all": ("pixels", "depth", "camera", "agent_pos", "environment_state"),
     "state": ("agent_pos", "environment_state"),

@@ -406,6 +406,9 @@ class StateHeadConfig:
         _check(self.hidden >= 1, f"state_head.hidden: expected >= 1, got {self.hidden}")
 
 
+LOCALISER_FRAMES = ("world", "camera")
+
+
 @dataclass
 class LocaliserConfig:
     """Cube localiser: a small CNN with a spatial soft-argmax that reads the current frame and gives the cube
@@ -431,6 +434,11 @@ class LocaliserConfig:
         position_noise_m: Std of the Gaussian noise added to the cube positions the WAM trains on (m).
         train_beside_wam: Train it in a second process while the WAM trains (one core each: the WAM does not
             read it until deployment); False trains it before the WAM.
+        frame: Where it regresses the cube positions. ``world``: the arm's base frame, as the WAM reads them.
+            ``camera``: the frame of a fixed reference camera pose (its first training frame's extrinsics);
+            deployment maps them to the base frame with each frame's camera extrinsics (``obs["camera"]``), so a
+            camera that moved (the randomized ids' jitter, a re-mounted real camera) moves only its calibration.
+            With a fixed camera both give the same positions.
     """
 
     enabled: bool = True
@@ -442,8 +450,10 @@ class LocaliserConfig:
     frame_stride: int = 2
     position_noise_m: float = 0.003
     train_beside_wam: bool = True
+    frame: str = "world"
 
     def __post_init__(self) -> None:
+        _check(self.frame in LOCALISER_FRAMES, f"localiser.frame: expected one of {LOCALISER_FRAMES}, got {self.frame!r}")
         for name in ("channels", "keypoints", "batch_size", "frame_stride"):
             _check(getattr(self, name) >= 1, f"localiser.{name}: expected >= 1, got {getattr(self, name)}")
         for name in ("train_minutes", "lr"):

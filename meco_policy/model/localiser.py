@@ -3,7 +3,9 @@
 Conv features at a quarter of the resolution, a spatial soft-argmax per keypoint map (its expected image
 position, with a peak strength saying how present it is), then an MLP to 3 x (x, y, z, sin 4yaw, cos 4yaw).
 The soft-argmax keeps sub-cell position, which pooling and patch tokens lose. Pixel-coordinate channels are
-appended to the input so the convs know where they are.
+appended to the input so the convs know where they are. A ``camera``-frame localiser (`LocaliserConfig.frame`)
+keeps its reference camera pose as a buffer and maps its output to the base frame with each frame's extrinsics
+(`camera_frame`).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from meco_policy.errors import ShapeError
+from meco_policy.model.camera_frame import reference_to_base
 from meco_policy.model.configuration_meco import LocaliserConfig
 from meco_policy.model.state_targets import CUBE_FEATURE_DIM
 
@@ -23,11 +26,15 @@ WEIGHTS_FILE = "localiser.safetensors"
 
 
 class CubeLocaliser(nn.Module):
-    """(B, 3, H, W) float frames in [0, 1] -> (B, 15) cube features, in the environment's cube order."""
+    """(B, 3, H, W) float frames in [0, 1] -> (B, 15) cube features, in the environment's cube order, in its
+    config's frame (`locate` gives them in the base frame)."""
 
     def __init__(self, config: LocaliserConfig | None = None) -> None:
         super().__init__()
         cfg = config or LocaliserConfig()
+        self.frame = cfg.frame
+        if cfg.frame == "camera":  # set by training; saved and loaded with the weights
+            self.register_buffer("reference_extrinsics", torch.eye(4, dtype=torch.float64))
         c, k = cfg.channels, cfg.keypoints
         self.conv = nn.Sequential(  # no norm layers: they cost about 30 % more on CPU
             nn.Conv2d(5, c // 2, 3, stride=2, padding=1), nn.ReLU(),
@@ -54,9 +61,24 @@ class CubeLocaliser(nn.Module):
         return self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
 
     @torch.no_grad()
-    def locate(self, frames: np.ndarray) -> torch.Tensor:
-        """uint8 (B, H, W, 3) frames -> (B, 15) cube features (eval mode, no gradients)."""
-        return self.eval()(frames_to_input(frames))
+    def locate(self, frames: np.ndarray, extrinsics: np.ndarray | None = None) -> torch.Tensor:
+        """uint8 (B, H, W, 3) frames -> (B, 15) cube features in the base frame (eval mode, no gradients).
+
+        Args:
+            frames: The camera's images.
+            extrinsics: (B, 4, 4) camera-to-base poses of those images; needed by a ``camera``-frame localiser.
+
+        Raises:
+            ShapeError: malformed frames, or a ``camera``-frame localiser without (B, 4, 4) finite extrinsics.
+        """
+        features = self.eval()(frames_to_input(frames))
+        if self.frame != "camera":
+            return features
+        if extrinsics is None:
+            raise ShapeError("extrinsics: this localiser reads cube positions in the camera's frame and needs the "
+                             "camera pose of each frame (obs['camera'][cam]['extrinsics'])")
+        ext = torch.as_tensor(np.asarray(extrinsics, dtype=np.float64))
+        return reference_to_base(features, ext[None] if ext.ndim == 2 else ext, self.reference_extrinsics)
 
 
 def frames_to_input(frames: np.ndarray) -> torch.Tensor:

@@ -159,9 +159,12 @@ def make_vec_factory(env_id: str, max_steps: int | None, camera: str,
 
 
 def _obs_kwargs(policy) -> dict[str, str]:
-    """Env kwargs for what the policy reads: the simulator's cube poses too for ``object_source='privileged'``."""
+    """Env kwargs for what the policy reads: the simulator's cube poses too for ``object_source='privileged'``,
+    the camera poses for a camera-frame localiser."""
     config = getattr(policy, "config", None)
-    return {"obs_type": "pixels_agent_pos_state"} if getattr(config, "object_source", None) == "privileged" else {}
+    if getattr(config, "object_source", None) == "privileged":
+        return {"obs_type": "pixels_agent_pos_state"}
+    return {"obs_type": "pixels_camera_agent_pos"} if getattr(policy, "reads_camera_pose", False) else {}
 
 
 def registered_max_steps(env_id: str) -> int:

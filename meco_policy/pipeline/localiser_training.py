@@ -16,6 +16,7 @@ import torch
 from tqdm import tqdm
 
 from meco_envs.dataset import read_episode
+from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import LocaliserConfig
 from meco_policy.model.localiser import CubeLocaliser, frames_to_input
@@ -27,14 +28,30 @@ HELD_OUT_FRACTION = 0.1
 EVAL_EVERY = 500
 
 
-def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 frames (N, H, W, 3) and cube-feature targets (N, 15) of every `stride`-th step of `paths`."""
+def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int,
+                          reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 frames (N, H, W, 3) and cube-feature targets (N, 15) of every `stride`-th step of `paths`.
+
+    Args:
+        reference: a (4, 4) reference camera pose: the targets are then in its frame (`camera_frame`), from each
+            frame's recorded extrinsics; None keeps them in the base frame.
+    """
     images, targets = [], []
+    fields = ("pixels", "environment_state") + (() if reference is None else ("extrinsics",))
     for path in tqdm(paths, desc="localiser frames", unit="ep", mininterval=5):
-        a = read_episode(Path(path), ("pixels", "environment_state"), camera, steps=slice(None, None, stride))
+        a = read_episode(Path(path), fields, camera, steps=slice(None, None, stride))
         images.append(a["pixels"])
-        targets.append(state_head_targets(a["environment_state"]).numpy())
+        feats = state_head_targets(a["environment_state"])
+        if reference is not None:
+            feats = base_to_reference(feats, torch.from_numpy(a["extrinsics"]).double(), torch.from_numpy(reference))
+        targets.append(feats.numpy())
     return np.concatenate(images), np.concatenate(targets)
+
+
+def reference_pose(paths: Sequence[Path], camera: str) -> np.ndarray:
+    """The (4, 4) reference camera pose of a ``camera``-frame localiser: the camera's pose at the first step of
+    the first of `paths`."""
+    return read_episode(Path(paths[0]), ("extrinsics",), camera, steps=slice(0, 1))["extrinsics"][0].astype(np.float64)
 
 
 def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
@@ -57,8 +74,11 @@ def evaluate_localiser(net: CubeLocaliser, frames: np.ndarray, targets: np.ndarr
 
 
 def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray, np.ndarray],
-                    cfg: LocaliserConfig, seed: int, quiet: bool = False) -> tuple[CubeLocaliser, dict]:
+                    cfg: LocaliserConfig, seed: int, quiet: bool = False,
+                    reference: np.ndarray | None = None) -> tuple[CubeLocaliser, dict]:
     """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss).
+
+    `reference` is the (4, 4) camera pose of a ``camera``-frame localiser's targets (`reference_pose`).
 
     Returns:
         The localiser (eval mode) and a log: steps, seconds, the held-out error curve and final error (mm).
@@ -69,6 +89,10 @@ def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = CubeLocaliser(cfg)
+    if cfg.frame == "camera":
+        if reference is None:
+            raise ConfigError("localiser: a camera-frame localiser needs the reference camera pose of its targets")
+        net.reference_extrinsics.copy_(torch.from_numpy(np.asarray(reference, dtype=np.float64)))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     budget_s = 60.0 * cfg.train_minutes
     t0, step, curve = time.perf_counter(), 0, []

@@ -93,6 +93,8 @@ class MecoPolicy:
         if self.uses_objects and config.object_source == "pixels" and locate is None:
             raise ConfigError("locate: the model reads cube features from its localiser; pass one "
                               "(or object_source='privileged')")
+        self.reads_camera_pose = (self.uses_objects and config.object_source == "pixels"
+                                  and deployed.config.localiser.frame == "camera")
         self._memory = None
         if config.cube_memory and config.object_source == "pixels" and self.uses_objects:
             if tcp_position is None:
@@ -222,7 +224,8 @@ class MecoPolicy:
     def _cube_features(self, obs: Mapping[str, Any], frames: np.ndarray, state: np.ndarray) -> torch.Tensor:
         """(B, 15) cube features in environment order, from the localiser or the simulator's state."""
         if self.config.object_source == "pixels":
-            located = self.locate(frames).float().cpu()
+            located = (self.locate(frames, self._camera_pose(obs, len(frames))) if self.reads_camera_pose
+                       else self.locate(frames)).float().cpu()
             return located if self._memory is None else self._memory(located, state)
         if "environment_state" not in obs:
             raise ShapeError("obs: object_source 'privileged' reads obs['environment_state'], which is missing")
@@ -231,6 +234,21 @@ class MecoPolicy:
             raise ShapeError(f"obs['environment_state']: expected finite (24,) or (B, 24), got "
                              f"{np.shape(obs['environment_state'])}")
         return state_head_targets(env_state.reshape(frames.shape[0], 3 * CUBE_FIELDS))
+
+    def _camera_pose(self, obs: Mapping[str, Any], batch: int) -> np.ndarray:
+        """(B, 4, 4) camera-to-base pose of the policy camera, from ``obs["camera"]``."""
+        cam = self.config.camera
+        try:
+            pose = np.asarray(obs["camera"][cam]["extrinsics"], dtype=np.float64)
+        except (KeyError, TypeError) as exc:
+            raise ShapeError(f"obs['camera'][{cam!r}]['extrinsics']: missing; this policy's localiser reads cube "
+                             "positions in the camera's frame and needs each frame's camera pose (envs: "
+                             "obs_type='pixels_camera_agent_pos')") from exc
+        pose = pose[None] if pose.ndim == 2 else pose
+        if pose.shape != (batch, 4, 4) or not np.all(np.isfinite(pose)):
+            raise ShapeError(f"obs['camera'][{cam!r}]['extrinsics']: expected finite (4, 4) or ({batch}, 4, 4), "
+                             f"got {np.shape(obs['camera'][cam]['extrinsics'])}")
+        return pose
 
     def _tasks(self, task: Any, batch: int) -> list[str]:
         if task is None:

@@ -25,7 +25,7 @@ from meco_policy.model.tokenizer import train_tokenizer
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE, make_encoders
 from meco_policy.pipeline.frame_cache import CACHE_DIR, CacheError, FrameCache, file_hash, get_or_build_cache
 from meco_policy.pipeline.localiser_training import (
-    load_localiser_frames, split_paths, summary_line, train_localiser, write_log,
+    load_localiser_frames, reference_pose, split_paths, summary_line, train_localiser, write_log,
 )
 
 TOKENIZER_MAX_FRAMES = 8000  # frames sampled for tokenizer training (bounds memory: 8000 x 96 x 96 x 3 B = 221 MB)
@@ -262,6 +262,8 @@ def _localiser_worker(dataset_dir: str, model_dict: dict, camera: str, seed: int
 def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:
     """Where the dataset's cube localiser for this localiser config and seed lives."""
     cfg = {k: v for k, v in model_cfg.to_dict()["localiser"].items() if k not in ("train_beside_wam", "position_noise_m")}
+    if cfg.get("frame") == "world":  # the default: folders named before the field existed stay valid
+        del cfg["frame"]
     ident = json.dumps({"localiser": cfg, "seed": seed}, sort_keys=True)
     return Path(dataset_dir) / CACHE_DIR / f"localiser-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
 
@@ -281,12 +283,14 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
     train_files, held_files = split_paths(episodes, seed)
     stride = model_cfg.localiser.frame_stride
     try:
-        train = load_localiser_frames(train_files, camera, stride)
-        held = load_localiser_frames(held_files, camera, stride)
+        reference = reference_pose(train_files, camera) if model_cfg.localiser.frame == "camera" else None
+        train = load_localiser_frames(train_files, camera, stride, reference)
+        held = load_localiser_frames(held_files, camera, stride, reference)
     except DatasetError as exc:
-        raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state: {exc}; "
-                         "re-collect with `python -m meco_envs.collect` or set localiser.enabled to false") from exc
-    net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet)
+        raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state (and "
+                         f"the camera extrinsics in the camera frame): {exc}; re-collect with `python -m "
+                         "meco_envs.collect` or set localiser.enabled to false") from exc
+    net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet, reference=reference)
     if not quiet and log["held_out_mm"]:
         print(summary_line(log))
     tmp = folder.with_name(folder.name + ".tmp")

@@ -28,7 +28,8 @@ def test_check_env(env_id: str) -> None:
 
 
 @pytest.mark.filterwarnings("ignore:.*symmetric and normalized")
-@pytest.mark.parametrize("obs_type", ["state", "pixels_depth_agent_pos", "pixels_agent_pos_state", "all"])
+@pytest.mark.parametrize("obs_type", ["state", "pixels_depth_agent_pos", "pixels_agent_pos_state",
+                                      "pixels_camera_agent_pos", "all"])
 def test_check_env_other_obs_types(obs_type: str) -> None:
     env = gym.make("MecoSortCubes-v0", obs_type=obs_type, cameras=("front", "wrist"), image_size=24)
     check_env(env.unwrapped)

@@ -69,6 +69,22 @@ def test_vector_rollouts_and_results_json(tmp_path):
     assert res["label"] == "hold" and len(list((tmp_path / "eval").glob("*.mp4"))) == 1
 
 
+class _CameraPosePolicy(_HoldPolicy):
+    reads_camera_pose = True
+
+    def select_action(self, obs):
+        self.poses = np.asarray(obs["camera"]["front"]["extrinsics"])
+        return super().select_action(obs)
+
+
+def test_a_policy_that_reads_camera_poses_gets_them_from_the_vector_env(tmp_path):
+    cfg = EvalConfig(ckpt=str(tmp_path), env="MecoStackCubesRandomized-v0", episodes=2, workers=2, max_steps=3,
+                     videos=0, out=str(tmp_path / "eval"))
+    policy = _CameraPosePolicy()
+    evaluate(cfg, policy=policy, quiet=True)
+    assert policy.poses.shape == (2, 4, 4) and not np.allclose(policy.poses[0], policy.poses[1])  # jittered
+
+
 def test_write_video_rejects_empty(tmp_path):
     with pytest.raises(ValueError):
         write_video(tmp_path / "x.mp4", [])

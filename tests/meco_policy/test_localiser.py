@@ -243,3 +243,21 @@ def test_when_the_other_runs_localiser_dies_the_waiter_trains_it(tmp_path):
     owner.wait()
     with pytest.raises(CacheError, match="no episodes"):  # trained here, in the foreground
         job.wait(poll_s=0.01)
+
+
+def test_a_camera_frame_run_reads_the_camera_pose_from_the_observation(tmp_path):
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=30)
+    overrides = {**LOCALISER_ON, "localiser.frame": "camera"}
+    cfg = small_train_config(dataset, tmp_path / "run", steps=2, model_overrides=json.dumps(overrides))
+    policy = load_policy(train(cfg, quiet=True).run_dir)
+    assert policy.reads_camera_pose and not load_policy(cfg.out, object_source="privileged").reads_camera_pose
+    obs = _obs()
+    with pytest.raises(ShapeError, match="pixels_camera_agent_pos"):
+        policy.prepare_inputs(obs)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.0, -0.6, 0.5]  # the synthetic data's camera: its reference pose
+    at_ref = policy.prepare_inputs({**obs, "camera": {"front": {"extrinsics": pose}}}).state
+    pose[0, 3] += 0.01
+    moved = policy.prepare_inputs({**obs, "camera": {"front": {"extrinsics": pose}}}).state
+    cube_x = [7 + 5 * i for i in range(3)]  # a0: 7 joints, then (x, y, z, sin, cos) per cube in workspace units
+    torch.testing.assert_close(moved[0, cube_x] - at_ref[0, cube_x], torch.full((3,), 0.1), atol=1e-5, rtol=0)
