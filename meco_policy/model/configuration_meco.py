@@ -406,7 +406,7 @@ class StateHeadConfig:
         _check(self.hidden >= 1, f"state_head.hidden: expected >= 1, got {self.hidden}")
 
 
-LOCALISER_FRAMES = ("world", "camera")
+LOCALISER_FRAMES = ("world", "camera", "auto")
 
 
 @dataclass
@@ -438,7 +438,9 @@ class LocaliserConfig:
             ``camera``: the frame of a fixed reference camera pose (its first training frame's extrinsics);
             deployment maps them to the base frame with each frame's camera extrinsics (``obs["camera"]``), so a
             camera that moved (the randomized ids' jitter, a re-mounted real camera) moves only its calibration.
-            With a fixed camera both give the same positions.
+            With a fixed camera both give the same positions. ``auto``: training picks ``camera`` when the
+            camera's recorded pose differs between the dataset's episodes, ``world`` otherwise, and stores the
+            choice in the run's config.
     """
 
     enabled: bool = True

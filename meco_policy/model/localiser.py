@@ -17,7 +17,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from meco_policy.errors import ShapeError
+from meco_policy.errors import ConfigError, ShapeError
 from meco_policy.model.camera_frame import reference_to_base
 from meco_policy.model.configuration_meco import LocaliserConfig
 from meco_policy.model.state_targets import CUBE_FEATURE_DIM
@@ -32,6 +32,9 @@ class CubeLocaliser(nn.Module):
     def __init__(self, config: LocaliserConfig | None = None) -> None:
         super().__init__()
         cfg = config or LocaliserConfig()
+        if cfg.frame not in ("world", "camera"):
+            raise ConfigError(f"localiser.frame: a localiser is built in the world or camera frame, got {cfg.frame!r} "
+                              "(training resolves 'auto' from its dataset)")
         self.frame = cfg.frame
         if cfg.frame == "camera":  # set by training; saved and loaded with the weights
             self.register_buffer("reference_extrinsics", torch.eye(4, dtype=torch.float64))

@@ -5,6 +5,8 @@ reused, so rank 0 of a training job builds what is missing and every rank then l
 """
 from __future__ import annotations
 
+import dataclasses
+
 import hashlib
 import json
 import multiprocessing
@@ -257,6 +259,33 @@ def _localiser_worker(dataset_dir: str, model_dict: dict, camera: str, seed: int
 
     torch.set_num_threads(1)
     ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed, quiet=True)
+
+
+CAMERA_MOVED_M = 1e-3
+"""Episodes whose first camera poses differ by more than this (m, or rad of rotation) have a moving camera."""
+
+
+def camera_moves(dataset_dir: Path, camera: str, max_episodes: int = 50) -> bool:
+    """Whether the camera's recorded pose differs between the first `max_episodes` episodes (False when none record
+    it, e.g. converted LeRobot data)."""
+    poses = []
+    for path in list_episodes(dataset_dir)[:max_episodes]:
+        try:
+            poses.append(read_episode(path, ("extrinsics",), camera, steps=slice(0, 1))["extrinsics"][0])
+        except DatasetError:
+            return False
+    if len(poses) < 2:
+        return False
+    poses = np.asarray(poses, dtype=np.float64)
+    return bool(np.abs(poses[:, :3, :] - poses[0, :3, :]).max() > CAMERA_MOVED_M)
+
+
+def resolve_localiser_frame(model_cfg: MecoConfig, dataset_dir: Path, camera: str) -> MecoConfig:
+    """`model_cfg` with ``localiser.frame='auto'`` replaced by ``camera`` or ``world`` (`camera_moves`)."""
+    if model_cfg.localiser.frame != "auto":
+        return model_cfg
+    frame = "camera" if camera_moves(dataset_dir, camera) else "world"
+    return dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
 
 
 def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:

@@ -343,6 +343,7 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     camera = PolicyConfig().camera
     if info.is_main:
         run_assets.ensure_dataset(source, cfg.env, cfg.episodes, cfg.seed, quiet=quiet, place_noise_m=cfg.place_noise_m)
+        model_cfg = run_assets.resolve_localiser_frame(model_cfg, dataset, camera)
         run_assets.check_teacher_input(dataset, model_cfg, camera)  # before the tokenizer is trained
         run_assets.ensure_tokenizer(dataset, model_cfg, camera, cfg.tokenizer_steps, cfg.seed,
                                     cfg.tokenizer_batch_size, quiet=quiet)
@@ -350,6 +351,7 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
         if model_cfg.localiser.enabled and not model_cfg.localiser.train_beside_wam:
             run_assets.ensure_localiser(dataset, model_cfg, camera, cfg.seed, quiet=quiet)
     barrier(info)
+    model_cfg = run_assets.resolve_localiser_frame(model_cfg, dataset, camera)  # every rank reads the same files
     tok_dir = run_assets.tokenizer_dir(dataset, model_cfg, cfg.tokenizer_steps)
     cache = run_assets.dataset_cache(dataset, model_cfg, camera, cfg.tokenizer_steps)
     if (model_cfg.loss.state > 0 or model_cfg.localiser.enabled) and cache.cube_targets.shape[1] == 0:

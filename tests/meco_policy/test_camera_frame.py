@@ -92,3 +92,23 @@ def test_training_targets_are_in_the_reference_cameras_frame(tmp_path):
     _, shifted = load_localiser_frames(paths, "front", 2, other)
     np.testing.assert_allclose((shifted - base).reshape(-1, 3, 5)[..., 0], 0.5, atol=1e-5)
     assert json.dumps(ref.tolist())  # a plain (4, 4) float pose
+
+
+def test_auto_frame_picks_camera_only_when_the_recorded_camera_moves(tmp_path):
+    import h5py
+
+    from meco_policy.model.configuration_meco import MecoConfig
+    from meco_policy.pipeline.run_assets import camera_moves, resolve_localiser_frame
+
+    data = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=4)
+    cfg = MecoConfig.create("tiny", "fastwam", **{"localiser.frame": "auto"})
+    assert not camera_moves(data, "front")
+    assert resolve_localiser_frame(cfg, data, "front").localiser.frame == "world"
+    with h5py.File(sorted(data.glob("episode_*.h5"))[1], "r+") as f:
+        f["camera/front/extrinsics"][:, 0, 3] += 0.01  # a camera 1 cm away in one episode
+    assert camera_moves(data, "front")
+    assert resolve_localiser_frame(cfg, data, "front").localiser.frame == "camera"
+    fixed = MecoConfig.create("tiny", "fastwam", **{"localiser.frame": "world"})
+    assert resolve_localiser_frame(fixed, data, "front").localiser.frame == "world"  # only auto is resolved
+    with pytest.raises(ConfigError, match="auto"):
+        CubeLocaliser(LocaliserConfig(frame="auto"))

@@ -261,3 +261,11 @@ def test_a_camera_frame_run_reads_the_camera_pose_from_the_observation(tmp_path)
     moved = policy.prepare_inputs({**obs, "camera": {"front": {"extrinsics": pose}}}).state
     cube_x = [7 + 5 * i for i in range(3)]  # a0: 7 joints, then (x, y, z, sin, cos) per cube in workspace units
     torch.testing.assert_close(moved[0, cube_x] - at_ref[0, cube_x], torch.full((3,), 0.1), atol=1e-5, rtol=0)
+
+
+def test_an_auto_frame_run_stores_the_frame_its_data_chose(tmp_path):
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=20)  # one fixed camera
+    overrides = {**LOCALISER_ON, "localiser.frame": "auto"}
+    cfg = small_train_config(dataset, tmp_path / "run", steps=2, model_overrides=json.dumps(overrides))
+    policy = load_policy(train(cfg, quiet=True).run_dir)
+    assert policy.deployed.config.localiser.frame == "world" and not policy.reads_camera_pose
