@@ -72,7 +72,7 @@ class MecoPolicy:
             (None: only the planning calls check it, through `encode_frames`).
         locate: uint8 (B, H, W, 3) frames -> (B, 15) cube features in environment order (the frozen
             localiser); needed when the model has the localiser and `config.object_source` is ``pixels``.
-        tcp_position: (7,) agent_pos -> (3,) tcp position (m); needed with `config.cube_memory`.
+        tcp_pose: (7,) agent_pos -> (4, 4) tcp pose in the base frame (m); needed with `config.cube_memory`.
     """
 
     def __init__(
@@ -85,7 +85,7 @@ class MecoPolicy:
         default_task: str | None,
         image_hw: tuple[int, int] | None = None,
         locate: Callable[[np.ndarray], torch.Tensor] | None = None,
-        tcp_position: Callable[[np.ndarray], np.ndarray] | None = None,
+        tcp_pose: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> None:
         self.deployed = deployed.eval()
         self.locate = locate
@@ -97,9 +97,9 @@ class MecoPolicy:
                                   and deployed.config.localiser.frame == "camera")
         self._memory = None
         if config.cube_memory and config.object_source == "pixels" and self.uses_objects:
-            if tcp_position is None:
-                raise ConfigError("tcp_position: cube_memory needs the arm's forward kinematics")
-            self._memory = CubeMemory(tcp_position)
+            if tcp_pose is None:
+                raise ConfigError("tcp_pose: cube_memory needs the arm's forward kinematics")
+            self._memory = CubeMemory(tcp_pose)
         self.encode_frames = encode_frames
         self.tokenize = tokenize
         self.normalizer = normalizer
@@ -287,15 +287,15 @@ def load_policy(path: str | Path, device: str = "cpu", chunked: bool = False, **
     encoders = load_run_encoders(ckpt, model_cfg, with_teacher=False)
     tasks = sorted(set(ckpt.config.get("tasks", [])))
     deployed = model.deploy().to(config.device)
-    locate = tcp_position = None
+    locate = tcp_pose = None
     if model_cfg.localiser.enabled and config.object_source == "pixels":
         locate = load_run_localiser(ckpt, model_cfg).locate
         if config.cube_memory:
             from robots.arx_r5.kinematics import ArmKinematics  # Pinocchio, only when the memory is on
 
             fk = ArmKinematics().fk_tcp
-            tcp_position = lambda q: fk(q[:6])[:3, 3]  # noqa: E731
+            tcp_pose = lambda q: fk(q[:6])  # noqa: E731
     return MecoPolicy(deployed, encoders.encode, encoders.tokenize, Normalizer.from_dict(ckpt.normalization),
                       config, default_task=tasks[0] if len(tasks) == 1 else None,
                       image_hw=tuple(encoders.tokenizer.config.image_hw), locate=locate,
-                      tcp_position=tcp_position)
+                      tcp_pose=tcp_pose)

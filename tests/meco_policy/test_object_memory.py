@@ -1,4 +1,5 @@
-"""CubeMemory: a resting cube's estimates are averaged, a moving or held cube's pass through unchanged."""
+"""CubeMemory: a resting cube's estimates are averaged, a grasped cube rides with the tcp, an approached or moved
+cube passes through."""
 
 from __future__ import annotations
 
@@ -10,14 +11,15 @@ from meco_policy.errors import ShapeError
 from meco_policy.model.state_targets import WORKSPACE_CENTER_M, WORKSPACE_SCALE_M
 from meco_policy.pipeline.object_memory import CubeMemory
 
-FAR_TCP = np.array([0.3, 0.0, 0.4])
+CUBES = np.array([[[0.25, -0.05, 0.022], [0.30, 0.05, 0.022], [0.35, 0.0, 0.022]]])
+OPEN, CLOSED = 0.079, 0.042
 
 
-def _features(positions_m: np.ndarray) -> torch.Tensor:
-    """(B, 3, 3) positions (m) -> (B, 15) features with yaw 0."""
+def _features(positions_m: np.ndarray, yaw: float = 0.0) -> torch.Tensor:
+    """(B, 3, 3) positions (m) -> (B, 15) features."""
     f = np.zeros((len(positions_m), 3, 5), dtype=np.float32)
     f[..., :3] = (positions_m - np.asarray(WORKSPACE_CENTER_M)) / np.asarray(WORKSPACE_SCALE_M)
-    f[..., 4] = 1.0
+    f[..., 3], f[..., 4] = np.sin(4 * yaw), np.cos(4 * yaw)
     return torch.from_numpy(f.reshape(len(positions_m), 15))
 
 
@@ -26,49 +28,93 @@ def _positions(features: torch.Tensor) -> np.ndarray:
     return f * np.asarray(WORKSPACE_SCALE_M) + np.asarray(WORKSPACE_CENTER_M)
 
 
-CUBES = np.array([[[0.25, -0.05, 0.022], [0.30, 0.05, 0.022], [0.35, 0.0, 0.022]]])
+class _Arm:
+    """A tcp pose the test moves: translation, heading about z; agent_pos carries the gripper width."""
+
+    def __init__(self, xyz) -> None:
+        self.xyz, self.heading = np.asarray(xyz, dtype=float), 0.0
+
+    def pose(self, q: np.ndarray) -> np.ndarray:
+        c, s = np.cos(self.heading), np.sin(self.heading)
+        pose = np.eye(4)
+        pose[:2, :2] = [[c, -s], [s, c]]
+        pose[:3, 3] = self.xyz
+        return pose
+
+
+def _q(width: float) -> np.ndarray:
+    return np.r_[np.zeros(6), width][None]
 
 
 def test_resting_cubes_converge_to_the_mean_of_noisy_estimates():
-    memory, rng = CubeMemory(lambda q: FAR_TCP), np.random.default_rng(0)
-    q = np.zeros((1, 7))
+    arm, rng = _Arm([0.3, 0.0, 0.4]), np.random.default_rng(0)
+    memory = CubeMemory(arm.pose)
     for _ in range(40):
-        out = memory(_features(CUBES + rng.normal(0, 0.002, CUBES.shape)), q)
+        out = memory(_features(CUBES + rng.normal(0, 0.002, CUBES.shape)), _q(OPEN))
     single = np.abs(rng.normal(0, 0.002, 10000)).mean()
     assert np.abs(_positions(out) - CUBES).mean() < single / 3
 
 
 def test_a_cube_that_moves_is_passed_through_and_the_others_keep_their_mean():
-    memory = CubeMemory(lambda q: FAR_TCP)
-    q = np.zeros((1, 7))
-    memory(_features(CUBES), q)
+    memory = CubeMemory(_Arm([0.3, 0.0, 0.4]).pose)
+    memory(_features(CUBES), _q(OPEN))
     moved = CUBES.copy()
     moved[0, 1] += [0.0, 0.0, 0.03]  # cube 1 lifted 3 cm
     moved[0, 2] += [0.001, 0.0, 0.0]  # cube 2: a 1 mm wobble of the estimate
-    out = _positions(memory(_features(moved), q))
+    out = _positions(memory(_features(moved), _q(OPEN)))
     np.testing.assert_allclose(out[0, 1], moved[0, 1], atol=1e-6)
     np.testing.assert_allclose(out[0, 2], CUBES[0, 2] + [0.0005, 0.0, 0.0], atol=1e-6)
 
 
-def test_a_cube_at_the_tcp_is_never_averaged():
-    tcp = CUBES[0, 0] + [0.0, 0.0, 0.01]
-    memory = CubeMemory(lambda q: tcp)
-    q = np.zeros((1, 7))
-    memory(_features(CUBES), q)
+def test_an_approached_cube_passes_through_and_keeps_its_mean():
+    arm = _Arm(CUBES[0, 0] + [0.0, 0.0, 0.01])  # the open gripper around cube 0
+    memory = CubeMemory(arm.pose)
+    memory(_features(CUBES), _q(OPEN))
     shifted = CUBES.copy()
-    shifted[0, 0] += [0.004, 0.0, 0.0]  # within the jump radius, but next to the tcp
-    out = _positions(memory(_features(shifted), q))
+    shifted[0, 0] += [0.004, 0.0, 0.0]
+    out = _positions(memory(_features(shifted), _q(OPEN)))
     np.testing.assert_allclose(out[0, 0], shifted[0, 0], atol=1e-6)
 
 
+def test_a_grasped_cube_rides_with_the_tcp_until_the_gripper_opens():
+    arm = _Arm([0.3, 0.0, 0.4])
+    memory = CubeMemory(arm.pose)
+    for _ in range(5):
+        memory(_features(CUBES), _q(OPEN))  # cube 0's mean: its true position
+    arm.xyz = CUBES[0, 0] + [0.0, 0.0, 0.01]
+    memory(_features(CUBES), _q(CLOSED))  # closes on cube 0
+    arm.xyz = arm.xyz + [0.05, 0.02, 0.10]  # lifts and carries it; the localiser now reads it 9 mm off
+    arm.heading = 0.1
+    carried = CUBES.copy()
+    carried[0, 0] += [0.05, 0.02, 0.10]
+    read = carried.copy()
+    read[0, 0] += [0.009, 0.0, 0.0]
+    out = memory(_features(read), _q(CLOSED))
+    np.testing.assert_allclose(_positions(out)[0, 0], carried[0, 0], atol=1e-6)  # the tcp's motion, not the reading
+    yaw = np.arctan2(out.numpy()[0, 3], out.numpy()[0, 4]) / 4
+    assert yaw == pytest.approx(0.1, abs=1e-6)  # turned with the tcp
+    np.testing.assert_allclose(_positions(out)[0, 1:], CUBES[0, 1:], atol=1e-6)  # the others: their means
+    out = memory(_features(read), _q(OPEN))  # released: back to what the localiser reads
+    np.testing.assert_allclose(_positions(out)[0, 0], read[0, 0], atol=1e-6)
+
+
+def test_closing_far_from_every_cube_grasps_nothing():
+    arm = _Arm([0.3, 0.2, 0.1])
+    memory = CubeMemory(arm.pose)
+    memory(_features(CUBES), _q(OPEN))
+    moved = CUBES.copy()
+    moved[0, 0] += [0.0, 0.0, 0.05]
+    out = memory(_features(moved), _q(CLOSED))
+    np.testing.assert_allclose(_positions(out)[0, 0], moved[0, 0], atol=1e-6)
+
+
 def test_reset_forgets_and_a_bad_shape_is_a_shape_error():
-    memory = CubeMemory(lambda q: FAR_TCP)
-    q = np.zeros((1, 7))
-    memory(_features(CUBES), q)
+    memory = CubeMemory(_Arm([0.3, 0.0, 0.4]).pose)
+    memory(_features(CUBES), _q(OPEN))
     memory.reset()
     other = CUBES + 0.003
-    np.testing.assert_allclose(_positions(memory(_features(other), q)), other, atol=1e-6)
+    np.testing.assert_allclose(_positions(memory(_features(other), _q(OPEN))), other, atol=1e-6)
     with pytest.raises(ShapeError):
-        memory(torch.zeros(1, 14), q)
+        memory(torch.zeros(1, 14), _q(OPEN))
     with pytest.raises(ShapeError):
         memory(_features(CUBES), np.zeros((2, 7)))
