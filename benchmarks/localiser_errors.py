@@ -9,8 +9,11 @@ Mean error alone hides where it comes from (n3's localiser: mean 3.0 mm, median 
   (the target while the policy aligns and lowers; the gripper hides part of it from the front camera);
 - ``carried``: neither on the table nor on a cube (in the gripper or falling).
 
+Each class is measured twice: on each frame's reading, and through the policy's cube memory
+(`meco_policy.pipeline.object_memory`, fed the recorded joints step by step).
+
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
-       [--seed 0] [--camera front] [--stride 2] [--out benchmarks/results/localiser_errors/NAME.json]
+       [--seed 0] [--camera front] [--out benchmarks/results/localiser_errors/NAME.json]
 """
 
 from __future__ import annotations
@@ -25,12 +28,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from safetensors import safe_open  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
 from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
 from meco_policy.model.localiser import WEIGHTS_FILE, load_localiser  # noqa: E402
 from meco_policy.model.state_targets import CUBE_FIELDS, FEATURES_PER_CUBE, WORKSPACE_SCALE_M  # noqa: E402
 from meco_policy.pipeline.localiser_training import split_paths  # noqa: E402
+from meco_policy.pipeline.object_memory import CubeMemory  # noqa: E402
+from robots.arx_r5.kinematics import ArmKinematics  # noqa: E402
 
 RESTING_TOL_M = 0.003
 """A cube rests on a surface when its centre is within this of the height resting there puts it."""
@@ -88,13 +94,25 @@ def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
     return rows
 
 
+def located_errors(net, ep: Path, camera: str, frame: str, memory: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) errors (mm) of the localiser's readings of one episode, through the cube memory when `memory`
+    (fed the recorded joints frame by frame, as the policy feeds it), and the (T, 3) classes."""
+    fields = ("pixels", "environment_state", "agent_pos") + (("extrinsics",) if frame == "camera" else ())
+    a = read_episode(ep, fields, camera)
+    located = net.locate(a["pixels"], a.get("extrinsics"))
+    if memory:
+        fk = ArmKinematics().fk_tcp
+        mem = CubeMemory(lambda q: fk(q[:6]))
+        located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1]) for t in range(len(located))])
+    return errors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--localiser", required=True, help="localiser.safetensors or a folder holding it")
     parser.add_argument("--dataset", default="data/MecoStackCubes-v0")
     parser.add_argument("--seed", type=int, default=0, help="the seed of the held-out split the localiser used")
     parser.add_argument("--camera", default="front")
-    parser.add_argument("--stride", type=int, default=2)
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
     path = Path(args.localiser)
@@ -104,27 +122,27 @@ def main(argv: list[str] | None = None) -> int:
     episodes = list_episodes(args.dataset)
     if not episodes:
         parser.error(f"--dataset: no episodes in {args.dataset}")
-    frame = "camera" if "reference_extrinsics" in safe_open(str(path), "pt").keys() else "world"
+    try:
+        frame = "camera" if "reference_extrinsics" in safe_open(str(path), "pt").keys() else "world"
+    except Exception as exc:  # safetensors raises its own error type for a file that is not one
+        parser.error(f"--localiser: {path} is not a safetensors file ({exc})")
     net = load_localiser(path, LocaliserConfig(frame=frame))
     _, held = split_paths(episodes, args.seed)
-    errs, classes = [], []
-    fields = ("pixels", "environment_state") + (("extrinsics",) if frame == "camera" else ())
+    doc = {"localiser": str(path), "frame": frame, "dataset": args.dataset, "held_out_episodes": len(held)}
+    print(f"{path} ({frame} frame) on {len(held)} held-out episodes of {args.dataset}, every step")
+    print("| reading | class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|---|")
     with torch.no_grad():
-        for ep in held:
-            a = read_episode(ep, fields, args.camera, steps=slice(None, None, args.stride))
-            located = net.locate(a["pixels"], a.get("extrinsics"))
-            errs.append(errors_mm(located.numpy(), a["environment_state"]))
-            classes.append(cube_classes(a["environment_state"]))
-    rows = summarise(np.concatenate(errs), np.concatenate(classes))
-    print(f"{path} ({frame} frame) on {len(held)} held-out episodes of {args.dataset}")
-    print("| class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|")
-    for r in rows:
-        if r["samples"]:
-            print(f"| {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | {r['median']:.2f} | {r['p90']:.2f} |")
+        for reading, memory in (("each frame", False), ("cube memory", True)):
+            errs, classes = zip(*(located_errors(net, ep, args.camera, frame, memory)
+                                  for ep in tqdm(held, desc=reading, unit="ep", mininterval=5)))
+            doc[reading] = summarise(np.concatenate(errs), np.concatenate(classes))
+            for r in doc[reading]:
+                if r["samples"]:
+                    print(f"| {reading} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | "
+                          f"{r['median']:.2f} | {r['p90']:.2f} |")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"localiser": str(path), "frame": frame, "dataset": args.dataset,
-                                              "held_out_episodes": len(held), "rows": rows}, indent=2))
+        Path(args.out).write_text(json.dumps(doc, indent=2))
     return 0
 
 
