@@ -71,15 +71,20 @@ def cube_classes(environment_state: np.ndarray) -> np.ndarray:
     return np.where(carried, 3, cls)
 
 
-def errors_mm(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
-    """(T, 15) localiser features and (T, 24) environment_state -> (T, 3) position errors (mm)."""
+def error_vectors_mm(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
+    """(T, 15) localiser features and (T, 24) environment_state -> (T, 3, 3) position errors (mm, x y z)."""
     from meco_policy.model.state_targets import state_head_targets
 
     target = state_head_targets(target_state).numpy()
     scale = np.array(WORKSPACE_SCALE_M) * 1000.0
     p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
     t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    return np.linalg.norm(p - t, axis=-1)
+    return p - t
+
+
+def errors_mm(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
+    """(T, 15) localiser features and (T, 24) environment_state -> (T, 3) position errors (mm)."""
+    return np.linalg.norm(error_vectors_mm(pred, target_state), axis=-1)
 
 
 def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
@@ -95,7 +100,7 @@ def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
 
 
 def located_errors(net, ep: Path, camera: str, frame: str, memory: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 3) errors (mm) of the localiser's readings of one episode, through the cube memory when `memory`
+    """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through the cube memory when `memory`
     (fed the recorded joints frame by frame, as the policy feeds it), and the (T, 3) classes."""
     fields = ("pixels", "environment_state", "agent_pos") + (("extrinsics",) if frame == "camera" else ())
     a = read_episode(ep, fields, camera)
@@ -104,7 +109,7 @@ def located_errors(net, ep: Path, camera: str, frame: str, memory: bool) -> tupl
         fk = ArmKinematics().fk_tcp
         mem = CubeMemory(lambda q: fk(q[:6]))
         located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1]) for t in range(len(located))])
-    return errors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
+    return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,11 +140,17 @@ def main(argv: list[str] | None = None) -> int:
         for reading, memory in (("each frame", False), ("cube memory", True)):
             errs, classes = zip(*(located_errors(net, ep, args.camera, frame, memory)
                                   for ep in tqdm(held, desc=reading, unit="ep", mininterval=5)))
-            doc[reading] = summarise(np.concatenate(errs), np.concatenate(classes))
+            vectors = np.concatenate(errs)
+            doc[reading] = summarise(np.linalg.norm(vectors, axis=-1), np.concatenate(classes))
+            doc[reading + " per axis"] = {"mean_abs_xyz_mm": np.abs(vectors).mean((0, 1)).tolist(),
+                                          "mean_xyz_mm": vectors.mean((0, 1)).tolist()}
             for r in doc[reading]:
                 if r["samples"]:
                     print(f"| {reading} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | "
                           f"{r['median']:.2f} | {r['p90']:.2f} |")
+    for reading in ("each frame", "cube memory"):
+        axes = doc[reading + " per axis"]["mean_abs_xyz_mm"]
+        print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(doc, indent=2))
