@@ -57,7 +57,8 @@ def collect_eval_results(run_dirs: Sequence[Path]) -> dict[str, dict[str, dict]]
     """env id -> method label -> results dict, from RUN/eval/*/results.json.
 
     A label names the variant, the run and its training env, and the evaluation's inputs when they are not the
-    pixels, so two runs of one variant, or one run evaluated on the exact cube poses, each keep their row."""
+    pixels or pass through the cube memory, so two runs of one variant, or one run evaluated on the exact cube
+    poses or with the memory, each keep their row."""
     table: dict[str, dict[str, dict]] = {}
     for run in run_dirs:
         summary = run_summary(Path(run))
@@ -66,6 +67,8 @@ def collect_eval_results(run_dirs: Sequence[Path]) -> dict[str, dict[str, dict]]
             label = f"{summary['variant'] or Path(run).name} ({Path(run).name}, train {summary['env']})"
             if ((res.get("config") or {}).get("object_source") or "pixels") != "pixels":
                 label += ", exact cube poses"
+            if eval_recipe(res).get("cube_memory"):
+                label += ", cube memory"
             table.setdefault(res["env"], {})[label] = res
     return table
 

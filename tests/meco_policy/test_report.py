@@ -74,11 +74,16 @@ def test_closed_loop_summary_keeps_a_row_per_run_and_per_evaluation_input(tmp_pa
     priv["config"]["object_source"] = "privileged"
     priv["success_rate"]["mean"] = 90.0
     _write(first / "eval" / "MecoStackCubes-v0-priv" / "results.json", priv)
+    memory = json.loads((first / "eval" / "MecoStackCubes-v0" / "results.json").read_text())
+    memory["config"]["cube_memory"] = True
+    memory["success_rate"]["mean"] = 80.0
+    _write(first / "eval" / "MecoStackCubes-v0-memory" / "results.json", memory)
     labels = list(collect_eval_results([first, second])["MecoStackCubes-v0"])
-    assert labels == ["fastwam (s0, train MecoStackCubes-v0)", "fastwam (s0, train MecoStackCubes-v0), exact cube poses",
+    assert labels == ["fastwam (s0, train MecoStackCubes-v0)", "fastwam (s0, train MecoStackCubes-v0), cube memory",
+                      "fastwam (s0, train MecoStackCubes-v0), exact cube poses",
                       "fastwam (s1, train MecoStackCubes-v0)"]
     rows = summary_table(collect_eval_results([first, second])).splitlines()[2:]
-    assert [r.split(" | ")[3] for r in rows] == ["70.0", "90.0", "30.0"]
+    assert [r.split(" | ")[3] for r in rows] == ["70.0", "80.0", "90.0", "30.0"]
 
 
 def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
