@@ -55,10 +55,12 @@ class CubeMemory:
 
     Args:
         tcp_pose: (7,) agent_pos (six joints, gripper width) -> (4, 4) tcp pose in the base frame.
+        follow_grasp: fix a grasped cube in the tcp frame; False passes a grasped cube's readings through.
     """
 
-    def __init__(self, tcp_pose: Callable[[np.ndarray], np.ndarray]) -> None:
+    def __init__(self, tcp_pose: Callable[[np.ndarray], np.ndarray], follow_grasp: bool = True) -> None:
         self.tcp_pose = tcp_pose
+        self.follow_grasp = follow_grasp
         self.reset()
 
     def reset(self) -> None:
@@ -83,7 +85,7 @@ class CubeMemory:
         out = cubes.copy()
         for b in range(len(f)):
             pose = np.asarray(self.tcp_pose(agent_pos[b]), dtype=np.float64)
-            gripping = GRIPPING_WIDTH_M[0] < agent_pos[b, 6] < GRIPPING_WIDTH_M[1]
+            gripping = self.follow_grasp and GRIPPING_WIDTH_M[0] < agent_pos[b, 6] < GRIPPING_WIDTH_M[1]
             out[b] = self._step(b, cubes[b], pose, gripping)
         return torch.from_numpy(out.reshape(len(f), -1)).to(features.dtype)
 

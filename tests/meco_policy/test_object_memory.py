@@ -118,3 +118,14 @@ def test_reset_forgets_and_a_bad_shape_is_a_shape_error():
         memory(torch.zeros(1, 14), _q(OPEN))
     with pytest.raises(ShapeError):
         memory(_features(CUBES), np.zeros((2, 7)))
+
+
+def test_without_grasp_following_a_grasped_cube_is_read_as_seen():
+    arm = _Arm(CUBES[0, 0] + [0.0, 0.0, 0.01])
+    memory = CubeMemory(arm.pose, follow_grasp=False)
+    memory(_features(CUBES), _q(OPEN))
+    memory(_features(CUBES), _q(CLOSED))
+    arm.xyz = arm.xyz + [0.05, 0.02, 0.10]
+    read = CUBES.copy()
+    read[0, 0] += [0.059, 0.02, 0.10]
+    np.testing.assert_allclose(_positions(memory(_features(read), _q(CLOSED)))[0, 0], read[0, 0], atol=1e-6)
