@@ -49,9 +49,10 @@ class PolicyConfig:
         noise_scale: std of the initial noise of the action flow. 1 samples the learned distribution; 0
             starts every chunk from the noise mean, so the same observation always gives the same chunk
             (temporal ensembling then averages chunks of one mode, not samples of several).
-        cube_memory: with ``object_source='pixels'``, give the WAM remembered cube poses instead of this frame's
-            localiser reading: each resting cube's running mean since it last moved, and a grasped cube where the
-            forward kinematics carry it (`meco_policy.pipeline.object_memory`).
+        cube_memory: with ``object_source='pixels'``, give the WAM each resting cube's running-mean localiser
+            reading since it last moved instead of this frame's (`meco_policy.pipeline.object_memory`; grasped
+            cubes are read as seen: following them with the tcp cost 6 SR points over 100 seeds). Off: over
+            100 seeds it gave 82 % SR against 81 % without (f3, README).
     """
 
     n_action_steps: int = 8
