@@ -16,8 +16,8 @@ import torch
 from tqdm import tqdm
 
 from meco_envs.dataset import read_episode
-from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.errors import ConfigError
+from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.model.configuration_meco import LocaliserConfig
 from meco_policy.model.localiser import CubeLocaliser, frames_to_input
 from meco_policy.model.state_targets import FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets

@@ -6,7 +6,6 @@ reused, so rank 0 of a training job builds what is missing and every rank then l
 from __future__ import annotations
 
 import dataclasses
-
 import hashlib
 import json
 import multiprocessing
