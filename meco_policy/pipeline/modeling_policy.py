@@ -291,7 +291,7 @@ def load_policy(path: str | Path, device: str = "cpu", chunked: bool = False, **
     if model_cfg.localiser.enabled and config.object_source == "pixels":
         locate = load_run_localiser(ckpt, model_cfg).locate
         if config.cube_memory:
-            from robots.arx_r5.kinematics import ArmKinematics  # Pinocchio, only when the memory is on
+            from robots.arx_r5.kinematics import ArmKinematics  # here: Pinocchio loads only when the memory is on
 
             fk = ArmKinematics().fk_tcp
             tcp_pose = lambda q: fk(q[:6])  # noqa: E731
