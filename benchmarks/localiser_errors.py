@@ -9,8 +9,9 @@ Mean error alone hides where it comes from (n3's localiser: mean 3.0 mm, median 
   (the target while the policy aligns and lowers; the gripper hides part of it from the front camera);
 - ``carried``: neither on the table nor on a cube (in the gripper or falling).
 
-Each class is measured twice: on each frame's reading, and through the policy's cube memory
-(`meco_policy.pipeline.object_memory`, fed the recorded joints step by step).
+Each class is measured twice: on each frame's reading, and through `CubeMemory(follow_grasp=True)`
+(`meco_policy.pipeline.object_memory`, fed the recorded joints step by step; the policy's `--cube-memory`
+averages resting cubes only, since following the grasp lost SR in closed loop).
 
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
        [--seed 0] [--camera front] [--out benchmarks/results/localiser_errors/NAME.json]
@@ -102,15 +103,15 @@ def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
     return rows
 
 
-def located_errors(net, ep: Path, camera: str, frame: str, memory: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through the cube memory when `memory`
-    (fed the recorded joints frame by frame, as the policy feeds it), and the (T, 3) classes."""
+def located_errors(net, ep: Path, camera: str, frame: str, fk=None) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through the cube memory when `fk`
+    (the tcp pose of the recorded joints, fed frame by frame as the policy feeds it) is given, and the (T, 3)
+    classes."""
     fields = ("pixels", "environment_state", "agent_pos") + (("extrinsics",) if frame == "camera" else ())
     a = read_episode(ep, fields, camera)
     located = net.locate(a["pixels"], a.get("extrinsics"))
-    if memory:
-        fk = ArmKinematics().fk_tcp
-        mem = CubeMemory(lambda q: fk(q[:6]))
+    if fk is not None:
+        mem = CubeMemory(lambda q: fk(q[:6]), follow_grasp=True)
         located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1]) for t in range(len(located))])
     return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
 
@@ -140,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{path} ({frame} frame) on {len(held)} held-out episodes of {args.dataset}, every step")
     print("| reading | class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|---|")
     with torch.no_grad():
-        for reading, memory in (("each frame", False), ("cube memory", True)):
-            errs, classes = zip(*(located_errors(net, ep, args.camera, frame, memory)
+        fk = ArmKinematics().fk_tcp
+        for reading, memory_fk in (("each frame", None), ("memory, grasp followed", fk)):
+            errs, classes = zip(*(located_errors(net, ep, args.camera, frame, memory_fk)
                                   for ep in tqdm(held, desc=reading, unit="ep", mininterval=5)))
             vectors = np.concatenate(errs)
             doc[reading] = summarise(np.linalg.norm(vectors, axis=-1), np.concatenate(classes))
@@ -151,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                 if r["samples"]:
                     print(f"| {reading} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | "
                           f"{r['median']:.2f} | {r['p90']:.2f} |")
-    for reading in ("each frame", "cube memory"):
+    for reading in ("each frame", "memory, grasp followed"):
         axes = doc[reading + " per axis"]["mean_abs_xyz_mm"]
         print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm")
     if args.out:
