@@ -34,13 +34,8 @@ from tqdm import tqdm  # noqa: E402
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
 from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
 from meco_policy.model.localiser import WEIGHTS_FILE, load_localiser  # noqa: E402
-from meco_policy.model.state_targets import (  # noqa: E402
-    CUBE_FIELDS,
-    FEATURES_PER_CUBE,
-    WORKSPACE_SCALE_M,
-    state_head_targets,
-)
-from meco_policy.pipeline.localiser_training import split_paths  # noqa: E402
+from meco_policy.model.state_targets import CUBE_FIELDS, state_head_targets  # noqa: E402
+from meco_policy.pipeline.localiser_training import position_error_vectors_mm, split_paths  # noqa: E402
 from meco_policy.pipeline.object_memory import CubeMemory  # noqa: E402
 from robots.arx_r5.kinematics import ArmKinematics  # noqa: E402
 
@@ -79,11 +74,7 @@ def cube_classes(environment_state: np.ndarray) -> np.ndarray:
 
 def error_vectors_mm(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
     """(T, 15) localiser features and (T, 24) environment_state -> (T, 3, 3) position errors (mm, x y z)."""
-    target = state_head_targets(target_state).numpy()
-    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
-    p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    return p - t
+    return position_error_vectors_mm(pred, state_head_targets(target_state).numpy())
 
 
 def errors_mm(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:

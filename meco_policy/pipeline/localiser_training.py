@@ -54,12 +54,17 @@ def reference_pose(paths: Sequence[Path], camera: str) -> np.ndarray:
     return read_episode(Path(paths[0]), ("extrinsics",), camera, steps=slice(0, 1))["extrinsics"][0].astype(np.float64)
 
 
-def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
-    """Per-cube Euclidean position error (mm): mean, median and 90th percentile, between (N, 15) features."""
+def position_error_vectors_mm(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(N, 15) predicted and target cube features -> (N, 3, 3) position errors (mm, x y z per cube)."""
     scale = np.array(WORKSPACE_SCALE_M) * 1000.0
     p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
     t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    err = np.linalg.norm(p - t, axis=-1)
+    return p - t
+
+
+def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    """Per-cube Euclidean position error (mm): mean, median and 90th percentile, between (N, 15) features."""
+    err = np.linalg.norm(position_error_vectors_mm(pred, target), axis=-1)
     return {"mean": float(err.mean()), "median": float(np.median(err)), "p90": float(np.percentile(err, 90))}
 
 

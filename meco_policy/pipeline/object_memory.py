@@ -1,16 +1,14 @@
 """Object permanence for the localiser's cube estimates at deployment.
 
-The localiser reads each frame on its own. Two facts about the scene let the policy do better than that:
+The localiser reads each frame on its own. A cube that is not in the gripper does not move, so each frame is
+another measurement of the same pose: the memory gives the running mean of the estimates since the cube last
+moved (more than `JUMP_M` from its mean). A cube near the tcp is passed through without touching its mean.
 
-- a cube that is not in the gripper does not move, so each frame is another measurement of the same pose: the
-  memory gives the running mean of the estimates since the cube last moved (more than `JUMP_M` from its mean);
-- a cube in the closed gripper moves with the tcp (measured on 30 stacking demonstrations: it stays within
-  0.8 mm of a fixed point of the tcp frame for the whole carry), and the localiser reads carried cubes worst
-  (8.7 mm mean against 2.8 mm on the table, `benchmarks/localiser_errors.py`). When the gripper closes with a
-  cube's mean within `GRASP_RADIUS_M` of the tcp, the memory fixes that mean in the tcp frame and, until the
-  gripper opens, gives it where the forward kinematics carry it.
-
-A cube near the tcp but not grasped (the approach) is passed through without touching its mean.
+Optionally (`follow_grasp`) a grasped cube follows the tcp: in 30 stacking demonstrations a carried cube stays
+within 0.8 mm of one point of the tcp frame, and the localiser reads carried cubes worst (8.7 mm mean against
+2.8 mm on the table, `benchmarks/localiser_errors.py`). When the gripper closes with a cube's mean within
+`GRASP_RADIUS_M` of the tcp, that mean is fixed in the tcp frame until the gripper opens. It cuts the carried
+cube's error to 2.7 mm but cost 6 SR points in closed loop over 100 seeds (README), so it is off by default.
 """
 
 from __future__ import annotations
@@ -50,15 +48,15 @@ def _turn_yaw(feature: np.ndarray, angle: float) -> np.ndarray:
 
 
 class CubeMemory:
-    """Per batch element and cube: a running mean while it rests, a fixed point of the tcp frame while it is
-    grasped. `reset` at each episode.
+    """Per batch element and cube: a running mean while it rests (and, with `follow_grasp`, a fixed point of the
+    tcp frame while it is grasped). `reset` at each episode.
 
     Args:
         tcp_pose: (7,) agent_pos (six joints, gripper width) -> (4, 4) tcp pose in the base frame.
-        follow_grasp: fix a grasped cube in the tcp frame; False passes a grasped cube's readings through.
+        follow_grasp: fix a grasped cube in the tcp frame; False (default) passes its readings through.
     """
 
-    def __init__(self, tcp_pose: Callable[[np.ndarray], np.ndarray], follow_grasp: bool = True) -> None:
+    def __init__(self, tcp_pose: Callable[[np.ndarray], np.ndarray], follow_grasp: bool = False) -> None:
         self.tcp_pose = tcp_pose
         self.follow_grasp = follow_grasp
         self.reset()

@@ -78,7 +78,7 @@ def test_an_approached_cube_passes_through_and_keeps_its_mean():
 
 def test_a_grasped_cube_rides_with_the_tcp_until_the_gripper_opens():
     arm = _Arm([0.3, 0.0, 0.4])
-    memory = CubeMemory(arm.pose)
+    memory = CubeMemory(arm.pose, follow_grasp=True)
     for _ in range(5):
         memory(_features(CUBES), _q(OPEN))  # cube 0's mean: its true position
     arm.xyz = CUBES[0, 0] + [0.0, 0.0, 0.01]
@@ -100,7 +100,7 @@ def test_a_grasped_cube_rides_with_the_tcp_until_the_gripper_opens():
 
 def test_closing_far_from_every_cube_grasps_nothing():
     arm = _Arm([0.3, 0.2, 0.1])
-    memory = CubeMemory(arm.pose)
+    memory = CubeMemory(arm.pose, follow_grasp=True)
     memory(_features(CUBES), _q(OPEN))
     moved = CUBES.copy()
     moved[0, 0] += [0.0, 0.0, 0.05]
@@ -122,7 +122,7 @@ def test_reset_forgets_and_a_bad_shape_is_a_shape_error():
 
 def test_without_grasp_following_a_grasped_cube_is_read_as_seen():
     arm = _Arm(CUBES[0, 0] + [0.0, 0.0, 0.01])
-    memory = CubeMemory(arm.pose, follow_grasp=False)
+    memory = CubeMemory(arm.pose)  # the default: no grasp following
     memory(_features(CUBES), _q(OPEN))
     memory(_features(CUBES), _q(CLOSED))
     arm.xyz = arm.xyz + [0.05, 0.02, 0.10]
