@@ -98,9 +98,9 @@ def located_errors(net, ep: Path, camera: str, frame: str, fk=None) -> tuple[np.
     """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through the cube memory when `fk`
     (the tcp pose of the recorded joints, fed frame by frame as the policy feeds it) is given, and the (T, 3)
     classes."""
-    fields = ("pixels", "environment_state", "agent_pos") + (("extrinsics",) if frame == "camera" else ())
-    a = read_episode(ep, fields, camera)
-    located = net.locate(a["pixels"], a.get("extrinsics"))
+    calibration = {"world": (), "camera": ("extrinsics",), "image": ("extrinsics", "intrinsics")}[frame]
+    a = read_episode(ep, ("pixels", "environment_state", "agent_pos") + calibration, camera)
+    located = net.locate(a["pixels"], a.get("extrinsics"), a.get("intrinsics"))
     if fk is not None:
         mem = CubeMemory(lambda q: fk(q[:6]), follow_grasp=True)
         located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1]) for t in range(len(located))])

@@ -216,7 +216,7 @@ def main() -> None:
     val = load_localiser_frames(paths[-args.val_episodes:], "front", 5)
     if args.posenet:
         net = load_localiser(Path(args.posenet), LocaliserConfig())
-        pose_log = {"steps": None, "train_s": None, "from": args.posenet, "val_mm": evaluate_localiser(net, *val)}
+        pose_log = {"steps": None, "train_s": None, "from": args.posenet, "val_mm": evaluate_localiser(net, val)}
         result["posenet"] = {**pose_log, "val_frames": len(val[0])}
     else:
         train = load_localiser_frames(paths[:-args.val_episodes], "front", args.frame_every)

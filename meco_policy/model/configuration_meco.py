@@ -406,7 +406,7 @@ class StateHeadConfig:
         _check(self.hidden >= 1, f"state_head.hidden: expected >= 1, got {self.hidden}")
 
 
-LOCALISER_FRAMES = ("world", "camera", "auto")
+LOCALISER_FRAMES = ("world", "camera", "image", "auto")
 
 
 @dataclass
@@ -438,7 +438,9 @@ class LocaliserConfig:
             ``camera``: the frame of a fixed reference camera pose (its first training frame's extrinsics);
             deployment maps them to the base frame with each frame's camera extrinsics (``obs["camera"]``), so a
             camera that moved (the randomized ids' jitter, a re-mounted real camera) moves only its calibration.
-            With a fixed camera both give the same positions. ``auto``: training picks ``camera`` when the
+            With a fixed camera both give the same positions. ``image``: each cube's pixel and height, lifted to
+            the base frame by meeting the pixel's camera ray with the plane at that height (`image_frame`; each
+            frame's intrinsics and extrinsics). ``auto``: training picks ``camera`` when the
             camera's recorded pose differs between the dataset's episodes, ``world`` otherwise, and stores the
             choice in the run's config.
     """

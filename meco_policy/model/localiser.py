@@ -5,7 +5,8 @@ position, with a peak strength saying how present it is), then an MLP to 3 x (x,
 The soft-argmax keeps sub-cell position, which pooling and patch tokens lose. Pixel-coordinate channels are
 appended to the input so the convs know where they are. A ``camera``-frame localiser (`LocaliserConfig.frame`)
 keeps its reference camera pose as a buffer and maps its output to the base frame with each frame's extrinsics
-(`camera_frame`).
+(`camera_frame`); an ``image``-frame one reads pixels and heights and lifts them with each frame's intrinsics and
+extrinsics (`image_frame`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from torch import nn
 from meco_policy.errors import ConfigError, ShapeError
 from meco_policy.model.camera_frame import reference_to_base
 from meco_policy.model.configuration_meco import LocaliserConfig
+from meco_policy.model.image_frame import image_to_base
 from meco_policy.model.state_targets import CUBE_FEATURE_DIM
 
 WEIGHTS_FILE = "localiser.safetensors"
@@ -32,8 +34,8 @@ class CubeLocaliser(nn.Module):
     def __init__(self, config: LocaliserConfig | None = None) -> None:
         super().__init__()
         cfg = config or LocaliserConfig()
-        if cfg.frame not in ("world", "camera"):
-            raise ConfigError(f"localiser.frame: a localiser is built in the world or camera frame, got {cfg.frame!r} "
+        if cfg.frame not in ("world", "camera", "image"):
+            raise ConfigError(f"localiser.frame: a localiser is built in the world, camera or image frame, got {cfg.frame!r} "
                               "(training resolves 'auto' from its dataset)")
         self.frame = cfg.frame
         if cfg.frame == "camera":  # set by training; saved and loaded with the weights
@@ -64,24 +66,37 @@ class CubeLocaliser(nn.Module):
         return self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
 
     @torch.no_grad()
-    def locate(self, frames: np.ndarray, extrinsics: np.ndarray | None = None) -> torch.Tensor:
+    def locate(self, frames: np.ndarray, extrinsics: np.ndarray | None = None,
+               intrinsics: np.ndarray | None = None) -> torch.Tensor:
         """uint8 (B, H, W, 3) frames -> (B, 15) cube features in the base frame (eval mode, no gradients).
 
         Args:
             frames: The camera's images.
-            extrinsics: (B, 4, 4) camera-to-base poses of those images; needed by a ``camera``-frame localiser.
+            extrinsics: (B, 4, 4) camera-to-base poses of those images; needed in the ``camera`` and ``image``
+                frames.
+            intrinsics: (B, 3, 3) pinhole matrices at the frames' size; needed in the ``image`` frame.
 
         Raises:
-            ShapeError: malformed frames, or a ``camera``-frame localiser without (B, 4, 4) finite extrinsics.
+            ShapeError: malformed frames, or a missing or non-finite calibration this localiser's frame needs.
         """
         features = self.eval()(frames_to_input(frames))
-        if self.frame != "camera":
+        if self.frame == "world":
             return features
-        if extrinsics is None:
-            raise ShapeError("extrinsics: this localiser reads cube positions in the camera's frame and needs the "
-                             "camera pose of each frame (obs['camera'][cam]['extrinsics'])")
-        ext = torch.as_tensor(np.asarray(extrinsics, dtype=np.float64))
-        return reference_to_base(features, ext[None] if ext.ndim == 2 else ext, self.reference_extrinsics)
+        if extrinsics is None or (self.frame == "image" and intrinsics is None):
+            needs = "pose" if self.frame == "camera" else "pose and intrinsics"
+            raise ShapeError(f"calibration: this {self.frame}-frame localiser needs the camera {needs} of each frame "
+                             "(obs['camera'][cam])")
+        ext = _batched(extrinsics, (4, 4), len(frames))
+        if self.frame == "camera":
+            return reference_to_base(features, ext, self.reference_extrinsics)
+        lifted = image_to_base(features, _batched(intrinsics, (3, 3), len(frames)), ext, frames.shape[1:3])
+        return lifted.to(features.dtype)
+
+
+def _batched(matrix: np.ndarray, shape: tuple[int, int], batch: int) -> torch.Tensor:
+    """`matrix` as float64 (batch, *shape): one matrix serves the whole batch."""
+    t = torch.as_tensor(np.asarray(matrix, dtype=np.float64))
+    return t.expand(batch, *shape) if t.shape == shape else t
 
 
 def frames_to_input(frames: np.ndarray) -> torch.Tensor:

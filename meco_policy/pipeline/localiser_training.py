@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -19,6 +19,7 @@ from meco_envs.dataset import read_episode
 from meco_policy.errors import ConfigError
 from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.model.configuration_meco import LocaliserConfig
+from meco_policy.model.image_frame import image_to_base
 from meco_policy.model.localiser import CubeLocaliser, frames_to_input
 from meco_policy.model.state_targets import FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets
 from meco_policy.pipeline.windows import split_episodes
@@ -28,24 +29,43 @@ HELD_OUT_FRACTION = 0.1
 EVAL_EVERY = 500
 
 
-def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int,
-                          reference: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 frames (N, H, W, 3) and cube-feature targets (N, 15) of every `stride`-th step of `paths`.
+class LocaliserFrames(NamedTuple):
+    """Frames and targets for the localiser. An ``image``-frame set also keeps each frame's calibration, which
+    lifts the predicted pixels and heights to the base frame, where the loss and the error compare them."""
+
+    images: np.ndarray  # uint8 (N, H, W, 3)
+    targets: np.ndarray  # (N, 15) cube features: the reference camera's frame for ``camera``, else the base frame
+    intrinsics: np.ndarray | None = None  # (N, 3, 3), image frame only
+    extrinsics: np.ndarray | None = None  # (N, 4, 4), image frame only
+
+
+def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int, reference: np.ndarray | None = None,
+                          frame: str = "world") -> LocaliserFrames:
+    """Frames and cube-feature targets of every `stride`-th step of `paths`, for a localiser in `frame`.
 
     Args:
-        reference: a (4, 4) reference camera pose: the targets are then in its frame (`camera_frame`), from each
-            frame's recorded extrinsics; None keeps them in the base frame.
+        reference: the (4, 4) reference camera pose of the ``camera`` frame: the targets are then in its frame
+            (`camera_frame`), from each frame's recorded extrinsics.
+        frame: ``world``, ``camera`` (needs `reference`) or ``image`` (base-frame targets plus each frame's
+            recorded intrinsics and extrinsics, which lift its readings: `image_frame`).
     """
-    images, targets = [], []
-    fields = ("pixels", "environment_state") + (() if reference is None else ("extrinsics",))
+    if (frame == "camera") != (reference is not None):
+        raise ConfigError(f"localiser: a reference camera pose goes with camera-frame targets only (frame {frame!r})")
+    images, targets, intrinsics, extrinsics = [], [], [], []
+    fields = ("pixels", "environment_state") + {"world": (), "camera": ("extrinsics",),
+                                                "image": ("extrinsics", "intrinsics")}[frame]
     for path in tqdm(paths, desc="localiser frames", unit="ep", mininterval=5):
         a = read_episode(Path(path), fields, camera, steps=slice(None, None, stride))
         images.append(a["pixels"])
         feats = state_head_targets(a["environment_state"])
-        if reference is not None:
+        if frame == "camera":
             feats = base_to_reference(feats, torch.from_numpy(a["extrinsics"]).double(), torch.from_numpy(reference))
+        elif frame == "image":
+            extrinsics.append(np.asarray(a["extrinsics"], dtype=np.float64))
+            intrinsics.append(np.broadcast_to(np.asarray(a["intrinsics"], dtype=np.float64), (len(a["pixels"]), 3, 3)))
         targets.append(feats.numpy())
-    return np.concatenate(images), np.concatenate(targets)
+    calibration = (np.concatenate(intrinsics), np.concatenate(extrinsics)) if frame == "image" else (None, None)
+    return LocaliserFrames(np.concatenate(images), np.concatenate(targets), *calibration)
 
 
 def reference_pose(paths: Sequence[Path], camera: str) -> np.ndarray:
@@ -69,16 +89,28 @@ def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
 
 
 @torch.no_grad()
-def evaluate_localiser(net: CubeLocaliser, frames: np.ndarray, targets: np.ndarray) -> dict[str, float]:
-    """Position error (mm) of `net` on (frames, targets)."""
+def evaluate_localiser(net: CubeLocaliser, held: LocaliserFrames) -> dict[str, float]:
+    """Position error (mm) of `net` on `held` (an ``image``-frame net's pixels and heights lifted to the base
+    frame, both predicted and target)."""
     was_training = net.training
     net.eval()
-    pred = np.concatenate([net(frames_to_input(frames[i:i + 256])).numpy() for i in range(0, len(frames), 256)])
+    pred = np.concatenate([readout(net, held, np.arange(i, min(i + 256, len(held.images)))).numpy()
+                           for i in range(0, len(held.images), 256)])
     net.train(was_training)
-    return position_error_mm(pred, targets)
+    return position_error_mm(pred, held.targets)
 
 
-def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray, np.ndarray],
+def readout(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray) -> torch.Tensor:
+    """`net`'s (len(idx), 15) features for `frames[idx]` in its targets' frame (an ``image``-frame net's pixels and
+    heights lifted through each frame's calibration; differentiable)."""
+    out = net(frames_to_input(frames.images[idx]))
+    if net.frame != "image":
+        return out
+    calib = (torch.from_numpy(frames.intrinsics[idx]), torch.from_numpy(frames.extrinsics[idx]))
+    return image_to_base(out, *calib, frames.images.shape[1:3])
+
+
+def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
                     cfg: LocaliserConfig, seed: int, quiet: bool = False,
                     reference: np.ndarray | None = None) -> tuple[CubeLocaliser, dict]:
     """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss).
@@ -88,7 +120,7 @@ def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray
     Returns:
         The localiser (eval mode) and a log: steps, seconds, the held-out error curve and final error (mm).
     """
-    images, targets = train
+    images, targets = train.images, train.targets
     if len(images) == 0:
         raise ConfigError("localiser: no training frames")
     torch.manual_seed(seed)
@@ -106,17 +138,17 @@ def train_localiser(train: tuple[np.ndarray, np.ndarray], held: tuple[np.ndarray
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
         idx = rng.integers(0, len(images), cfg.batch_size)
-        loss = (net(frames_to_input(images[idx])) - torch.from_numpy(targets[idx])).abs().mean()
+        loss = (readout(net, train, idx) - torch.from_numpy(targets[idx])).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         step += 1
         bar.update()
-        if step % EVAL_EVERY == 0 and len(held[0]):
-            curve.append({"step": step, "s": elapsed, "held_out_mm": evaluate_localiser(net, *held)["mean"]})
+        if step % EVAL_EVERY == 0 and len(held.images):
+            curve.append({"step": step, "s": elapsed, "held_out_mm": evaluate_localiser(net, held)["mean"]})
             bar.set_postfix(loss=f"{loss.item():.4f}", held_mm=f"{curve[-1]['held_out_mm']:.1f}")
     bar.close()
-    final = evaluate_localiser(net, *held) if len(held[0]) else {}
+    final = evaluate_localiser(net, held) if len(held.images) else {}
     return net.eval(), {"steps": step, "train_s": time.perf_counter() - t0, "frames": len(images),
                         "curve": curve, "held_out_mm": final}
 

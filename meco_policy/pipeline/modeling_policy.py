@@ -94,7 +94,7 @@ class MecoPolicy:
             raise ConfigError("locate: the model reads cube features from its localiser; pass one "
                               "(or object_source='privileged')")
         self.reads_camera_pose = (self.uses_objects and config.object_source == "pixels"
-                                  and deployed.config.localiser.frame == "camera")
+                                  and deployed.config.localiser.frame in ("camera", "image"))
         self._memory = None
         if config.cube_memory and config.object_source == "pixels" and self.uses_objects:
             if tcp_pose is None:
@@ -224,7 +224,7 @@ class MecoPolicy:
     def _cube_features(self, obs: Mapping[str, Any], frames: np.ndarray, state: np.ndarray) -> torch.Tensor:
         """(B, 15) cube features in environment order, from the localiser or the simulator's state."""
         if self.config.object_source == "pixels":
-            located = (self.locate(frames, self._camera_pose(obs, len(frames))) if self.reads_camera_pose
+            located = (self.locate(frames, *self._calibration(obs, len(frames))) if self.reads_camera_pose
                        else self.locate(frames)).float().cpu()
             return located if self._memory is None else self._memory(located, state)
         if "environment_state" not in obs:
@@ -235,20 +235,26 @@ class MecoPolicy:
                              f"{np.shape(obs['environment_state'])}")
         return state_head_targets(env_state.reshape(frames.shape[0], 3 * CUBE_FIELDS))
 
-    def _camera_pose(self, obs: Mapping[str, Any], batch: int) -> np.ndarray:
-        """(B, 4, 4) camera-to-base pose of the policy camera, from ``obs["camera"]``."""
+    def _calibration(self, obs: Mapping[str, Any], batch: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The policy camera's camera-to-base pose, (4, 4) or (B, 4, 4), and for an ``image``-frame localiser its
+        intrinsics, (3, 3) or (B, 3, 3), from ``obs["camera"]``."""
         cam = self.config.camera
-        try:
-            pose = np.asarray(obs["camera"][cam]["extrinsics"], dtype=np.float64)
-        except (KeyError, TypeError) as exc:
-            raise ShapeError(f"obs['camera'][{cam!r}]['extrinsics']: missing; this policy's localiser reads cube "
-                             "positions in the camera's frame and needs each frame's camera pose (envs: "
-                             "obs_type='pixels_camera_agent_pos')") from exc
-        pose = pose[None] if pose.ndim == 2 else pose
-        if pose.shape != (batch, 4, 4) or not np.all(np.isfinite(pose)):
-            raise ShapeError(f"obs['camera'][{cam!r}]['extrinsics']: expected finite (4, 4) or ({batch}, 4, 4), "
-                             f"got {np.shape(obs['camera'][cam]['extrinsics'])}")
-        return pose
+        shapes = {"extrinsics": (4, 4)}
+        if self.deployed.config.localiser.frame == "image":
+            shapes["intrinsics"] = (3, 3)
+        out = []
+        for key, shape in shapes.items():
+            try:
+                value = np.asarray(obs["camera"][cam][key], dtype=np.float64)
+            except (KeyError, TypeError) as exc:
+                raise ShapeError(f"obs['camera'][{cam!r}][{key!r}]: missing; this policy's localiser reads cube "
+                                 "positions through the camera calibration of each frame (envs: "
+                                 "obs_type='pixels_camera_agent_pos')") from exc
+            if value.shape not in (shape, (batch, *shape)) or not np.all(np.isfinite(value)):
+                raise ShapeError(f"obs['camera'][{cam!r}][{key!r}]: expected finite {shape} or ({batch}, "
+                                 f"{', '.join(map(str, shape))}), got {np.shape(obs['camera'][cam][key])}")
+            out.append(value)
+        return out[0], (out[1] if len(out) > 1 else None)
 
     def _tasks(self, task: Any, batch: int) -> list[str]:
         if task is None:

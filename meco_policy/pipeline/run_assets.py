@@ -312,11 +312,12 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
     stride = model_cfg.localiser.frame_stride
     try:
         reference = reference_pose(train_files, camera) if model_cfg.localiser.frame == "camera" else None
-        train = load_localiser_frames(train_files, camera, stride, reference)
-        held = load_localiser_frames(held_files, camera, stride, reference)
+        frame = model_cfg.localiser.frame
+        train = load_localiser_frames(train_files, camera, stride, reference, frame)
+        held = load_localiser_frames(held_files, camera, stride, reference, frame)
     except DatasetError as exc:
         raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state (and "
-                         f"the camera extrinsics in the camera frame): {exc}; re-collect with `python -m "
+                         f"the camera calibration in the camera and image frames): {exc}; re-collect with `python -m "
                          "meco_envs.collect` or set localiser.enabled to false") from exc
     net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet, reference=reference)
     if not quiet and log["held_out_mm"]:

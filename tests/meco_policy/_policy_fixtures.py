@@ -21,13 +21,29 @@ def _intrinsics(hw: int = HW) -> np.ndarray:
     return np.array([[f, 0, hw / 2], [0, f, hw / 2], [0, 0, 1]], dtype=np.float64)
 
 
-def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 40, seed: int = 0) -> Path:
-    """Write `episodes` episodes of `length` steps under `root`; returns `root`."""
+def looking_down_pose() -> np.ndarray:
+    """A camera-to-base pose (OpenCV axes) 0.6 m behind the workspace and 0.5 m up, pitched down at it."""
+    eye, target = np.array([0.3, -0.6, 0.5]), np.array([0.3, 0.0, 0.0])
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, np.cross(forward, right), forward], axis=1)  # x right, y down, z forward
+    pose[:3, 3] = eye
+    return pose
+
+
+def write_synthetic_dataset(root: Path, episodes: int = 3, length: int = 40, seed: int = 0,
+                            camera_pose: np.ndarray | None = None) -> Path:
+    """Write `episodes` episodes of `length` steps under `root`; returns `root`. `camera_pose` is the recorded
+    camera-to-base extrinsics (default: an identity rotation at (0, -0.6, 0.5))."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     extr = np.eye(4)
     extr[:3, 3] = [0.0, -0.6, 0.5]
+    if camera_pose is not None:
+        extr = np.asarray(camera_pose, dtype=np.float64)
     for e in range(episodes):
         buf = EpisodeBuffer(cameras=("front",), with_depth=True)
         start = rng.uniform(-0.5, 0.5, size=7).astype(np.float32)

@@ -77,19 +77,19 @@ def test_a_camera_frame_localiser_keeps_its_reference_and_needs_each_frames_pose
     with pytest.raises(ShapeError):
         loaded.locate(frames, np.full((2, 4, 4), np.nan))
     with pytest.raises(ConfigError):
-        LocaliserConfig(frame="image")
+        LocaliserConfig(frame="pixels")
 
 
 def test_training_targets_are_in_the_reference_cameras_frame(tmp_path):
     data = write_synthetic_dataset(tmp_path / "ds", episodes=2, length=10)
     paths = sorted(data.glob("episode_*.h5"))
     ref = reference_pose(paths, "front")
-    _, base = load_localiser_frames(paths, "front", 2)
-    _, same = load_localiser_frames(paths, "front", 2, ref)  # the synthetic camera never moves
+    base = load_localiser_frames(paths, "front", 2).targets
+    same = load_localiser_frames(paths, "front", 2, ref, "camera").targets  # the synthetic camera never moves
     np.testing.assert_allclose(same, base, atol=1e-5)
     other = ref.copy()
     other[0, 3] += 0.05  # a camera 5 cm further along x sees each cube where one 5 cm further along would be
-    _, shifted = load_localiser_frames(paths, "front", 2, other)
+    shifted = load_localiser_frames(paths, "front", 2, other, "camera").targets
     np.testing.assert_allclose((shifted - base).reshape(-1, 3, 5)[..., 0], 0.5, atol=1e-5)
     assert json.dumps(ref.tolist())  # a plain (4, 4) float pose
 
