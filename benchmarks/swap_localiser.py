@@ -1,0 +1,86 @@
+"""A trained run with its cube localiser replaced by one in another frame: a localiser A/B on one frozen WAM.
+
+    python benchmarks/swap_localiser.py runs/r2-meco-rand-camframe --frame image --out runs/r3-r2-image-localiser
+
+The WAM trains on the simulator's cube features and reads the localiser only at deployment, so swapping the
+localiser changes nothing else. The new localiser is trained as a run trains it (`ensure_localiser`: the run's
+dataset, seed and localiser config with `--frame`, its own time budget on `--threads` threads) unless the dataset's
+cache already holds it. The new run's checkpoint is the old one's weights, normalisation and tokenizer with the
+new localiser and config; `provenance.json` in the new run says where each part came from. Evaluate it with
+`python -m meco_policy.evaluate --ckpt OUT`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+
+from meco_policy.model.configuration_meco import LOCALISER_FRAMES, MecoConfig
+from meco_policy.model.localiser import WEIGHTS_FILE
+from meco_policy.pipeline.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_checkpoint, set_latest
+from meco_policy.pipeline.localiser_training import LOG_FILE, summary_line
+from meco_policy.pipeline.run_assets import ensure_localiser
+
+RUN_FILES = ("train_config.json", "dataset.json", "metrics.jsonl", "loss_curve.png")
+"""Run-level files copied as they are (what evaluation and the report read besides the checkpoint)."""
+
+
+def swap(run: Path, frame: str, out: Path, threads: int = 1) -> Path:
+    """Write `out`: `run`'s newest checkpoint with a `frame` localiser (trained if not cached); the new checkpoint.
+
+    Raises:
+        CheckpointError: `run` has no loadable checkpoint.
+        FileExistsError: `out` exists.
+    """
+    if out.exists():
+        raise FileExistsError(f"{out}: exists; choose a new folder")
+    ckpt = load_checkpoint(resolve_checkpoint(run))
+    model_cfg = MecoConfig.from_dict(ckpt.config["model"])
+    model_cfg = dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
+    dataset = Path(json.loads((run / "dataset.json").read_text())["dataset"])
+    camera, seed = ckpt.config["policy"]["camera"], int(ckpt.config["train"]["seed"])
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        folder = ensure_localiser(dataset, model_cfg, camera, seed)
+    finally:
+        torch.set_num_threads(before)
+    print(summary_line(json.loads((folder / LOG_FILE).read_text())))
+    config = {**ckpt.config, "model": model_cfg.to_dict()}
+    extra = {p.name: p for p in sorted(ckpt.path.iterdir()) if p.name.startswith("tokenizer")}
+    extra.update({WEIGHTS_FILE: folder / WEIGHTS_FILE, LOG_FILE: folder / LOG_FILE})
+    new = save_checkpoint(out / "checkpoints" / ckpt.path.name, ckpt.state_dict, config, ckpt.normalization,
+                          extra_files=extra)
+    set_latest(out, new)
+    for name in RUN_FILES:
+        if (run / name).is_file():
+            shutil.copyfile(run / name, out / name)
+    (out / "provenance.json").write_text(json.dumps(
+        {"wam_from": str(ckpt.path), "localiser_from": str(folder), "localiser_frame": frame,
+         "localiser_threads": threads}, indent=2) + "\n")
+    return new
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run", type=Path, help="a finished run folder")
+    parser.add_argument("--frame", required=True, choices=[f for f in LOCALISER_FRAMES if f != "auto"])
+    parser.add_argument("--out", type=Path, required=True, help="the new run folder (must not exist)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for the localiser (a run gives it 1)")
+    args = parser.parse_args(argv)
+    try:
+        new = swap(args.run, args.frame, args.out, args.threads)
+    except (CheckpointError, FileExistsError, FileNotFoundError) as err:
+        parser.exit(2, f"swap_localiser: {err}\n")
+    print(f"wrote {new}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

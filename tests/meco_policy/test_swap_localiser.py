@@ -1,0 +1,42 @@
+"""benchmarks/swap_localiser.py: the new run keeps the WAM's weights and reads cubes through the new localiser."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from _policy_fixtures import SMALL_MODEL, looking_down_pose, small_train_config, write_synthetic_dataset
+from meco_policy import load_policy
+from meco_policy.pipeline.checkpoint import load_checkpoint, resolve_checkpoint
+from meco_policy.pipeline.training import train
+
+_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "swap_localiser.py"
+_spec = importlib.util.spec_from_file_location("swap_localiser", _SCRIPT)
+swap_localiser = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(swap_localiser)
+
+LOCALISER_ON = {**SMALL_MODEL, "localiser.enabled": True, "localiser.train_minutes": 0.02, "localiser.channels": 8,
+                "localiser.keypoints": 4, "localiser.frame_stride": 2}
+
+
+def test_a_swapped_run_keeps_the_wam_and_reads_through_the_new_localiser(tmp_path):
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=20, camera_pose=looking_down_pose())
+    cfg = small_train_config(dataset, tmp_path / "run", steps=2, model_overrides=json.dumps(LOCALISER_ON))
+    run = train(cfg, quiet=True).run_dir
+    new = swap_localiser.swap(run, "image", tmp_path / "swapped")
+    old_ckpt, new_ckpt = load_checkpoint(resolve_checkpoint(run)), load_checkpoint(new)
+    assert new_ckpt.state_dict.keys() == old_ckpt.state_dict.keys()
+    assert all(torch.equal(new_ckpt.state_dict[k], v) for k, v in old_ckpt.state_dict.items())
+    assert new_ckpt.config["model"]["localiser"]["frame"] == "image"
+    assert old_ckpt.config["model"]["localiser"]["frame"] == "world"
+    assert load_policy(tmp_path / "swapped").reads_camera_pose and not load_policy(run).reads_camera_pose
+    assert json.loads((tmp_path / "swapped" / "provenance.json").read_text())["localiser_frame"] == "image"
+    with pytest.raises(FileExistsError):
+        swap_localiser.swap(run, "image", tmp_path / "swapped")
+    with pytest.raises(SystemExit) as stop:  # no checkpoint there: a clear exit, nothing written
+        swap_localiser.main([str(tmp_path / "nothing"), "--frame", "image", "--out", str(tmp_path / "x")])
+    assert stop.value.code == 2 and not (tmp_path / "x").exists()
