@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from meco_policy.errors import ShapeError
-from meco_policy.model.state_targets import CUBE_FEATURE_DIM, FEATURES_PER_CUBE, WORKSPACE_CENTER_M, WORKSPACE_SCALE_M
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM, FEATURES_PER_CUBE, feature_positions_m, with_positions_m
 
 
 def _motion(extrinsics: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -30,12 +30,8 @@ def _apply(features: torch.Tensor, motion: torch.Tensor) -> torch.Tensor:
     if features.ndim != 2 or features.shape[1] != CUBE_FEATURE_DIM or len(motion) != len(features):
         raise ShapeError(f"features: expected (B, {CUBE_FEATURE_DIM}) matching {len(motion)} extrinsics, "
                          f"got {tuple(features.shape)}")
-    f = features.double().reshape(len(features), 3, FEATURES_PER_CUBE).clone()
-    center = torch.tensor(WORKSPACE_CENTER_M, dtype=torch.float64)
-    scale = torch.tensor(WORKSPACE_SCALE_M, dtype=torch.float64)
-    pos = f[..., :3] * scale + center
-    pos = pos @ motion[:, :3, :3].transpose(1, 2) + motion[:, None, :3, 3]
-    f[..., :3] = (pos - center) / scale
+    pos = feature_positions_m(features) @ motion[:, :3, :3].transpose(1, 2) + motion[:, None, :3, 3]
+    f = with_positions_m(features, pos).double().reshape(len(features), 3, FEATURES_PER_CUBE)
     turn = 4.0 * torch.atan2(motion[:, 1, 0], motion[:, 0, 0])[:, None]  # features hold sin / cos of 4 yaw
     s, c = f[..., 3].clone(), f[..., 4].clone()
     f[..., 3] = s * torch.cos(turn) + c * torch.sin(turn)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 
 from meco_policy.errors import ShapeError
-from meco_policy.model.state_targets import CUBE_FEATURE_DIM, FEATURES_PER_CUBE, WORKSPACE_CENTER_M, WORKSPACE_SCALE_M
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM, FEATURES_PER_CUBE, feature_positions_m, with_positions_m
 
 MAX_RAY_M = 3.0
 """Longest lift along a camera ray (m): a reading at or above the horizon stays finite."""
@@ -28,10 +28,6 @@ def _check(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.T
                          f"{tuple(intrinsics.shape)} and {tuple(extrinsics.shape)}")
     if not (torch.isfinite(intrinsics).all() and torch.isfinite(extrinsics).all()):
         raise ShapeError("calibration: contains non-finite values")
-
-
-def _scale() -> tuple[torch.Tensor, torch.Tensor]:
-    return (torch.tensor(WORKSPACE_CENTER_M, dtype=torch.float64), torch.tensor(WORKSPACE_SCALE_M, dtype=torch.float64))
 
 
 def image_to_base(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
@@ -49,17 +45,14 @@ def image_to_base(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: 
         ShapeError: mismatched shapes or a non-finite calibration.
     """
     _check(features, intrinsics, extrinsics)
-    center, scale = _scale()
     f = features.double().reshape(len(features), 3, FEATURES_PER_CUBE)
     h, w = image_hw
     pix = torch.stack([(f[..., 0] + 1.0) * (w - 1) / 2.0, (f[..., 1] + 1.0) * (h - 1) / 2.0,
                        torch.ones_like(f[..., 0])], dim=-1)
     ray = pix @ torch.linalg.inv(intrinsics.double()).transpose(1, 2) @ extrinsics.double()[:, :3, :3].transpose(1, 2)
     origin = extrinsics.double()[:, None, :3, 3]
-    height = f[..., 2] * scale[2] + center[2]
+    height = feature_positions_m(features)[..., 2]  # the z feature is scaled as a base-frame z
     down = torch.clamp(ray[..., 2], max=-1e-6)  # a ray at or above the horizon never meets the plane
     reach = torch.clamp((height - origin[..., 2]) / down, 0.0, None)
     reach = torch.minimum(reach, MAX_RAY_M / ray.norm(dim=-1))
-    pos = origin + reach[..., None] * ray
-    out = torch.cat([(pos - center) / scale, f[..., 3:]], dim=-1)
-    return out.reshape(len(features), CUBE_FEATURE_DIM).to(features.dtype)
+    return with_positions_m(features, origin + reach[..., None] * ray)

@@ -39,3 +39,17 @@ def state_head_targets(environment_state: torch.Tensor | np.ndarray) -> torch.Te
     feats = feats.view(*shape[:-1], 3, FEATURES_PER_CUBE).clone()
     feats[..., :3] = (feats[..., :3] - torch.tensor(WORKSPACE_CENTER_M)) / torch.tensor(WORKSPACE_SCALE_M)
     return feats.view(shape)
+
+
+def feature_positions_m(features: torch.Tensor) -> torch.Tensor:
+    """(B, 15) cube features -> (B, 3, 3) cube positions (m, float64)."""
+    pos = features.double().reshape(len(features), 3, FEATURES_PER_CUBE)[..., :3]
+    return pos * torch.tensor(WORKSPACE_SCALE_M, dtype=torch.float64) + torch.tensor(WORKSPACE_CENTER_M, dtype=torch.float64)
+
+
+def with_positions_m(features: torch.Tensor, positions_m: torch.Tensor) -> torch.Tensor:
+    """(B, 15) cube features with their positions replaced by (B, 3, 3) `positions_m` (m), in `features`' dtype."""
+    f = features.double().reshape(len(features), 3, FEATURES_PER_CUBE)
+    scaled = (positions_m.double() - torch.tensor(WORKSPACE_CENTER_M, dtype=torch.float64)) / torch.tensor(
+        WORKSPACE_SCALE_M, dtype=torch.float64)
+    return torch.cat([scaled, f[..., 3:]], dim=-1).reshape(len(features), CUBE_FEATURE_DIM).to(features.dtype)
