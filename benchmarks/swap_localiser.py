@@ -27,8 +27,9 @@ from meco_policy.pipeline.checkpoint import CheckpointError, load_checkpoint, re
 from meco_policy.pipeline.localiser_training import LOG_FILE, summary_line
 from meco_policy.pipeline.run_assets import ensure_localiser
 
-RUN_FILES = ("train_config.json", "dataset.json", "metrics.jsonl", "loss_curve.png")
-"""Run-level files copied as they are (what evaluation and the report read besides the checkpoint)."""
+RUN_FILES = ("dataset.json", "metrics.jsonl", "loss_curve.png")
+"""Run-level files copied as they are (what evaluation and the report read besides the checkpoint); the
+train_config.json is copied with the new frame in its model overrides, so report rows name it."""
 
 
 def swap(run: Path, frame: str, out: Path, threads: int = 1) -> Path:
@@ -61,6 +62,10 @@ def swap(run: Path, frame: str, out: Path, threads: int = 1) -> Path:
     for name in RUN_FILES:
         if (run / name).is_file():
             shutil.copyfile(run / name, out / name)
+    train_cfg = json.loads((run / "train_config.json").read_text())
+    overrides = {**json.loads(train_cfg.get("model_overrides") or "{}"), "localiser.frame": frame}
+    train_cfg.update(model_overrides=json.dumps(overrides), out=str(out))
+    (out / "train_config.json").write_text(json.dumps(train_cfg, indent=2, sort_keys=True) + "\n")
     (out / "provenance.json").write_text(json.dumps(
         {"wam_from": str(ckpt.path), "localiser_from": str(folder), "localiser_frame": frame,
          "localiser_threads": threads}, indent=2) + "\n")

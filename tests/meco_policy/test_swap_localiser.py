@@ -35,6 +35,8 @@ def test_a_swapped_run_keeps_the_wam_and_reads_through_the_new_localiser(tmp_pat
     assert old_ckpt.config["model"]["localiser"]["frame"] == "world"
     assert load_policy(tmp_path / "swapped").reads_camera_pose and not load_policy(run).reads_camera_pose
     assert json.loads((tmp_path / "swapped" / "provenance.json").read_text())["localiser_frame"] == "image"
+    overrides = json.loads(json.loads((tmp_path / "swapped" / "train_config.json").read_text())["model_overrides"])
+    assert overrides["localiser.frame"] == "image" and overrides["localiser.channels"] == 8  # the rest kept
     with pytest.raises(FileExistsError):
         swap_localiser.swap(run, "image", tmp_path / "swapped")
     with pytest.raises(SystemExit) as stop:  # no checkpoint there: a clear exit, nothing written
