@@ -11,10 +11,12 @@ Mean error alone hides where it comes from (n3's localiser: mean 3.0 mm, median 
 
 Each class is measured twice: on each frame's reading, and through `CubeMemory(follow_grasp=True)`
 (`meco_policy.pipeline.object_memory`, fed the recorded joints step by step; the policy's `--cube-memory`
-averages resting cubes only, since following the grasp lost SR in closed loop).
+averages resting cubes only, since following the grasp lost SR in closed loop). An ``image``-frame localiser's
+reading is also split into its two parts: the pixel error (px, against the true centre's projection) and the
+height error (mm).
 
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
-       [--seed 0] [--camera front] [--out benchmarks/results/localiser_errors/NAME.json]
+       [--seed 0] [--camera front] [--frame FRAME] [--out benchmarks/results/localiser_errors/NAME.json]
 """
 
 from __future__ import annotations
@@ -26,15 +28,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from safetensors import safe_open  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
 from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
-from meco_policy.model.localiser import WEIGHTS_FILE, load_localiser  # noqa: E402
-from meco_policy.model.state_targets import CUBE_FIELDS, state_head_targets  # noqa: E402
+from meco_policy.model.localiser import WEIGHTS_FILE, frames_to_input, load_localiser, stored_frame  # noqa: E402
+from meco_policy.model.state_targets import CUBE_FIELDS, FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets  # noqa: E402,E501
 from meco_policy.pipeline.localiser_training import position_error_vectors_mm, split_paths  # noqa: E402
 from meco_policy.pipeline.object_memory import CubeMemory  # noqa: E402
 from robots.arx_r5.kinematics import ArmKinematics  # noqa: E402
@@ -107,12 +109,34 @@ def located_errors(net, ep: Path, camera: str, frame: str, fk=None) -> tuple[np.
     return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
 
 
+def image_reading_errors(net, ep: Path, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An ``image``-frame localiser on one episode: (T, 3) pixel errors (px) of each cube's centre against its
+    true projection, (T, 3) height errors (mm), and the (T, 3) classes."""
+    a = read_episode(ep, ("pixels", "environment_state", "extrinsics", "intrinsics"), camera)
+    read = net.eval()(frames_to_input(a["pixels"])).numpy().reshape(-1, 3, FEATURES_PER_CUBE)
+    h, w = a["pixels"].shape[1:3]
+    read_px = np.stack([(read[..., 0] + 1) * (w - 1) / 2, (read[..., 1] + 1) * (h - 1) / 2], axis=-1)
+    true = np.asarray(a["environment_state"], dtype=np.float64).reshape(-1, 3, CUBE_FIELDS)[..., :3]
+    true_px = np.empty_like(read_px)
+    for t, pose in enumerate(np.asarray(a["extrinsics"], dtype=np.float64)):
+        to_cam = np.linalg.inv(pose)
+        pix, _ = cv2.projectPoints(np.ascontiguousarray(true[t]), cv2.Rodrigues(to_cam[:3, :3])[0], to_cam[:3, 3],
+                                   np.asarray(a["intrinsics"], dtype=np.float64), None)
+        true_px[t] = pix.reshape(3, 2)
+    target_z = state_head_targets(a["environment_state"]).numpy().reshape(-1, 3, FEATURES_PER_CUBE)[..., 2]
+    z_mm = (read[..., 2] - target_z) * WORKSPACE_SCALE_M[2] * 1000.0
+    return np.linalg.norm(read_px - true_px, axis=-1), z_mm, cube_classes(a["environment_state"])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--localiser", required=True, help="localiser.safetensors or a folder holding it")
     parser.add_argument("--dataset", default="data/MecoStackCubes-v0")
     parser.add_argument("--seed", type=int, default=0, help="the seed of the held-out split the localiser used")
     parser.add_argument("--camera", default="front")
+    parser.add_argument("--frame", choices=("world", "camera", "image"), default=None,
+                        help="the localiser's frame (default: from its file; needed for image-frame files written "
+                             "before the frame was stored)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
     path = Path(args.localiser)
@@ -123,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     if not episodes:
         parser.error(f"--dataset: no episodes in {args.dataset}")
     try:
-        frame = "camera" if "reference_extrinsics" in safe_open(str(path), "pt").keys() else "world"
+        frame = args.frame or stored_frame(path)
     except Exception as exc:  # safetensors raises its own error type for a file that is not one
         parser.error(f"--localiser: {path} is not a safetensors file ({exc})")
     net = load_localiser(path, LocaliserConfig(frame=frame))
@@ -144,6 +168,18 @@ def main(argv: list[str] | None = None) -> int:
                 if r["samples"]:
                     print(f"| {reading} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | "
                           f"{r['median']:.2f} | {r['p90']:.2f} |")
+    if frame == "image":
+        with torch.no_grad():
+            px, z_mm, classes = (np.concatenate(x) for x in zip(*(image_reading_errors(net, ep, args.camera)
+                                                                  for ep in tqdm(held, desc="pixels", unit="ep"))))
+        doc["pixel error px"] = summarise(px, classes)
+        doc["height error mm"] = summarise(np.abs(z_mm), classes)
+        print("| part | class | share % | mean | median | p90 |\n|---|---|---|---|---|---|")
+        for part in ("pixel error px", "height error mm"):
+            for r in doc[part]:
+                if r["samples"]:
+                    print(f"| {part} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | {r['median']:.2f} | "
+                          f"{r['p90']:.2f} |")
     for reading in ("each frame", "memory, grasp followed"):
         axes = doc[reading + " per axis"]["mean_abs_xyz_mm"]
         print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -108,12 +109,20 @@ def frames_to_input(frames: np.ndarray) -> torch.Tensor:
 
 
 def save_localiser(net: CubeLocaliser, path: Path) -> None:
-    """Write the weights to `path` (safetensors), through a temporary file."""
+    """Write the weights to `path` (safetensors, its frame in the metadata), through a temporary file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp), metadata={"frame": net.frame})
     tmp.replace(path)
+
+
+def stored_frame(path: Path) -> str:
+    """The frame of the localiser weights at `path`: their metadata's, or for files written before it was stored,
+    ``camera`` when they hold a reference pose and ``world`` otherwise (an ``image`` one needs its config)."""
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+        return meta.get("frame") or ("camera" if "reference_extrinsics" in f.keys() else "world")
 
 
 def load_localiser(path: Path, config: LocaliserConfig) -> CubeLocaliser:

@@ -6,6 +6,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import torch
 
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "localiser_errors.py"
 _spec = importlib.util.spec_from_file_location("localiser_errors", _SCRIPT)
@@ -51,3 +52,50 @@ def test_summary_rows_split_the_errors_by_class():
     assert rows["on table"]["mean"] == 1.5 and rows["carried"]["mean"] == 9.0
     assert rows["on a cube"]["samples"] == 0 and "mean" not in rows["on a cube"]
     assert rows["all"]["samples"] == 3
+
+
+class _CentreReader(torch.nn.Module):
+    """Reads every cube at the image centre, at the height its targets give (so only the pixel part errs)."""
+
+    frame = "image"
+
+    def __init__(self, z_scaled: float) -> None:
+        super().__init__()
+        self.z_scaled = z_scaled
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        out = torch.zeros(len(images), 3, 5)
+        out[..., 2] = self.z_scaled
+        return out.view(len(images), 15)
+
+
+def test_an_image_frame_reading_splits_into_its_pixel_and_height_errors(tmp_path):
+    from _policy_fixtures import looking_down_pose, write_synthetic_dataset
+    from meco_envs.dataset import read_episode
+    from meco_policy.model.state_targets import state_head_targets
+
+    data = write_synthetic_dataset(tmp_path / "ds", episodes=1, length=6, camera_pose=looking_down_pose())
+    ep = sorted(data.glob("episode_*.h5"))[0]
+    a = read_episode(ep, ("environment_state", "extrinsics", "intrinsics"), "front")
+    z = float(state_head_targets(a["environment_state"]).view(-1, 3, 5)[0, 0, 2])  # every synthetic cube: 0.022 m
+    px, z_mm, classes = localiser_errors.image_reading_errors(_CentreReader(z), ep, "front")
+    pos = np.asarray(a["environment_state"], dtype=np.float64).reshape(-1, 3, 8)[..., :3]
+    cam = (pos - a["extrinsics"][:, None, :3, 3]) @ a["extrinsics"][0, :3, :3]  # the fixed camera's frame
+    pix = (cam / cam[..., 2:3]) @ np.asarray(a["intrinsics"]).T
+    np.testing.assert_allclose(px, np.linalg.norm(pix[..., :2] - 47.5, axis=-1), atol=1e-4)
+    np.testing.assert_allclose(z_mm, 0.0, atol=1e-4)
+    assert classes.shape == px.shape and px.min() > 1.0  # the synthetic cubes sit off the optical axis
+
+
+def test_the_stored_frame_is_read_from_the_weights_metadata_or_their_keys(tmp_path):
+    from safetensors.torch import save_file
+
+    from meco_policy.model.configuration_meco import LocaliserConfig
+    from meco_policy.model.localiser import CubeLocaliser, save_localiser, stored_frame
+
+    for frame in ("world", "camera", "image"):
+        save_localiser(CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, frame=frame)), tmp_path / f"{frame}.st")
+        assert stored_frame(tmp_path / f"{frame}.st") == frame
+    old = CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, frame="camera")).state_dict()
+    save_file({k: v.contiguous() for k, v in old.items()}, str(tmp_path / "legacy.st"))  # no metadata
+    assert stored_frame(tmp_path / "legacy.st") == "camera"
