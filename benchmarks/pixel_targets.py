@@ -31,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from meco_envs.expert import EXPERT_VERSION  # noqa: E402
 from meco_policy.pipeline.confidence import mean_ci95  # noqa: E402
 from meco_policy.pipeline.configuration_policy import default_values  # noqa: E402
-from meco_policy.pipeline.report_tables import recipe_changes, run_expert_version  # noqa: E402
+from meco_policy.pipeline.report_tables import recipe_changes, run_expert_version, todays_frame  # noqa: E402
 from meco_policy.report import replace_block  # noqa: E402
 
 MARKS = ("<!-- meco-targets:start -->", "<!-- meco-targets:end -->")
@@ -44,7 +44,9 @@ def recipe_label(row: dict) -> str:
     "not recorded" for a row stored before rows kept their run's config."""
     if "train" not in row:
         return "not recorded"
-    today = default_values() | {"expert_version": EXPERT_VERSION}
+    today = default_values() | {"expert_version": EXPERT_VERSION, "env": row["env"]}
+    overrides = json.loads(today["model_overrides"]) | {"localiser.frame": todays_frame(row["env"])}
+    today["model_overrides"] = json.dumps(overrides)  # today's auto, resolved as a run records it
     change = recipe_changes(today, {"expert_version": 1} | row["train"], ignore=_NOT_A_RECIPE)
     return "defaults" if change == "baseline" else change
 

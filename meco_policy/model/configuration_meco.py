@@ -440,9 +440,9 @@ class LocaliserConfig:
             camera that moved (the randomized ids' jitter, a re-mounted real camera) moves only its calibration.
             With a fixed camera both give the same positions. ``image``: each cube's pixel and height, lifted to
             the base frame by meeting the pixel's camera ray with the plane at that height (`image_frame`; each
-            frame's intrinsics and extrinsics). ``auto``: training picks ``camera`` when the
+            frame's intrinsics and extrinsics). ``auto``: training picks ``image`` when the
             camera's recorded pose differs between the dataset's episodes, ``world`` otherwise, and stores the
-            choice in the run's config.
+            choice in the run's config (`TrainConfig`'s default; until commit 5487789 it picked ``camera``).
     """
 
     enabled: bool = True

@@ -242,6 +242,25 @@ def learnability_table(docs: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
+def camera_moves_in(env_id: str) -> bool:
+    """Whether an env id's front camera pose differs between episodes (the randomized ids jitter it)."""
+    return "Randomized" in env_id
+
+
+def recorded_frame(frame: str | None, env_id: str) -> str:
+    """The localiser frame a run's recorded ``localiser.frame`` override stands for. Runs resolve ``auto``
+    before they record it (`training.train_record`), so a recorded ``auto`` is from before: it meant ``camera``
+    under a moving camera. No override meant ``world``, the field's own default."""
+    if frame == "auto":
+        return "camera" if camera_moves_in(env_id) else "world"
+    return frame or "world"
+
+
+def todays_frame(env_id: str) -> str:
+    """The frame today's ``auto`` default resolves to for an env id (`run_assets.resolve_localiser_frame`)."""
+    return "image" if camera_moves_in(env_id) else "world"
+
+
 def recipe_changes(base: dict, cfg: dict, ignore: frozenset[str] = frozenset()) -> str:
     """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked ("baseline" if none).
 
@@ -254,6 +273,7 @@ def recipe_changes(base: dict, cfg: dict, ignore: frozenset[str] = frozenset()) 
         full = later | c
         out = {k: v for k, v in full.items() if k not in skip and k != "model_overrides"}
         out.update(json.loads(full["model_overrides"] or "{}"))
+        out["localiser.frame"] = recorded_frame(out.get("localiser.frame"), str(full.get("env")))
         return out
     a, b = flat(base), flat(cfg)
     diffs = [f"{k}={b.get(k)}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]

@@ -280,10 +280,10 @@ def camera_moves(dataset_dir: Path, camera: str, max_episodes: int = 50) -> bool
 
 
 def resolve_localiser_frame(model_cfg: MecoConfig, dataset_dir: Path, camera: str) -> MecoConfig:
-    """`model_cfg` with ``localiser.frame='auto'`` replaced by ``camera`` or ``world`` (`camera_moves`)."""
+    """`model_cfg` with ``localiser.frame='auto'`` replaced by ``image`` or ``world`` (`camera_moves`)."""
     if model_cfg.localiser.frame != "auto":
         return model_cfg
-    frame = "camera" if camera_moves(dataset_dir, camera) else "world"
+    frame = "image" if camera_moves(dataset_dir, camera) else "world"
     return dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
 
 

@@ -457,13 +457,24 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
             find_unused_parameters=True)  # e.g. the read-edge path is idle on steps with gamma_s = 0
     if info.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run_dir / TRAIN_CONFIG_FILE, dataclasses.asdict(cfg))
+        atomic_write_json(run_dir / TRAIN_CONFIG_FILE, train_record(cfg, assets.model_config))
         episodes = run_assets.episode_dir(Path(cfg.dataset_dir()))
         atomic_write_json(run_dir / DATASET_FILE, run_assets.dataset_record(episodes))
     if cfg.time_budget_min is not None:
         clock.fraction = elapsed / (60.0 * cfg.time_budget_min)
     return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, clock, sampler, train_index,
                     start_step, elapsed, ema)
+
+
+def train_record(cfg: TrainConfig, model_cfg: MecoConfig) -> dict:
+    """What `train_config.json` holds: `cfg`, with a ``localiser.frame='auto'`` override replaced by the frame it
+    resolved to on this run's data, so the record names the frame the run used."""
+    record = dataclasses.asdict(cfg)
+    overrides = json.loads(cfg.model_overrides or "{}")
+    if overrides.get("localiser.frame") == "auto":
+        overrides["localiser.frame"] = model_cfg.localiser.frame
+        record["model_overrides"] = json.dumps(overrides)
+    return record
 
 
 def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:

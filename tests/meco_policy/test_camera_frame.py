@@ -94,7 +94,7 @@ def test_training_targets_are_in_the_reference_cameras_frame(tmp_path):
     assert json.dumps(ref.tolist())  # a plain (4, 4) float pose
 
 
-def test_auto_frame_picks_camera_only_when_the_recorded_camera_moves(tmp_path):
+def test_auto_frame_picks_image_only_when_the_recorded_camera_moves(tmp_path):
     import h5py
 
     from meco_policy.model.configuration_meco import MecoConfig
@@ -107,7 +107,7 @@ def test_auto_frame_picks_camera_only_when_the_recorded_camera_moves(tmp_path):
     with h5py.File(sorted(data.glob("episode_*.h5"))[1], "r+") as f:
         f["camera/front/extrinsics"][:, 0, 3] += 0.01  # a camera 1 cm away in one episode
     assert camera_moves(data, "front")
-    assert resolve_localiser_frame(cfg, data, "front").localiser.frame == "camera"
+    assert resolve_localiser_frame(cfg, data, "front").localiser.frame == "image"
     fixed = MecoConfig.create("tiny", "fastwam", **{"localiser.frame": "world"})
     assert resolve_localiser_frame(fixed, data, "front").localiser.frame == "world"  # only auto is resolved
     with pytest.raises(ConfigError, match="auto"):

@@ -269,3 +269,5 @@ def test_an_auto_frame_run_stores_the_frame_its_data_chose(tmp_path):
     cfg = small_train_config(dataset, tmp_path / "run", steps=2, model_overrides=json.dumps(overrides))
     policy = load_policy(train(cfg, quiet=True).run_dir)
     assert policy.deployed.config.localiser.frame == "world" and not policy.reads_camera_pose
+    recorded = json.loads(json.loads((tmp_path / "run" / "train_config.json").read_text())["model_overrides"])
+    assert recorded["localiser.frame"] == "world"  # the record names the frame the data chose, not auto

@@ -117,3 +117,18 @@ def test_a_run_from_before_a_field_keeps_what_the_code_did_then_when_its_default
     del old["train"]["action_windows"]  # a config from before the field
     assert targets.recipe_label(old) == "action_windows=0"
     assert targets.recipe_label(_row("meco", 0, 50, action_windows=48)) == "defaults"
+
+
+def test_the_localiser_frame_label_is_the_frame_the_run_used():
+    rand = "MecoStackCubesRandomized-v0"
+
+    def row(env: str, **overrides) -> dict:
+        r = _row("meco", 0, 50, model_overrides=json.dumps({**json.loads(TrainConfig.model_overrides), **overrides}))
+        return {**r, "env": env, "train": {**r["train"], "env": env}}
+    assert targets.recipe_label(row(rand, **{"localiser.frame": "image"})) == "defaults"  # a run records auto resolved
+    assert targets.recipe_label(row("MecoStackCubes-v0", **{"localiser.frame": "world"})) == "defaults"
+    assert targets.recipe_label(row(rand, **{"localiser.frame": "auto"})) == "localiser.frame=camera"  # auto before
+    no_frame = {k: v for k, v in json.loads(TrainConfig.model_overrides).items() if k != "localiser.frame"}
+    old = row(rand)
+    old["train"]["model_overrides"] = json.dumps(no_frame)  # from before the frame field: the base frame
+    assert targets.recipe_label(old) == "localiser.frame=world"
