@@ -33,6 +33,7 @@ from meco_policy.model.configuration_meco import MecoConfig
 from meco_policy.model.localiser import CubeLocaliser
 from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.model.traced_sampler import TracedActionSampler
+from meco_policy.pipeline.configuration_policy import CPU_RECIPE
 
 MODES = ("traced", "cached", "uncached")
 
@@ -132,10 +133,10 @@ def main() -> None:
     parser.add_argument("--train-step", action="store_true", help="also time a training step at batch 32")
     parser.add_argument("--localiser", action="store_true", help="both variants with the cube localiser")
     parser.add_argument("--overrides", default="{}",
-                        help='JSON model overrides, e.g. \'{"slots.horizon": 16, "slots.keyframes": [4, 8, 16]}\'')
+                        help='JSON model overrides, e.g. \'{"slots.horizon": 16, "slots.keyframes": [4, 8, 16]}\', or CPU_RECIPE')
     args = parser.parse_args()
-    try:
-        extra = json.loads(args.overrides)
+    try:  # CPU_RECIPE names the training command's default, its localiser in the fixed camera's frame
+        extra = {**CPU_RECIPE, "localiser.frame": "world"} if args.overrides == "CPU_RECIPE" else json.loads(args.overrides)
     except json.JSONDecodeError as exc:
         parser.error(f"--overrides: expected a JSON object ({exc})")
     if not isinstance(extra, dict):
