@@ -1,0 +1,98 @@
+"""Rewrite every generated table of the README from the committed results, in one command.
+
+    python benchmarks/readme_tables.py [--readme README.md] [--dry-run]
+
+The run lists below say which archived runs (`benchmarks/results/recipe/`, written by `archive_run.py`) each
+table shows; add a run's name here once it is archived. The tables are written by `python -m meco_policy.report`
+(closed loop, learnability, ladder, recipe) and `benchmarks/pixel_targets.py --table` (the timed defaults),
+which this script runs and prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path("benchmarks/results")
+RECIPE = RESULTS / "recipe"
+
+RECIPE_RUNS = (
+    "p1-fastwam", "p2-fastwam-state", "p3-fastwam-pixtok", "p4-meco-pixtok", "p5-fastwam-pixtok-state",
+    "p6-fastwam-loc", "p7-meco-loc", "p8-fastwam-loc-ema", "p9-fastwam-loc-h16", "p10-fastwam-loc-h16-as4",
+    "p11-fastwam-loc-h16-ashift1", "p12-fastwam-loc-h16-lr3e-3", "p13-fastwam-loc-h16-patch6",
+    "p14-meco-loc-h16-patch6", "p15-fastwam-patch6-9k", "p16-fastwam-patch6-b16", "p17-meco-patch6-b16",
+    "p18-fastwam-b16-noise6mm", "p19-fastwam-pixtok-b16", "p20-fastwam-pixtok-45min", "s16-sort-fastwam-b16",
+    "e1-meco-default", "r1-meco-randomized", "e2-meco-ema", "e3-meco-place4mm", "f1-fastwam-s0", "m1-meco-s1",
+    "f2-fastwam-s1", "a1-meco-aw48", "a2-meco-aw48-s1", "a3-fastwam-aw48", "b1-meco-aw192", "b2-fastwam-aw192",
+    "c1-sort-meco", "c2-sort-fastwam", "n1-meco-align", "n2-fastwam-align", "n3-meco-alone", "f3-fastwam-alone",
+    "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack",
+)
+"""The recipe table: every archived run, in the order the levers were tried."""
+
+LADDER_RUNS = (
+    "p16-fastwam-patch6-b16", "p17-meco-patch6-b16", "p19-fastwam-pixtok-b16", "p20-fastwam-pixtok-45min",
+    "s16-sort-fastwam-b16", "e1-meco-default", "r1-meco-randomized", "f1-fastwam-s0", "m1-meco-s1",
+    "f2-fastwam-s1", "a1-meco-aw48", "a2-meco-aw48-s1", "a3-fastwam-aw48", "c1-sort-meco", "c2-sort-fastwam",
+    "n1-meco-align", "n2-fastwam-align", "n3-meco-alone", "f3-fastwam-alone", "r2-meco-rand-camframe",
+    "s1-meco-stack", "s1-fastwam-stack",
+)
+"""The ladder: runs evaluated from pixels and on exact cube poses."""
+
+CLOSED_LOOP_RUNS = (
+    "a1-meco-aw48", "a2-meco-aw48-s1", "a3-fastwam-aw48", "n1-meco-align", "n2-fastwam-align", "n3-meco-alone",
+    "f3-fastwam-alone", "r2-meco-rand-camframe", "c1-sort-meco", "c2-sort-fastwam", "s1-meco-stack",
+    "s1-fastwam-stack",
+)
+"""The closed-loop block: the paper's metrics per task, and the CAN path."""
+
+LEARNABILITY = ("learnability", "learnability-dart", "learnability-v2")
+
+
+def _runs(names: tuple[str, ...]) -> list[str]:
+    """The archived folders of `names` that exist (a run listed before it is archived is left out)."""
+    return [str(RECIPE / n) for n in names if (ROOT / RECIPE / n).is_dir()]
+
+
+def not_archived() -> list[str]:
+    """The listed runs with no archived folder yet."""
+    names = dict.fromkeys(RECIPE_RUNS + LADDER_RUNS + CLOSED_LOOP_RUNS)
+    return [n for n in names if not (ROOT / RECIPE / n).is_dir()]
+
+
+def commands(readme: str) -> list[list[str]]:
+    """The commands that write the README's tables, in order."""
+    py = [sys.executable]
+    learn = [str(p.relative_to(ROOT)) for d in LEARNABILITY for p in sorted((ROOT / RESULTS / d).glob("*.json"))]
+    return [
+        py + ["-m", "meco_policy.report", "--runs", *_runs(CLOSED_LOOP_RUNS),
+              "--can-replay", str(RESULTS / "can_replay/stack.json"), str(RESULTS / "can_replay/sort.json"),
+              "--depth-probe", str(RESULTS / "depth_probe_stack.json"),
+              "--learnability", *learn, "--ladder", *_runs(LADDER_RUNS), "--recipe", *_runs(RECIPE_RUNS),
+              "--readme", readme],
+        py + ["benchmarks/pixel_targets.py", "--table", str(RESULTS / "targets/targets.json"), "--readme", readme],
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--readme", default="README.md", help="markdown file whose marked blocks are replaced")
+    parser.add_argument("--dry-run", action="store_true", help="print the commands, run none")
+    args = parser.parse_args(argv)
+    if not_archived():
+        print(f"readme_tables: not archived yet, left out: {', '.join(not_archived())}", file=sys.stderr)
+    for cmd in commands(args.readme):
+        print("$", shlex.join([Path(cmd[0]).name, *cmd[1:]]), flush=True)
+        if not args.dry_run:
+            done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+            if done.returncode != 0:
+                print(f"readme_tables: the command above failed ({done.returncode})", file=sys.stderr)
+                return done.returncode
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,31 @@
+"""benchmarks/readme_tables.py: its run lists name archived runs, and its commands write every README block."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "readme_tables.py"
+_spec = importlib.util.spec_from_file_location("readme_tables", _SCRIPT)
+tables = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(tables)
+
+
+def test_every_listed_run_is_archived():
+    assert tables.not_archived() == []
+
+
+def test_the_commands_name_each_table_and_every_listed_run():
+    report, targets = tables.commands("README.md")
+    for flag in ("--runs", "--learnability", "--ladder", "--recipe", "--can-replay", "--depth-probe"):
+        assert flag in report
+    recipe = report[report.index("--recipe") + 1:report.index("--readme")]
+    assert recipe == [str(tables.RECIPE / n) for n in tables.RECIPE_RUNS]
+    assert "--table" in targets and targets[-2:] == ["--readme", "README.md"]
+
+
+def test_dry_run_runs_nothing(tmp_path, capsys):
+    readme = tmp_path / "README.md"
+    readme.write_text("untouched\n")
+    assert tables.main(["--readme", str(readme), "--dry-run"]) == 0
+    assert readme.read_text() == "untouched\n"
+    assert capsys.readouterr().out.count("$ ") == 2
