@@ -196,6 +196,10 @@ class ArmObservationSource:
 
 
 # -- the run -------------------------------------------------------------------------
+CAMERA_POSE_OBS_TYPE = "pixels_camera_agent_pos"
+"""The observation of a policy that reads each frame's camera pose (`meco_envs.observations`)."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """One run of the robot-side loop; `build_parser` takes its command-line defaults from these."""
@@ -371,6 +375,10 @@ def dummy_observation(run: RunConfig) -> dict[str, Any]:
 
     obs = zeros(observation_space(ObsConfig(run.obs_type, run.cameras, run.image_size, run.image_size)))
     obs["agent_pos"] = np.append(HOME_QPOS_RAD, 0.5 * GRIPPER_STROKE_M).astype(np.float32)
+    for params in obs.get("camera", {}).values():  # a pinhole down the base z axis: zeros give no camera rays
+        size = float(run.image_size)
+        params["intrinsics"] = np.array([[size, 0, size / 2], [0, size, size / 2], [0, 0, 1]], dtype=np.float32)
+        params["extrinsics"] = np.eye(4, dtype=np.float32)
     if run.task is not None:
         obs["task"] = INSTRUCTIONS[run.task]
     return obs
@@ -463,9 +471,19 @@ def main(argv: list[str] | None = None) -> int:
     return run_command("run_arm", body, scene_context="simulated scene: ")
 
 
+def with_policy_obs_type(run: RunConfig, source: ActionSource | None) -> RunConfig:
+    """`run` observing the camera pose too when its policy reads it (a localiser in the camera or image frame)
+    and ``--obs-type`` was left at its default; on hardware that needs a calibrated camera."""
+    if getattr(source, "reads_camera_pose", False) and run.obs_type == RunConfig.obs_type:
+        LOG.info("the policy reads the camera pose: observation type %s", CAMERA_POSE_OBS_TYPE)
+        return replace(run, obs_type=CAMERA_POSE_OBS_TYPE)
+    return run
+
+
 def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
     """Run ``run.episodes`` episodes (seeds seed, seed+1, ...) and print each summary."""
     source = prepare_source(run)
+    run = with_policy_obs_type(run, source)
     warmup_s = None if source is None else round(warm_up(source, run), 3)
     if warmup_s is not None:
         print(f"policy_warmup_s: {warmup_s}")

@@ -80,6 +80,22 @@ def test_run_dir_goes_through_load_policy_with_env_observations(tmp_path, monkey
     np.testing.assert_allclose(obs["agent_pos"][:6], HOME_QPOS_RAD, atol=0.02)
 
 
+def test_a_policy_that_reads_the_camera_pose_gets_it_from_the_virtual_arm(tmp_path, monkeypatch, capsys):
+    import meco_policy
+
+    policy = RecordingPolicy()
+    policy.reads_camera_pose = True  # a localiser in the camera or image frame
+    monkeypatch.setattr(meco_policy, "load_policy", lambda path: policy)
+    code = run_arm.main(["--can", "sim", "--policy", str(tmp_path), "--task", "stack", "--max-seconds", "1", *FAST])
+    assert code == 0, capsys.readouterr().err
+    intrinsics, extrinsics = policy.observations[-1]["camera"]["front"]["intrinsics"], \
+        policy.observations[-1]["camera"]["front"]["extrinsics"]
+    assert intrinsics.shape == (3, 3) and extrinsics.shape == (4, 4) and intrinsics[0, 0] > 0
+    explicit = run_arm.RunConfig(obs_type="pixels_agent_pos_state")
+    assert run_arm.with_policy_obs_type(explicit, policy) is explicit  # a chosen --obs-type stands
+    assert run_arm.with_policy_obs_type(run_arm.RunConfig(), RecordingPolicy()).obs_type == "pixels_agent_pos"
+
+
 def test_dry_run_prints_state(capsys):
     assert run_arm.main(["--can", "sim", "--dry-run", "--max-seconds", "0.6", *FAST]) == 0
     out = capsys.readouterr().out

@@ -135,3 +135,9 @@ def test_an_image_frame_run_reads_the_calibration_from_the_observation(tmp_path)
     shifted = policy.prepare_inputs({**obs, "camera": {"front": {"extrinsics": moved, "intrinsics": intrinsics}}}).state
     cube_x = [7 + 5 * i for i in range(3)]  # a0: 7 joints, then (x, y, z, sin, cos) per cube in workspace units
     torch.testing.assert_close(shifted[0, cube_x] - at_pose[0, cube_x], torch.full((3,), 0.1), atol=1e-4, rtol=0)
+    from robot_loop import run_arm
+
+    run = run_arm.with_policy_obs_type(run_arm.RunConfig(), policy)
+    assert run.obs_type == run_arm.CAMERA_POSE_OBS_TYPE  # run_arm asks the virtual arm for its camera too
+    policy.reset()
+    assert np.isfinite(policy.select_action(run_arm.dummy_observation(run))).all()  # its warm-up observation
