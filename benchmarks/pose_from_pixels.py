@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -49,7 +48,6 @@ from meco_policy.pipeline.evaluation import make_vec_factory, run_rollouts  # no
 from meco_policy.pipeline.localiser_training import (  # noqa: E402
     evaluate_localiser,
     load_localiser_frames,
-    position_error_mm,
     train_localiser,
 )
 from meco_policy.pipeline.privileged import PrivilegedConfig, train_privileged  # noqa: E402

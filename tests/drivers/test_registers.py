@@ -28,7 +28,7 @@ from drivers.errors import CodecError, RegisterError, StartupError
 from drivers.motors import MitRanges
 from drivers.virtual_arm import VirtualArm, VirtualArmConfig
 
-from _driver_helpers import J4310, J4340, RANGES, SIM_COMM_TIMEOUT_S, arm_config, wait_for
+from _driver_helpers import J4310, J4340, SIM_COMM_TIMEOUT_S, arm_config, wait_for
 
 
 

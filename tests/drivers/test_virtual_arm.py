@@ -10,7 +10,7 @@ import pytest
 from drivers.damiao import REGISTER_ARBITRATION_ID, MotorError, SpecialCommand, encode_mit, encode_refresh, encode_special
 from drivers.virtual_arm import GRIPPER_RAD_PER_M, VirtualArm, VirtualArmConfig
 
-from _driver_helpers import J4310, J4340, RANGES, wait_for
+from _driver_helpers import J4310, wait_for
 
 
 

@@ -22,7 +22,7 @@ def test_collect_writes_episodes_summary_and_reads_back(tmp_path: Path) -> None:
     names = sorted(p.name for p in out.iterdir())
     assert names == ["episode_000000.h5", "episode_000001.h5", "summary.json"]
     on_disk = json.loads((out / "summary.json").read_text())
-    assert on_disk["episodes"] == 2 and on_disk["success_rate"] == 1.0
+    assert on_disk == summary and on_disk["episodes"] == 2 and on_disk["success_rate"] == 1.0
     assert on_disk["seeds"] == [0, 1] and on_disk["timing"]["wall_s"] > 0
     with h5py.File(out / "episode_000001.h5") as f:
         assert f.attrs["episode_index"] == 1 and f.attrs["seed"] == 1 and f.attrs["success"]

@@ -6,7 +6,7 @@ import pytest
 
 from meco_policy.pipeline.configuration_policy import EvalConfig, PolicyConfig
 from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate, format_table
-from meco_policy.pipeline.evaluation import evaluate, run_rollouts, write_video
+from meco_policy.pipeline.evaluation import evaluate, write_video
 
 
 def _eps():
