@@ -29,7 +29,7 @@ RECIPE_RUNS = (
     "e1-meco-default", "r1-meco-randomized", "e2-meco-ema", "e3-meco-place4mm", "f1-fastwam-s0", "m1-meco-s1",
     "f2-fastwam-s1", "a1-meco-aw48", "a2-meco-aw48-s1", "a3-fastwam-aw48", "b1-meco-aw192", "b2-fastwam-aw192",
     "c1-sort-meco", "c2-sort-fastwam", "n1-meco-align", "n2-fastwam-align", "n3-meco-alone", "f3-fastwam-alone",
-    "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack",
+    "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default",
 )
 """The recipe table: every archived run, in the order the levers were tried."""
 
@@ -45,7 +45,7 @@ LADDER_RUNS = (
 CLOSED_LOOP_RUNS = (
     "a1-meco-aw48", "a2-meco-aw48-s1", "a3-fastwam-aw48", "n1-meco-align", "n2-fastwam-align", "n3-meco-alone",
     "f3-fastwam-alone", "r2-meco-rand-camframe", "c1-sort-meco", "c2-sort-fastwam", "s1-meco-stack",
-    "s1-fastwam-stack",
+    "s1-fastwam-stack", "r4-meco-rand-default",
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
