@@ -495,6 +495,8 @@ def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
             print(f"episode: {i} seed {run.seed + i}")
         for key, value in result.items():
             print(f"{key}: {value}")
+        if run.results_json is not None:  # after every episode, so a crash loses at most the running one
+            write_results_json(run, results, sum(bool(r.get("success")) for r in results), warmup_s)
         if result.get("stopped_by"):  # Ctrl-C / SIGTERM ends the run, not only the episode: no re-enable
             print(f"run stopped ({result['stopped_by']}) after {i + 1} of {run.episodes} episodes")
             break
@@ -504,8 +506,6 @@ def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
             print(f"success_rate: {successes / len(results):.3f} ({successes}/{len(results)})")
         else:
             print("success_rate: None (no task metric: run with --task under --can sim)")
-    if run.results_json is not None:
-        write_results_json(run, results, successes, warmup_s)
     return results
 
 
@@ -519,11 +519,13 @@ def write_results_json(
     """Episode summaries and success rate (percent, like meco_policy.evaluate), written atomically.
 
     Fields that do not apply to the run are null: ``success_rate`` when no episode has a task metric
-    (no ``--task``, or hardware), ``policy_warmup_s`` without a policy.
+    (no ``--task``, or hardware), ``policy_warmup_s`` without a policy. ``episodes_requested`` above the
+    number of ``episodes`` marks a run still going, stopped, or cut off.
     """
     doc = {
         "path": "can_sim" if run.can == "sim" else f"can:{run.can}", "policy": run.policy, "task": run.task,
         "randomized": run.randomized, "seed": run.seed, "hz": run.hz, "max_seconds": run.max_seconds,
+        "episodes_requested": run.episodes,
         "success_rate": 100.0 * successes / len(results) if _has_task_metric(results) else None,
         "policy_warmup_s": warmup_s, "episodes": [dict(r) for r in results],
     }

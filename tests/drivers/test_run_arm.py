@@ -362,3 +362,27 @@ def test_fields_that_do_not_apply_are_null(tmp_path, capsys):
     doc = json.loads(results.read_text())
     assert doc["success_rate"] is None and doc["task"] is None
     assert doc["episodes"][0]["success"] is None and doc["episodes"][0]["progress"] is None
+
+
+def test_results_json_keeps_finished_episodes_when_a_later_one_crashes(tmp_path, monkeypatch):
+    path = tmp_path / "hold.npy"
+    np.save(path, np.tile(np.append(HOME_QPOS_RAD, 0.08), (5, 1)).astype(np.float32))
+    results = tmp_path / "can_sim.json"
+    real_execute, calls = run_arm.execute, []
+
+    def crash_on_second(run, source, out=None):
+        calls.append(run.seed)
+        if len(calls) == 2:
+            raise RuntimeError("machine lost")
+        return real_execute(run, source, out)
+
+    monkeypatch.setattr(run_arm, "execute", crash_on_second)
+    argv = ["--can", "sim", "--trajectory", str(path), "--task", "stack", "--episodes", "3", "--hz", "20",
+            "--results-json", str(results), *FAST]
+    cfg, _ = run_arm.parse_args(argv)
+    with pytest.raises(RuntimeError, match="machine lost"):
+        run_arm.run_episodes(cfg)
+    doc = json.loads(results.read_text())
+    assert doc["episodes_requested"] == 3 and len(doc["episodes"]) == 1
+    assert doc["episodes"][0]["end"] == "trajectory complete" and doc["success_rate"] == 0.0
+    assert not results.with_name(results.name + ".tmp").exists()
