@@ -1,11 +1,11 @@
 """Rewrite every generated table of the README from the committed results, in one command.
 
-    python benchmarks/readme_tables.py [--readme README.md] [--dry-run]
+    python benchmarks/readme_tables.py [--readme README.md] [--parity docs/can_path_parity.md] [--dry-run]
 
 The run lists below say which archived runs (`benchmarks/results/recipe/`, written by `archive_run.py`) each
 table shows; add a run's name here once it is archived. The tables are written by `python -m meco_policy.report`
 (closed loop, learnability, ladder, recipe) and `benchmarks/pixel_targets.py --table` (the timed defaults),
-which this script runs and prints.
+which this script runs and prints. The same report on `CAN_PARITY_RUNS` writes the CAN-path parity page.
 """
 
 from __future__ import annotations
@@ -50,6 +50,9 @@ CLOSED_LOOP_RUNS = (
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
+CAN_PARITY_RUNS = ("r4-meco-rand-default", "d1-sort-meco-default")
+"""The CAN-path parity page: runs with `drivers.run_arm --can sim` results beside their Gym evaluation."""
+
 LEARNABILITY = ("learnability", "learnability-dart", "learnability-v2")
 
 
@@ -60,32 +63,36 @@ def _runs(names: tuple[str, ...]) -> list[str]:
 
 def not_archived() -> list[str]:
     """The listed runs with no archived folder yet."""
-    names = dict.fromkeys(RECIPE_RUNS + LADDER_RUNS + CLOSED_LOOP_RUNS)
+    names = dict.fromkeys(RECIPE_RUNS + LADDER_RUNS + CLOSED_LOOP_RUNS + CAN_PARITY_RUNS)
     return [n for n in names if not (ROOT / RECIPE / n).is_dir()]
 
 
-def commands(readme: str) -> list[list[str]]:
-    """The commands that write the README's tables, in order."""
+def commands(readme: str, parity: str = "docs/can_path_parity.md") -> list[list[str]]:
+    """The commands that write the README's tables and the CAN-path parity page, in order."""
     py = [sys.executable]
     learn = [str(p.relative_to(ROOT)) for d in LEARNABILITY for p in sorted((ROOT / RESULTS / d).glob("*.json"))]
+    replays = [str(RESULTS / "can_replay/stack.json"), str(RESULTS / "can_replay/sort.json")]
     return [
         py + ["-m", "meco_policy.report", "--runs", *_runs(CLOSED_LOOP_RUNS),
-              "--can-replay", str(RESULTS / "can_replay/stack.json"), str(RESULTS / "can_replay/sort.json"),
+              "--can-replay", *replays,
               "--depth-probe", str(RESULTS / "depth_probe_stack.json"),
               "--learnability", *learn, "--ladder", *_runs(LADDER_RUNS), "--recipe", *_runs(RECIPE_RUNS),
               "--readme", readme],
         py + ["benchmarks/pixel_targets.py", "--table", str(RESULTS / "targets/targets.json"), "--readme", readme],
+        py + ["-m", "meco_policy.report", "--runs", *_runs(CAN_PARITY_RUNS), "--can-replay", *replays,
+              "--out", parity],
     ]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--readme", default="README.md", help="markdown file whose marked blocks are replaced")
+    parser.add_argument("--parity", default="docs/can_path_parity.md", help="CAN-path parity page, rewritten whole")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run none")
     args = parser.parse_args(argv)
     if not_archived():
         print(f"readme_tables: not archived yet, left out: {', '.join(not_archived())}", file=sys.stderr)
-    for cmd in commands(args.readme):
+    for cmd in commands(args.readme, args.parity):
         print("$", shlex.join([Path(cmd[0]).name, *cmd[1:]]), flush=True)
         if not args.dry_run:
             done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)

@@ -122,8 +122,25 @@ def _loop_summary(episodes: Sequence[dict]) -> str:
     return f"{hz:.0f} Hz, p99 error <= {p99:.2f} ms, missed feedback {missed} of {cycles} cycles"
 
 
+def _gym_on_can_seeds(gym: dict | None, can: dict) -> tuple[float | None, str, int | str]:
+    """Gym SR, PR (text) and episode count over the CAN-path run's seeds when the Gym run covers them, else
+    over all Gym episodes; (None, "--", "--") without a Gym run."""
+    if gym is None:
+        return None, "--", "--"
+    sr, pr = gym["success_rate"]["per_episode"], gym["progress_rate"]["per_episode"]
+    first = gym.get("config", {}).get("seed")
+    if first is not None and can.get("seed") is not None:
+        start = can["seed"] - first
+        if 0 <= start and start + len(can["episodes"]) <= len(sr):
+            picked = slice(start, start + len(can["episodes"]))
+            sr, pr = sr[picked], pr[picked]
+            return sum(sr) / len(sr), f"{sum(pr) / len(pr):.1f}", len(sr)
+    return gym["success_rate"]["mean"], f"{gym['progress_rate']['mean']:.1f}", len(sr)
+
+
 def can_path_table(run_dirs: Sequence[Path]) -> str | None:
-    """Markdown: SR and PR through drivers.run_arm on the virtual arm next to the Gym ones, or None without data."""
+    """Markdown: SR and PR through drivers.run_arm on the virtual arm next to the Gym ones (on the same seeds
+    when the Gym evaluation ran them), or None without data."""
     lines = ["| Run | Task env | Gym episodes | Gym SR (%) | Gym PR (%) | CAN-path episodes | CAN-path SR (%) | "
              "CAN-path PR (%) | SR gap (points) | CAN-path episodes ended by | Control loop |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -133,9 +150,7 @@ def can_path_table(run_dirs: Sequence[Path]) -> str | None:
             env = _env_id(doc["task"], bool(doc["randomized"]))
             gym_path = Path(run) / "eval" / env / "results.json"
             gym = json.loads(gym_path.read_text()) if gym_path.is_file() else None
-            gym_sr = None if gym is None else gym["success_rate"]["mean"]
-            gym_pr = "--" if gym is None else f"{gym['progress_rate']['mean']:.1f}"
-            gym_n = "--" if gym is None else len(gym["success_rate"]["per_episode"])
+            gym_sr, gym_pr, gym_n = _gym_on_can_seeds(gym, doc)
             gap = "--" if gym_sr is None else f"{doc['success_rate'] - gym_sr:+.1f}"
             progress = [e["progress"] for e in doc["episodes"] if e.get("progress") is not None]
             can_pr = f"{100.0 * sum(progress) / len(progress):.1f}" if progress else "--"

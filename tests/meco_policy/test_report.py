@@ -30,6 +30,21 @@ def test_can_path_table_pairs_each_can_run_with_the_gym_result_of_its_task(tmp_p
     assert "| stack-meco | MecoSortCubesRandomized-v0 | -- | -- | -- | 4 | 25.0 | -- | -- | 4x ? | -- |" in lines
 
 
+def test_can_path_table_compares_gym_and_can_on_the_same_seeds(tmp_path):
+    run = tmp_path / "r"
+    _write(run / "eval" / "MecoStackCubes-v0" / "results.json",
+           {"config": {"seed": 100}, "success_rate": {"mean": 40.0, "per_episode": [0, 0, 100, 100, 0]},
+            "progress_rate": {"mean": 50.0, "per_episode": [0, 50, 100, 100, 0]}})
+    _write(run / "can_sim" / "stack.json",  # seeds 102, 103: the Gym run's third and fourth episodes
+           {"task": "stack", "randomized": False, "seed": 102, "success_rate": 50.0,
+            "episodes": [{"end": "task success", "progress": 1.0}, {"end": "max-seconds", "progress": 0.0}]})
+    assert "| r | MecoStackCubes-v0 | 2 | 100.0 | 100.0 | 2 | 50.0 | 50.0 | -50.0 |" in can_path_table([run])
+    _write(run / "can_sim" / "stack.json",  # seeds 104..105 run past the Gym run's last: all Gym episodes
+           {"task": "stack", "randomized": False, "seed": 104, "success_rate": 50.0,
+            "episodes": [{"end": "task success", "progress": 1.0}, {"end": "max-seconds", "progress": 0.0}]})
+    assert "| r | MecoStackCubes-v0 | 5 | 40.0 | 50.0 | 2 | 50.0 | 50.0 | +10.0 |" in can_path_table([run])
+
+
 def test_can_path_table_is_absent_without_can_runs(tmp_path):
     assert can_path_table([tmp_path]) is None
 
