@@ -217,7 +217,8 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
     parts += ["Training budgets:", "", budget_table(run_dirs), ""]
     can = can_path_table(run_dirs)
     if can is not None:
-        parts += ["Same policies through the CAN stack (`drivers.run_arm --can sim`, virtual arm on python-can):", "",
+        parts += ["Same policies through the CAN stack (`drivers.run_arm --can sim`, virtual arm on python-can; "
+                  "the Gym columns are over the CAN-path episodes' seeds where the Gym evaluation ran them):", "",
                   can, ""]
     if can_replay:
         parts += ["The CAN path itself, without a policy: demonstrations replayed open loop from their seeds' start "
