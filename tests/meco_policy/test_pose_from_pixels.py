@@ -10,6 +10,7 @@ import torch
 
 from meco_envs.dataset import LowDimEpisode
 from meco_policy.model.localiser import CubeLocaliser
+from meco_policy.pipeline.localiser_training import position_error_mm
 from meco_policy.model.state_targets import cube_features, state_head_targets
 
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pose_from_pixels.py"
@@ -34,7 +35,7 @@ def test_features_to_state_inverts_the_state_head_targets():
     rebuilt = pose.features_to_state(state_head_targets(state).numpy())
     # Same positions and the same yaw up to a quarter turn: what the privileged features read.
     np.testing.assert_allclose(cube_features(rebuilt), cube_features(state), atol=1e-5)
-    assert pose.position_error_mm(state_head_targets(rebuilt).numpy(), state_head_targets(state).numpy())["mean"] < 1e-3
+    assert position_error_mm(state_head_targets(rebuilt).numpy(), state_head_targets(state).numpy())["mean"] < 1e-3
 
 
 def test_position_noise_touches_cube_positions_only_and_keeps_the_originals():
