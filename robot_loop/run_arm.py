@@ -496,11 +496,11 @@ def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
         for key, value in result.items():
             print(f"{key}: {value}")
         if run.results_json is not None:  # after every episode, so a crash loses at most the running one
-            write_results_json(run, results, sum(bool(r.get("success")) for r in results), warmup_s)
+            write_results_json(run, results, warmup_s)
         if result.get("stopped_by"):  # Ctrl-C / SIGTERM ends the run, not only the episode: no re-enable
             print(f"run stopped ({result['stopped_by']}) after {i + 1} of {run.episodes} episodes")
             break
-    successes = sum(bool(r.get("success")) for r in results)
+    successes = _successes(results)
     if run.episodes > 1:
         if _has_task_metric(results):
             print(f"success_rate: {successes / len(results):.3f} ({successes}/{len(results)})")
@@ -509,12 +509,16 @@ def run_episodes(run: RunConfig) -> list[EpisodeSummary]:
     return results
 
 
+def _successes(results: list[EpisodeSummary]) -> int:
+    return sum(bool(r.get("success")) for r in results)
+
+
 def _has_task_metric(results: list[EpisodeSummary]) -> bool:
     return any(r.get("success") is not None for r in results)
 
 
 def write_results_json(
-    run: RunConfig, results: list[EpisodeSummary], successes: int, warmup_s: float | None = None
+    run: RunConfig, results: list[EpisodeSummary], warmup_s: float | None = None
 ) -> None:
     """Episode summaries and success rate (percent, like meco_policy.evaluate), written atomically.
 
@@ -526,7 +530,7 @@ def write_results_json(
         "path": "can_sim" if run.can == "sim" else f"can:{run.can}", "policy": run.policy, "task": run.task,
         "randomized": run.randomized, "seed": run.seed, "hz": run.hz, "max_seconds": run.max_seconds,
         "episodes_requested": run.episodes,
-        "success_rate": 100.0 * successes / len(results) if _has_task_metric(results) else None,
+        "success_rate": 100.0 * _successes(results) / len(results) if _has_task_metric(results) else None,
         "policy_warmup_s": warmup_s, "episodes": [dict(r) for r in results],
     }
     path = run.results_json
