@@ -13,7 +13,8 @@ Each class is measured twice: on each frame's reading, and through `CubeMemory(f
 (`meco_policy.pipeline.object_memory`, fed the recorded joints step by step; the policy's `--cube-memory`
 averages resting cubes only, since following the grasp lost SR in closed loop). An ``image``-frame localiser's
 reading is also split into its two parts: the pixel error (px, against the true centre's projection) and the
-height error (mm).
+height error (mm), and the position error its pixels would give lifted at the true height (what a perfect
+height would leave).
 
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
        [--seed 0] [--camera front] [--frame FRAME] [--out benchmarks/results/localiser_errors/NAME.json]
@@ -35,6 +36,7 @@ from tqdm import tqdm  # noqa: E402
 
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
 from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
+from meco_policy.model.image_frame import image_to_base  # noqa: E402
 from meco_policy.model.localiser import WEIGHTS_FILE, frames_to_input, load_localiser, stored_frame  # noqa: E402
 from meco_policy.model.state_targets import CUBE_FIELDS, FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets  # noqa: E402,E501
 from meco_policy.pipeline.localiser_training import position_error_vectors_mm, split_paths  # noqa: E402
@@ -109,11 +111,13 @@ def located_errors(net, ep: Path, camera: str, frame: str, fk=None) -> tuple[np.
     return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
 
 
-def image_reading_errors(net, ep: Path, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def image_reading_errors(net, ep: Path, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """An ``image``-frame localiser on one episode: (T, 3) pixel errors (px) of each cube's centre against its
-    true projection, (T, 3) height errors (mm), and the (T, 3) classes."""
+    true projection, (T, 3) height errors (mm), (T, 3) position errors (mm) of its pixels lifted at the true
+    height, and the (T, 3) classes."""
     a = read_episode(ep, ("pixels", "environment_state", "extrinsics", "intrinsics"), camera)
-    read = net.eval()(frames_to_input(a["pixels"])).numpy().reshape(-1, 3, FEATURES_PER_CUBE)
+    features = net.eval()(frames_to_input(a["pixels"]))
+    read = features.numpy().reshape(-1, 3, FEATURES_PER_CUBE)
     h, w = a["pixels"].shape[1:3]
     read_px = np.stack([(read[..., 0] + 1) * (w - 1) / 2, (read[..., 1] + 1) * (h - 1) / 2], axis=-1)
     true = np.asarray(a["environment_state"], dtype=np.float64).reshape(-1, 3, CUBE_FIELDS)[..., :3]
@@ -125,7 +129,13 @@ def image_reading_errors(net, ep: Path, camera: str) -> tuple[np.ndarray, np.nda
         true_px[t] = pix.reshape(3, 2)
     target_z = state_head_targets(a["environment_state"]).numpy().reshape(-1, 3, FEATURES_PER_CUBE)[..., 2]
     z_mm = (read[..., 2] - target_z) * WORKSPACE_SCALE_M[2] * 1000.0
-    return np.linalg.norm(read_px - true_px, axis=-1), z_mm, cube_classes(a["environment_state"])
+    at_true_z = read.copy()
+    at_true_z[..., 2] = target_z
+    lifted = image_to_base(torch.from_numpy(at_true_z.reshape(len(read), -1)),
+                           torch.from_numpy(np.asarray(a["intrinsics"], dtype=np.float64)).expand(len(read), 3, 3),
+                           torch.from_numpy(np.asarray(a["extrinsics"], dtype=np.float64)), (h, w))
+    at_true_z_mm = np.linalg.norm(error_vectors_mm(lifted.float().numpy(), a["environment_state"]), axis=-1)
+    return np.linalg.norm(read_px - true_px, axis=-1), z_mm, at_true_z_mm, cube_classes(a["environment_state"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -170,12 +180,14 @@ def main(argv: list[str] | None = None) -> int:
                           f"{r['median']:.2f} | {r['p90']:.2f} |")
     if frame == "image":
         with torch.no_grad():
-            px, z_mm, classes = (np.concatenate(x) for x in zip(*(image_reading_errors(net, ep, args.camera)
-                                                                  for ep in tqdm(held, desc="pixels", unit="ep"))))
+            px, z_mm, true_z_mm, classes = (
+                np.concatenate(x) for x in zip(*(image_reading_errors(net, ep, args.camera)
+                                                 for ep in tqdm(held, desc="pixels", unit="ep", mininterval=5))))
         doc["pixel error px"] = summarise(px, classes)
         doc["height error mm"] = summarise(np.abs(z_mm), classes)
+        doc["position error at the true height mm"] = summarise(true_z_mm, classes)
         print("| part | class | share % | mean | median | p90 |\n|---|---|---|---|---|---|")
-        for part in ("pixel error px", "height error mm"):
+        for part in ("pixel error px", "height error mm", "position error at the true height mm"):
             for r in doc[part]:
                 if r["samples"]:
                     print(f"| {part} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | {r['median']:.2f} | "

@@ -1,10 +1,11 @@
 """A trained run with its cube localiser replaced by one in another frame: a localiser A/B on one frozen WAM.
 
     python benchmarks/swap_localiser.py runs/r2-meco-rand-camframe --frame image --out runs/r3-r2-image-localiser
+    python benchmarks/swap_localiser.py runs/r4-meco-rand-default --set augment=true --out runs/r5-r4-augment
 
 The WAM trains on the simulator's cube features and reads the localiser only at deployment, so swapping the
 localiser changes nothing else. The new localiser is trained as a run trains it (`ensure_localiser`: the run's
-dataset, seed and localiser config with `--frame`, its own time budget on `--threads` threads) unless the dataset's
+dataset, seed and localiser config with `--frame` and each `--set field=value`, its own time budget on `--threads` threads) unless the dataset's
 cache already holds it. The new run's checkpoint is the old one's weights, normalisation and tokenizer with the
 new localiser and config; `provenance.json` in the new run says where each part came from. Evaluate it with
 `python -m meco_policy.evaluate --ckpt OUT`.
@@ -21,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from meco_policy.errors import ConfigError
 from meco_policy.model.configuration_meco import LOCALISER_FRAMES, MecoConfig
 from meco_policy.model.localiser import WEIGHTS_FILE
 from meco_policy.pipeline.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint, save_checkpoint, set_latest
@@ -32,18 +34,25 @@ RUN_FILES = ("dataset.json", "metrics.jsonl", "loss_curve.png")
 train_config.json is copied with the new frame in its model overrides, so report rows name it."""
 
 
-def swap(run: Path, frame: str, out: Path, threads: int = 1) -> Path:
-    """Write `out`: `run`'s newest checkpoint with a `frame` localiser (trained if not cached); the new checkpoint.
+def swap(run: Path, frame: str | None, out: Path, threads: int = 1, changes: dict | None = None) -> Path:
+    """Write `out`: `run`'s newest checkpoint with a localiser in `frame` (None: the run's) and the `changes` to its
+    localiser config (trained if not cached); the new checkpoint.
 
     Raises:
         CheckpointError: `run` has no loadable checkpoint.
         FileExistsError: `out` exists.
+        ConfigError: a change names no localiser field or gives it a bad value.
     """
     if out.exists():
         raise FileExistsError(f"{out}: exists; choose a new folder")
     ckpt = load_checkpoint(resolve_checkpoint(run))
     model_cfg = MecoConfig.from_dict(ckpt.config["model"])
-    model_cfg = dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
+    changes = {**(changes or {}), **({"frame": frame} if frame else {})}
+    unknown = set(changes) - {f.name for f in dataclasses.fields(model_cfg.localiser)}
+    if unknown:
+        raise ConfigError(f"--set: no localiser field {sorted(unknown)}")
+    model_cfg = dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, **changes))
+    frame = model_cfg.localiser.frame
     dataset = Path(json.loads((run / "dataset.json").read_text())["dataset"])
     camera, seed = ckpt.config["policy"]["camera"], int(ckpt.config["train"]["seed"])
     before = torch.get_num_threads()
@@ -63,25 +72,41 @@ def swap(run: Path, frame: str, out: Path, threads: int = 1) -> Path:
         if (run / name).is_file():
             shutil.copyfile(run / name, out / name)
     train_cfg = json.loads((run / "train_config.json").read_text())
-    overrides = {**json.loads(train_cfg.get("model_overrides") or "{}"), "localiser.frame": frame}
+    overrides = {**json.loads(train_cfg.get("model_overrides") or "{}"),
+                 **{f"localiser.{k}": v for k, v in changes.items()}}
     train_cfg.update(model_overrides=json.dumps(overrides), out=str(out))
     (out / "train_config.json").write_text(json.dumps(train_cfg, indent=2, sort_keys=True) + "\n")
     (out / "provenance.json").write_text(json.dumps(
         {"wam_from": str(ckpt.path), "localiser_from": str(folder), "localiser_frame": frame,
-         "localiser_threads": threads}, indent=2) + "\n")
+         "localiser_changes": changes, "localiser_threads": threads}, indent=2) + "\n")
     return new
+
+
+def _parse_change(text: str) -> tuple[str, object]:
+    """'field=json' -> (field, value); a value that is not JSON stays a string."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise ConfigError(f"--set {text!r}: expected FIELD=VALUE")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="a finished run folder")
-    parser.add_argument("--frame", required=True, choices=[f for f in LOCALISER_FRAMES if f != "auto"])
+    parser.add_argument("--frame", default=None, choices=[f for f in LOCALISER_FRAMES if f != "auto"],
+                        help="the new localiser's frame (default: the run's)")
+    parser.add_argument("--set", dest="changes", action="append", default=[], metavar="FIELD=JSON",
+                        help="a LocaliserConfig field and its JSON value, e.g. augment=true (repeatable)")
     parser.add_argument("--out", type=Path, required=True, help="the new run folder (must not exist)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for the localiser (a run gives it 1)")
     args = parser.parse_args(argv)
     try:
-        new = swap(args.run, args.frame, args.out, args.threads)
-    except (CheckpointError, FileExistsError, FileNotFoundError) as err:
+        changes = dict(_parse_change(c) for c in args.changes)
+        new = swap(args.run, args.frame, args.out, args.threads, changes)
+    except (CheckpointError, ConfigError, FileExistsError, FileNotFoundError) as err:
         parser.exit(2, f"swap_localiser: {err}\n")
     print(f"wrote {new}")
     return 0

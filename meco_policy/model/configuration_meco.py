@@ -443,6 +443,9 @@ class LocaliserConfig:
             frame's intrinsics and extrinsics). ``auto``: training picks ``image`` when the
             camera's recorded pose differs between the dataset's episodes, ``world`` otherwise, and stores the
             choice in the run's config (`TrainConfig`'s default; until commit 5487789 it picked ``camera``).
+        augment: Photometric jitter of its training frames (`localiser_training.photometric_jitter`: brightness,
+            contrast, channel gains, pixel noise); the targets do not move. For the randomized ids, whose lights
+            and textures the held-out scenes draw anew.
     """
 
     enabled: bool = True
@@ -455,6 +458,7 @@ class LocaliserConfig:
     position_noise_m: float = 0.003
     train_beside_wam: bool = True
     frame: str = "world"
+    augment: bool = False
 
     def __post_init__(self) -> None:
         _check(self.frame in LOCALISER_FRAMES, f"localiser.frame: expected one of {LOCALISER_FRAMES}, got {self.frame!r}")

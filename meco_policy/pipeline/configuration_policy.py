@@ -53,6 +53,8 @@ class PolicyConfig:
             reading since it last moved instead of this frame's (`meco_policy.pipeline.object_memory`; grasped
             cubes are read as seen: following them with the tcp cost 6 SR points over 100 seeds). Off: over
             100 seeds it gave 82 % SR against 81 % without (f3, README).
+        follow_grasp: with `cube_memory`, also fix a grasped cube in the tcp frame until the gripper opens
+            (`CubeMemory(follow_grasp=True)`), so a carried cube is placed by the joints, not the image.
     """
 
     n_action_steps: int = 8
@@ -64,8 +66,11 @@ class PolicyConfig:
     object_source: str = "pixels"
     noise_scale: float = 1.0
     cube_memory: bool = False
+    follow_grasp: bool = False
 
     def __post_init__(self) -> None:
+        if self.follow_grasp and not self.cube_memory:
+            raise ConfigError("follow_grasp: the grasp is followed by the cube memory; set cube_memory too")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
             raise ConfigError(f"noise_scale: expected a finite value >= 0, got {self.noise_scale}")
         if self.object_source not in ("pixels", "privileged"):
@@ -256,6 +261,7 @@ class EvalConfig:
         num_inference_steps: Euler steps of the action flow (see `PolicyConfig.num_inference_steps`); None
             keeps the checkpoint's setting.
         cube_memory: see `PolicyConfig.cube_memory`; None keeps the checkpoint's setting.
+        follow_grasp: see `PolicyConfig.follow_grasp`; None keeps the checkpoint's setting.
         label: method name in the printed table.
     """
 
@@ -274,6 +280,7 @@ class EvalConfig:
     noise_scale: float | None = None
     num_inference_steps: int | None = None
     cube_memory: bool | None = None
+    follow_grasp: bool | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:

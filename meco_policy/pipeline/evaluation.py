@@ -183,7 +183,8 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
         policy = load_policy(cfg.ckpt, chunked=cfg.chunked, n_action_steps=cfg.n_action_steps,
                              ensemble_decay=cfg.ensemble_decay,
                              object_source=cfg.object_source, noise_scale=cfg.noise_scale,
-                             num_inference_steps=cfg.num_inference_steps, cube_memory=cfg.cube_memory)
+                             num_inference_steps=cfg.num_inference_steps, cube_memory=cfg.cube_memory,
+                             follow_grasp=cfg.follow_grasp)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)

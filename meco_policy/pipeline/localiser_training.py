@@ -100,10 +100,29 @@ def evaluate_localiser(net: CubeLocaliser, held: LocaliserFrames) -> dict[str, f
     return position_error_mm(pred, held.targets)
 
 
-def readout(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray) -> torch.Tensor:
+def photometric_jitter(images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B, 3, H, W) frames in [0, 1] -> the same frames under a random light: per frame a brightness gain in
+    [0.75, 1.25], a contrast gain in [0.8, 1.2] about its mean, per-channel gains in [0.92, 1.08] (small, since
+    instructions name cubes by colour), and pixel noise of std 0.02; clipped to [0, 1]."""
+    b = images.shape[0]
+
+    def uniform(lo: float, hi: float, *shape: int) -> torch.Tensor:
+        return lo + (hi - lo) * torch.rand(b, *shape, 1, 1, generator=generator, dtype=images.dtype)
+
+    mean = images.mean(dim=(1, 2, 3), keepdim=True)
+    out = (images - mean) * uniform(0.8, 1.2, 1) + mean
+    out = out * uniform(0.75, 1.25, 1) * uniform(0.92, 1.08, 3)
+    out = out + 0.02 * torch.randn(images.shape, generator=generator, dtype=images.dtype)
+    return out.clamp(0.0, 1.0)
+
+
+def readout(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray,
+            generator: torch.Generator | None = None) -> torch.Tensor:
     """`net`'s (len(idx), 15) features for `frames[idx]` in its targets' frame (an ``image``-frame net's pixels and
-    heights lifted through each frame's calibration; differentiable)."""
-    out = net(frames_to_input(frames.images[idx]))
+    heights lifted through each frame's calibration; differentiable). A `generator` jitters the frames first
+    (`photometric_jitter`)."""
+    images = frames_to_input(frames.images[idx])
+    out = net(images if generator is None else photometric_jitter(images, generator))
     if net.frame != "image":
         return out
     calib = (torch.from_numpy(frames.intrinsics[idx]), torch.from_numpy(frames.extrinsics[idx]))
@@ -113,7 +132,8 @@ def readout(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray) -> tor
 def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
                     cfg: LocaliserConfig, seed: int, quiet: bool = False,
                     reference: np.ndarray | None = None) -> tuple[CubeLocaliser, dict]:
-    """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss).
+    """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss; jittered frames
+    with `cfg.augment`).
 
     `reference` is the (4, 4) camera pose of a ``camera``-frame localiser's targets (`reference_pose`).
 
@@ -125,6 +145,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
         raise ConfigError("localiser: no training frames")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
+    jitter = torch.Generator().manual_seed(seed) if cfg.augment else None
     net = CubeLocaliser(cfg)
     if cfg.frame == "camera":
         if reference is None:
@@ -138,7 +159,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
         idx = rng.integers(0, len(images), cfg.batch_size)
-        loss = (readout(net, train, idx) - torch.from_numpy(targets[idx])).abs().mean()
+        loss = (readout(net, train, idx, jitter) - torch.from_numpy(targets[idx])).abs().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

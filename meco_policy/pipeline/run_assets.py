@@ -287,11 +287,16 @@ def resolve_localiser_frame(model_cfg: MecoConfig, dataset_dir: Path, camera: st
     return dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
 
 
+LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False}
+"""Localiser config fields added after cached localisers were first named, with their defaults."""
+
+
 def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:
     """Where the dataset's cube localiser for this localiser config and seed lives."""
     cfg = {k: v for k, v in model_cfg.to_dict()["localiser"].items() if k not in ("train_beside_wam", "position_noise_m")}
-    if cfg.get("frame") == "world":  # the default: folders named before the field existed stay valid
-        del cfg["frame"]
+    for name, default in LATER_LOCALISER_FIELDS.items():  # at their defaults: folders named before they existed stay valid
+        if cfg.get(name) == default:
+            del cfg[name]
     ident = json.dumps({"localiser": cfg, "seed": seed}, sort_keys=True)
     return Path(dataset_dir) / CACHE_DIR / f"localiser-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
 

@@ -115,6 +115,15 @@ def test_cube_memory_averages_a_resting_cube_across_frames_until_reset(run_dir):
     assert load_policy(run_dir).config.cube_memory is False
 
 
+def test_follow_grasp_reaches_the_cube_memory_and_needs_it(run_dir):
+    from meco_policy.pipeline.configuration_policy import PolicyConfig
+
+    assert load_policy(run_dir, cube_memory=True, follow_grasp=True)._memory.follow_grasp is True
+    assert load_policy(run_dir, cube_memory=True)._memory.follow_grasp is False
+    with pytest.raises(ConfigError, match="cube_memory"):
+        PolicyConfig(follow_grasp=True)
+
+
 def test_privileged_source_reads_the_simulator_state(run_dir):
     policy = load_policy(run_dir, object_source="privileged")
     obs = _obs()
@@ -271,3 +280,28 @@ def test_an_auto_frame_run_stores_the_frame_its_data_chose(tmp_path):
     assert policy.deployed.config.localiser.frame == "world" and not policy.reads_camera_pose
     recorded = json.loads(json.loads((tmp_path / "run" / "train_config.json").read_text())["model_overrides"])
     assert recorded["localiser.frame"] == "world"  # the record names the frame the data chose, not auto
+
+
+def test_photometric_jitter_changes_the_light_only_and_is_seeded():
+    from meco_policy.pipeline.localiser_training import photometric_jitter
+
+    images = torch.rand(4, 3, 16, 16)
+    out = photometric_jitter(images, torch.Generator().manual_seed(0))
+    assert out.shape == images.shape and out.min() >= 0 and out.max() <= 1
+    assert not torch.allclose(out, images, atol=1e-3)
+    assert torch.equal(out, photometric_jitter(images, torch.Generator().manual_seed(0)))
+    # brightness and contrast gains keep a bright spot where it was: the targets need not move
+    spot = torch.zeros(2, 3, 16, 16)
+    spot[:, :, 5, 9] = 0.8
+    moved = photometric_jitter(spot, torch.Generator().manual_seed(1))
+    assert all(divmod(int(m.mean(0).argmax()), 16) == (5, 9) for m in moved)
+
+
+def test_augment_names_its_own_localiser_folder_and_the_default_keeps_the_old_name(tmp_path):
+    from meco_policy.pipeline.run_assets import localiser_dir
+
+    base = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True})
+    augmented = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, "localiser.augment": True})
+    # the folder name a default localiser had before the `augment` field existed (commit 3298584)
+    assert localiser_dir(tmp_path, base, 0).name == "localiser-f15478c5f248"
+    assert localiser_dir(tmp_path, augmented, 0) != localiser_dir(tmp_path, base, 0)

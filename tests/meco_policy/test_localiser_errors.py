@@ -78,13 +78,19 @@ def test_an_image_frame_reading_splits_into_its_pixel_and_height_errors(tmp_path
     ep = sorted(data.glob("episode_*.h5"))[0]
     a = read_episode(ep, ("environment_state", "extrinsics", "intrinsics"), "front")
     z = float(state_head_targets(a["environment_state"]).view(-1, 3, 5)[0, 0, 2])  # every synthetic cube: 0.022 m
-    px, z_mm, classes = localiser_errors.image_reading_errors(_CentreReader(z), ep, "front")
+    px, z_mm, at_true_z, classes = localiser_errors.image_reading_errors(_CentreReader(z), ep, "front")
     pos = np.asarray(a["environment_state"], dtype=np.float64).reshape(-1, 3, 8)[..., :3]
     cam = (pos - a["extrinsics"][:, None, :3, 3]) @ a["extrinsics"][0, :3, :3]  # the fixed camera's frame
     pix = (cam / cam[..., 2:3]) @ np.asarray(a["intrinsics"]).T
     np.testing.assert_allclose(px, np.linalg.norm(pix[..., :2] - 47.5, axis=-1), atol=1e-4)
     np.testing.assert_allclose(z_mm, 0.0, atol=1e-4)
     assert classes.shape == px.shape and px.min() > 1.0  # the synthetic cubes sit off the optical axis
+    # a wrong height moves the lifted reading, but not the error at the true height: that is the pixels' alone
+    px2, z2_mm, at_true_z2, _ = localiser_errors.image_reading_errors(_CentreReader(z + 0.4), ep, "front")
+    np.testing.assert_allclose(z2_mm, 20.0, atol=1e-3)  # 0.4 workspace units of 50 mm
+    np.testing.assert_allclose(px2, px, atol=1e-5)
+    np.testing.assert_allclose(at_true_z2, at_true_z, atol=1e-3)
+    assert at_true_z.min() > 0.5  # off-centre cubes: the centre pixel's ray misses them at their height
 
 
 def test_the_stored_frame_is_read_from_the_weights_metadata_or_their_keys(tmp_path):

@@ -42,3 +42,19 @@ def test_a_swapped_run_keeps_the_wam_and_reads_through_the_new_localiser(tmp_pat
     with pytest.raises(SystemExit) as stop:  # no checkpoint there: a clear exit, nothing written
         swap_localiser.main([str(tmp_path / "nothing"), "--frame", "image", "--out", str(tmp_path / "x")])
     assert stop.value.code == 2 and not (tmp_path / "x").exists()
+
+
+def test_set_changes_localiser_fields_and_refuses_unknown_ones(tmp_path):
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=20)
+    cfg = small_train_config(dataset, tmp_path / "run", steps=2, model_overrides=json.dumps(LOCALISER_ON))
+    run = train(cfg, quiet=True).run_dir
+    assert swap_localiser.main([str(run), "--set", "augment=true", "--set", "channels=6",
+                                "--out", str(tmp_path / "aug")]) == 0
+    localiser = load_checkpoint(resolve_checkpoint(tmp_path / "aug")).config["model"]["localiser"]
+    assert localiser["augment"] is True and localiser["channels"] == 6 and localiser["frame"] == "world"
+    provenance = json.loads((tmp_path / "aug" / "provenance.json").read_text())
+    assert provenance["localiser_changes"] == {"augment": True, "channels": 6}
+    for bad in ("no_such_field=1", "augment"):  # an unknown field, no '=': exit 2, nothing written
+        with pytest.raises(SystemExit) as stop:
+            swap_localiser.main([str(run), "--set", bad, "--out", str(tmp_path / "bad")])
+        assert stop.value.code == 2 and not (tmp_path / "bad").exists()
