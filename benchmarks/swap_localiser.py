@@ -1,13 +1,14 @@
-"""A trained run with its cube localiser replaced by one in another frame: a localiser A/B on one frozen WAM.
+"""A trained run with its cube localiser replaced by one in another frame or config: a localiser A/B on one frozen WAM.
 
     python benchmarks/swap_localiser.py runs/r2-meco-rand-camframe --frame image --out runs/r3-r2-image-localiser
     python benchmarks/swap_localiser.py runs/r4-meco-rand-default --set augment=true --out runs/r5-r4-augment
 
 The WAM trains on the simulator's cube features and reads the localiser only at deployment, so swapping the
 localiser changes nothing else. The new localiser is trained as a run trains it (`ensure_localiser`: the run's
-dataset, seed and localiser config with `--frame` and each `--set field=value`, its own time budget on `--threads` threads) unless the dataset's
-cache already holds it. The new run's checkpoint is the old one's weights, normalisation and tokenizer with the
-new localiser and config; `provenance.json` in the new run says where each part came from. Evaluate it with
+dataset, seed and localiser config with `--frame` and each `--set field=value`, its own time budget on
+`--threads` threads) unless the dataset's cache already holds it. The new run's checkpoint is the old one's
+weights, normalisation and tokenizer with the new localiser and config; `provenance.json` in the new run says
+where each part came from. Evaluate it with
 `python -m meco_policy.evaluate --ckpt OUT`.
 """
 

@@ -444,8 +444,8 @@ class LocaliserConfig:
             camera's recorded pose differs between the dataset's episodes, ``world`` otherwise, and stores the
             choice in the run's config (`TrainConfig`'s default; until commit 5487789 it picked ``camera``).
         augment: Photometric jitter of its training frames (`localiser_training.photometric_jitter`: brightness,
-            contrast, channel gains, pixel noise); the targets do not move. For the randomized ids, whose lights
-            and textures the held-out scenes draw anew.
+            contrast, channel gains, pixel noise); the targets do not move. Off: on the randomized stack it left
+            the held-out error where it was (14.1 mm mean against 14.0 without, README).
     """
 
     enabled: bool = True

@@ -54,7 +54,8 @@ class PolicyConfig:
             cubes are read as seen: following them with the tcp cost 6 SR points over 100 seeds). Off: over
             100 seeds it gave 82 % SR against 81 % without (f3, README).
         follow_grasp: with `cube_memory`, also fix a grasped cube in the tcp frame until the gripper opens
-            (`CubeMemory(follow_grasp=True)`), so a carried cube is placed by the joints, not the image.
+            (`CubeMemory(follow_grasp=True)`), so a carried cube is placed by the joints, not the image. Off: on
+            the randomized stack 26 % SR against 36 % with the memory alone and 28 % without (r4, README).
     """
 
     n_action_steps: int = 8

@@ -294,7 +294,7 @@ LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False}
 def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:
     """Where the dataset's cube localiser for this localiser config and seed lives."""
     cfg = {k: v for k, v in model_cfg.to_dict()["localiser"].items() if k not in ("train_beside_wam", "position_noise_m")}
-    for name, default in LATER_LOCALISER_FIELDS.items():  # at their defaults: folders named before they existed stay valid
+    for name, default in LATER_LOCALISER_FIELDS.items():  # at its default a later field keeps the older name
         if cfg.get(name) == default:
             del cfg[name]
     ident = json.dumps({"localiser": cfg, "seed": seed}, sort_keys=True)
