@@ -52,7 +52,11 @@ def swap(run: Path, frame: str | None, out: Path, threads: int = 1, changes: dic
     unknown = set(changes) - {f.name for f in dataclasses.fields(model_cfg.localiser)}
     if unknown:
         raise ConfigError(f"--set: no localiser field {sorted(unknown)}")
-    model_cfg = dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, **changes))
+    try:
+        localiser = dataclasses.replace(model_cfg.localiser, **changes)
+    except TypeError as exc:  # a value of the wrong type fails the config's checks before they can name it
+        raise ConfigError(f"--set: {changes}: {exc}") from exc
+    model_cfg = dataclasses.replace(model_cfg, localiser=localiser)
     frame = model_cfg.localiser.frame
     dataset = Path(json.loads((run / "dataset.json").read_text())["dataset"])
     camera, seed = ckpt.config["policy"]["camera"], int(ckpt.config["train"]["seed"])

@@ -54,7 +54,7 @@ def test_set_changes_localiser_fields_and_refuses_unknown_ones(tmp_path):
     assert localiser["augment"] is True and localiser["channels"] == 6 and localiser["frame"] == "world"
     provenance = json.loads((tmp_path / "aug" / "provenance.json").read_text())
     assert provenance["localiser_changes"] == {"augment": True, "channels": 6}
-    for bad in ("no_such_field=1", "augment"):  # an unknown field, no '=': exit 2, nothing written
+    for bad in ("no_such_field=1", "augment", 'channels="wide"'):  # unknown, no '=', wrong type: exit 2, none written
         with pytest.raises(SystemExit) as stop:
             swap_localiser.main([str(run), "--set", bad, "--out", str(tmp_path / "bad")])
         assert stop.value.code == 2 and not (tmp_path / "bad").exists()
