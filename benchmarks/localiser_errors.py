@@ -9,9 +9,10 @@ Mean error alone hides where it comes from (n3's localiser: mean 3.0 mm, median 
   (the target while the policy aligns and lowers; the gripper hides part of it from the front camera);
 - ``carried``: neither on the table nor on a cube (in the gripper or falling).
 
-Each class is measured twice: on each frame's reading, and through `CubeMemory(follow_grasp=True)`
-(`meco_policy.pipeline.object_memory`, fed the recorded joints step by step; the policy's `--cube-memory`
-averages resting cubes only, since following the grasp lost SR in closed loop). An ``image``-frame localiser's
+Each class is measured on each frame's reading and through each mode of the cube memory
+(`meco_policy.pipeline.object_memory`, fed the recorded joints step by step): resting cubes averaged (the
+policy's `--cube-memory true`), the grasp followed from its reading (`--follow-grasp true`), and the grasp
+anchored on the tcp's axis (`--anchor-grasp true`). An ``image``-frame localiser's
 reading is also split into its two parts: the pixel error (px, against the true centre's projection) and the
 height error (mm), and the position error its pixels would give lifted at the true height (what a perfect
 height would leave).
@@ -98,15 +99,21 @@ def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
     return rows
 
 
-def located_errors(net, ep: Path, camera: str, frame: str, fk=None) -> tuple[np.ndarray, np.ndarray]:
-    """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through the cube memory when `fk`
-    (the tcp pose of the recorded joints, fed frame by frame as the policy feeds it) is given, and the (T, 3)
-    classes."""
+MEMORY_MODES = {"each frame": None, "memory, resting cubes": {}, "memory, grasp followed": {"follow_grasp": True},
+                "memory, grasp anchored": {"anchor_grasp": True}}
+"""Reading name -> `CubeMemory` keyword arguments (None: no memory)."""
+
+
+def located_errors(net, ep: Path, camera: str, frame: str, fk=None, memory: dict | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through `CubeMemory(**memory)` when
+    `memory` is given (`fk`: the tcp pose of the recorded joints, fed frame by frame as the policy feeds it), and
+    the (T, 3) classes."""
     calibration = {"world": (), "camera": ("extrinsics",), "image": ("extrinsics", "intrinsics")}[frame]
     a = read_episode(ep, ("pixels", "environment_state", "agent_pos") + calibration, camera)
     located = net.locate(a["pixels"], a.get("extrinsics"), a.get("intrinsics"))
-    if fk is not None:
-        mem = CubeMemory(lambda q: fk(q[:6]), follow_grasp=True)
+    if memory is not None:
+        mem = CubeMemory(lambda q: fk(q[:6]), **memory)
         located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1]) for t in range(len(located))])
     return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
 
@@ -167,8 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     print("| reading | class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|---|")
     with torch.no_grad():
         fk = ArmKinematics().fk_tcp
-        for reading, memory_fk in (("each frame", None), ("memory, grasp followed", fk)):
-            errs, classes = zip(*(located_errors(net, ep, args.camera, frame, memory_fk)
+        for reading, memory in MEMORY_MODES.items():
+            errs, classes = zip(*(located_errors(net, ep, args.camera, frame, fk, memory)
                                   for ep in tqdm(held, desc=reading, unit="ep", mininterval=5)))
             vectors = np.concatenate(errs)
             doc[reading] = summarise(np.linalg.norm(vectors, axis=-1), np.concatenate(classes))
@@ -192,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                 if r["samples"]:
                     print(f"| {part} | {r['class']} | {100 * r['share']:.1f} | {r['mean']:.2f} | {r['median']:.2f} | "
                           f"{r['p90']:.2f} |")
-    for reading in ("each frame", "memory, grasp followed"):
+    for reading in MEMORY_MODES:
         axes = doc[reading + " per axis"]["mean_abs_xyz_mm"]
         print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm")
     if args.out:

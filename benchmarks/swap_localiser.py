@@ -2,11 +2,14 @@
 
     python benchmarks/swap_localiser.py runs/r2-meco-rand-camframe --frame image --out runs/r3-r2-image-localiser
     python benchmarks/swap_localiser.py runs/r4-meco-rand-default --set augment=true --out runs/r5-r4-augment
+    python benchmarks/swap_localiser.py runs/r4-meco-rand-default --dataset data/rand3k --out runs/r6-r4-loc-3k
 
 The WAM trains on the simulator's cube features and reads the localiser only at deployment, so swapping the
 localiser changes nothing else. The new localiser is trained as a run trains it (`ensure_localiser`: the run's
 dataset, seed and localiser config with `--frame` and each `--set field=value`, its own time budget on
-`--threads` threads) unless the dataset's cache already holds it. The new run's checkpoint is the old one's
+`--threads` threads) unless the dataset's cache already holds it. `--dataset` trains it on another dataset of the
+same env instead (e.g. the run's topped up with more demonstrations: it is split into training and held-out
+episodes by the run's seed, as a run splits its own). The new run's checkpoint is the old one's
 weights, normalisation and tokenizer with the new localiser and config; `provenance.json` in the new run says
 where each part came from. Evaluate it with
 `python -m meco_policy.evaluate --ckpt OUT`.
@@ -35,13 +38,15 @@ RUN_FILES = ("dataset.json", "metrics.jsonl", "loss_curve.png")
 train_config.json is copied with the new frame in its model overrides, so report rows name it."""
 
 
-def swap(run: Path, frame: str | None, out: Path, threads: int = 1, changes: dict | None = None) -> Path:
+def swap(run: Path, frame: str | None, out: Path, threads: int = 1, changes: dict | None = None,
+         dataset: Path | None = None) -> Path:
     """Write `out`: `run`'s newest checkpoint with a localiser in `frame` (None: the run's) and the `changes` to its
-    localiser config (trained if not cached); the new checkpoint.
+    localiser config (trained on `dataset`, None: the run's, if not cached); the new checkpoint.
 
     Raises:
         CheckpointError: `run` has no loadable checkpoint.
         FileExistsError: `out` exists.
+        FileNotFoundError: `dataset` is not a folder.
         ConfigError: a change names no localiser field or gives it a bad value.
     """
     if out.exists():
@@ -58,7 +63,9 @@ def swap(run: Path, frame: str | None, out: Path, threads: int = 1, changes: dic
         raise ConfigError(f"--set: {changes}: {exc}") from exc
     model_cfg = dataclasses.replace(model_cfg, localiser=localiser)
     frame = model_cfg.localiser.frame
-    dataset = Path(json.loads((run / "dataset.json").read_text())["dataset"])
+    dataset = dataset or Path(json.loads((run / "dataset.json").read_text())["dataset"])
+    if not dataset.is_dir():
+        raise FileNotFoundError(f"--dataset: {dataset} is not a folder")
     camera, seed = ckpt.config["policy"]["camera"], int(ckpt.config["train"]["seed"])
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -83,7 +90,8 @@ def swap(run: Path, frame: str | None, out: Path, threads: int = 1, changes: dic
     (out / "train_config.json").write_text(json.dumps(train_cfg, indent=2, sort_keys=True) + "\n")
     (out / "provenance.json").write_text(json.dumps(
         {"wam_from": str(ckpt.path), "localiser_from": str(folder), "localiser_frame": frame,
-         "localiser_changes": changes, "localiser_threads": threads}, indent=2) + "\n")
+         "localiser_changes": changes, "localiser_threads": threads, "localiser_dataset": str(dataset)},
+        indent=2) + "\n")
     return new
 
 
@@ -106,11 +114,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="changes", action="append", default=[], metavar="FIELD=JSON",
                         help="a LocaliserConfig field and its JSON value, e.g. augment=true (repeatable)")
     parser.add_argument("--out", type=Path, required=True, help="the new run folder (must not exist)")
+    parser.add_argument("--dataset", type=Path, default=None,
+                        help="train the localiser on this dataset folder (default: the run's)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads for the localiser (a run gives it 1)")
     args = parser.parse_args(argv)
     try:
         changes = dict(_parse_change(c) for c in args.changes)
-        new = swap(args.run, args.frame, args.out, args.threads, changes)
+        new = swap(args.run, args.frame, args.out, args.threads, changes, args.dataset)
     except (CheckpointError, ConfigError, FileExistsError, FileNotFoundError) as err:
         parser.exit(2, f"swap_localiser: {err}\n")
     print(f"wrote {new}")

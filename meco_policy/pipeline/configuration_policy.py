@@ -55,7 +55,12 @@ class PolicyConfig:
             100 seeds it gave 82 % SR against 81 % without (f3, README).
         follow_grasp: with `cube_memory`, also fix a grasped cube in the tcp frame until the gripper opens
             (`CubeMemory(follow_grasp=True)`), so a carried cube is placed by the joints, not the image. Off: on
-            the randomized stack 26 % SR against 36 % with the memory alone and 28 % without (r4, README).
+            the randomized stack 36 % SR / 59 % PR, the memory alone's 36 / 55 (r4, README; 26 / 51 before the
+            tcp heading was read from the finger axis).
+        anchor_grasp: with `cube_memory`, fix a grasped cube on the tcp's approach axis (only its depth along
+            it as read at the grasp) and keep a released cube where the tcp left it until it is read far away
+            (`CubeMemory(anchor_grasp=True)`): the joints place the carried cube and the one it was put on. Off:
+            32 % SR / 58 % PR on the randomized stack against the memory alone's 36 / 55 (r4, README).
     """
 
     n_action_steps: int = 8
@@ -68,10 +73,12 @@ class PolicyConfig:
     noise_scale: float = 1.0
     cube_memory: bool = False
     follow_grasp: bool = False
+    anchor_grasp: bool = False
 
     def __post_init__(self) -> None:
-        if self.follow_grasp and not self.cube_memory:
-            raise ConfigError("follow_grasp: the grasp is followed by the cube memory; set cube_memory too")
+        for name in ("follow_grasp", "anchor_grasp"):
+            if getattr(self, name) and not self.cube_memory:
+                raise ConfigError(f"{name}: the grasp is followed by the cube memory; set cube_memory too")
         if not (math.isfinite(self.noise_scale) and self.noise_scale >= 0):
             raise ConfigError(f"noise_scale: expected a finite value >= 0, got {self.noise_scale}")
         if self.object_source not in ("pixels", "privileged"):
@@ -263,6 +270,7 @@ class EvalConfig:
             keeps the checkpoint's setting.
         cube_memory: see `PolicyConfig.cube_memory`; None keeps the checkpoint's setting.
         follow_grasp: see `PolicyConfig.follow_grasp`; None keeps the checkpoint's setting.
+        anchor_grasp: see `PolicyConfig.anchor_grasp`; None keeps the checkpoint's setting.
         label: method name in the printed table.
     """
 
@@ -282,6 +290,7 @@ class EvalConfig:
     num_inference_steps: int | None = None
     cube_memory: bool | None = None
     follow_grasp: bool | None = None
+    anchor_grasp: bool | None = None
     label: str | None = None
 
     def __post_init__(self) -> None:

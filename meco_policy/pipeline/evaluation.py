@@ -184,7 +184,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
                              ensemble_decay=cfg.ensemble_decay,
                              object_source=cfg.object_source, noise_scale=cfg.noise_scale,
                              num_inference_steps=cfg.num_inference_steps, cube_memory=cfg.cube_memory,
-                             follow_grasp=cfg.follow_grasp)
+                             follow_grasp=cfg.follow_grasp, anchor_grasp=cfg.anchor_grasp)
     camera = policy.config.camera
     out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)

@@ -99,7 +99,7 @@ class MecoPolicy:
         if config.cube_memory and config.object_source == "pixels" and self.uses_objects:
             if tcp_pose is None:
                 raise ConfigError("tcp_pose: cube_memory needs the arm's forward kinematics")
-            self._memory = CubeMemory(tcp_pose, follow_grasp=config.follow_grasp)
+            self._memory = CubeMemory(tcp_pose, follow_grasp=config.follow_grasp, anchor_grasp=config.anchor_grasp)
         self.encode_frames = encode_frames
         self.tokenize = tokenize
         self.normalizer = normalizer

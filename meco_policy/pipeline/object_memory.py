@@ -8,7 +8,15 @@ Optionally (`follow_grasp`) a grasped cube follows the tcp: in 30 stacking demon
 within 0.8 mm of one point of the tcp frame, and the localiser reads carried cubes worst (8.7 mm mean against
 2.8 mm on the table, `benchmarks/localiser_errors.py`). When the gripper closes with a cube's mean within
 `GRASP_RADIUS_M` of the tcp, that mean is fixed in the tcp frame until the gripper opens. It cuts the carried
-cube's error to 2.7 mm but cost 6 SR points in closed loop over 100 seeds (README), so it is off by default.
+cube's error to 2.7 mm. In closed loop it cost 6 SR points over 100 seeds on the clean stack while the tcp's
+heading was read from its approach axis (which points down and has none); read from the finger axis, it gives the
+memory alone's SR on the randomized stack (README). Off by default.
+
+`anchor_grasp` follows the grasp with the joints alone: the fingers centre a cube on the tcp's approach axis
+(the demonstrations hold it within 0.4 mm of that axis), so only the reading's depth along the axis is kept at
+the grasp, and the image's lateral error is not frozen into the carried pose. A cube let go stays where the tcp
+left it (its support's reading no longer matters) until it is grasped again or `LOST_FRAMES` readings in a row
+put it more than `LOST_M` away: it fell.
 """
 
 from __future__ import annotations
@@ -28,15 +36,26 @@ GRASP_RADIUS_M = 0.02
 10 mm from the tcp; neighbouring cubes stand at least 25 mm away)."""
 JUMP_M = 0.008
 """An estimate this far from the cube's running mean means the cube moved: the mean restarts."""
+LOST_M = 0.03
+"""A released cube read this far from where the tcp left it (a cube on a cube is read 15 mm off on average on the
+randomized stack; one that fell off lies 40 mm lower) ..."""
+LOST_FRAMES = 3
+"""... this many frames in a row has fallen: the running mean restarts from the reading."""
 GRIPPING_WIDTH_M = (0.01, 0.07)
 """Gripper widths (m) at which it holds a cube: closed on 28-50 mm cubes, neither open (0.079) nor empty."""
+SETTLED_M = 0.001
+"""With `anchor_grasp`, a grasp starts only once the width moved less than this since the last frame (the fingers
+stopped on the cube; a closing or half-open gripper passes through the gripping widths) ..."""
+HOLD_TOL_M = 0.003
+"""... and lasts while the width stays this close to the width it stopped at (opening lets go)."""
 
 _SCALE, _CENTER = np.asarray(WORKSPACE_SCALE_M), np.asarray(WORKSPACE_CENTER_M)
 
 
 def _heading(pose: np.ndarray) -> float:
-    """Rotation of a (4, 4) pose about the base z axis (rad)."""
-    return float(np.arctan2(pose[1, 0], pose[0, 0]))
+    """Rotation of a (4, 4) tcp pose about the base z axis (rad), read from its finger axis (y): the x axis is the
+    approach axis, which points straight down in a top-down grasp and has no heading."""
+    return float(np.arctan2(pose[1, 1], pose[0, 1]))
 
 
 def _turn_yaw(feature: np.ndarray, angle: float) -> np.ndarray:
@@ -48,17 +67,22 @@ def _turn_yaw(feature: np.ndarray, angle: float) -> np.ndarray:
 
 
 class CubeMemory:
-    """Per batch element and cube: a running mean while it rests (and, with `follow_grasp`, a fixed point of the
-    tcp frame while it is grasped). `reset` at each episode.
+    """Per batch element and cube: a running mean while it rests (and, with `follow_grasp` or `anchor_grasp`, a
+    fixed point of the tcp frame while it is grasped). `reset` at each episode.
 
     Args:
         tcp_pose: (7,) agent_pos (six joints, gripper width) -> (4, 4) tcp pose in the base frame.
-        follow_grasp: fix a grasped cube in the tcp frame; False (default) passes its readings through.
+        follow_grasp: fix a grasped cube in the tcp frame where it was read at the grasp; False (default)
+            passes its readings through.
+        anchor_grasp: fix a grasped cube on the tcp's approach axis, and keep a released one where the tcp
+            left it (module docstring). Implies following the grasp.
     """
 
-    def __init__(self, tcp_pose: Callable[[np.ndarray], np.ndarray], follow_grasp: bool = False) -> None:
+    def __init__(self, tcp_pose: Callable[[np.ndarray], np.ndarray], follow_grasp: bool = False,
+                 anchor_grasp: bool = False) -> None:
         self.tcp_pose = tcp_pose
-        self.follow_grasp = follow_grasp
+        self.follow_grasp = follow_grasp or anchor_grasp
+        self.anchor_grasp = anchor_grasp
         self.reset()
 
     def reset(self) -> None:
@@ -66,6 +90,9 @@ class CubeMemory:
         self._mean: np.ndarray | None = None  # (B, 3, 5) features
         self._count = self._grasp = None  # (B, 3) frames averaged; (B, 3) grasped or not
         self._offset = self._grasp_heading = None  # (B, 3, 3) position in the tcp frame; (B, 3) tcp heading then
+        self._anchored = self._misses = None  # (B, 3) left by the tcp and not yet lost; (B, 3) far readings in a row
+        self._last_carried: np.ndarray | None = None  # (B, 3, 5) each cube's features when last grasped
+        self._width = self._grip_width = None  # (B,) last frame's gripper width; (B,) width the grasp stopped at
 
     def __call__(self, features: torch.Tensor, agent_pos: np.ndarray) -> torch.Tensor:
         """(B, 15) localiser features of this frame and (B, 7) agent_pos -> (B, 15) remembered features."""
@@ -79,13 +106,27 @@ class CubeMemory:
             self._mean, self._count = cubes.copy(), np.ones((len(f), 3))
             self._grasp = np.zeros((len(f), 3), dtype=bool)
             self._offset, self._grasp_heading = np.zeros((len(f), 3, 3)), np.zeros((len(f), 3))
+            self._anchored, self._misses = np.zeros((len(f), 3), dtype=bool), np.zeros((len(f), 3))
+            self._last_carried = cubes.copy()
+            self._width, self._grip_width = agent_pos[:, 6].copy(), np.full(len(f), np.nan)
             return features
         out = cubes.copy()
         for b in range(len(f)):
             pose = np.asarray(self.tcp_pose(agent_pos[b]), dtype=np.float64)
-            gripping = self.follow_grasp and GRIPPING_WIDTH_M[0] < agent_pos[b, 6] < GRIPPING_WIDTH_M[1]
-            out[b] = self._step(b, cubes[b], pose, gripping)
+            out[b] = self._step(b, cubes[b], pose, self._gripping(b, float(agent_pos[b, 6])))
         return torch.from_numpy(out.reshape(len(f), -1)).to(features.dtype)
+
+    def _gripping(self, b: int, width: float) -> bool:
+        """Whether the fingers of batch element `b` hold something at `width` this frame."""
+        closed = self.follow_grasp and GRIPPING_WIDTH_M[0] < width < GRIPPING_WIDTH_M[1]
+        if self.anchor_grasp:
+            if self._grasp[b].any():
+                closed = abs(width - self._grip_width[b]) < HOLD_TOL_M
+            else:
+                closed = closed and abs(width - self._width[b]) < SETTLED_M
+                self._grip_width[b] = width  # kept only if a cube is grasped this frame
+            self._width[b] = width
+        return closed
 
     def _step(self, b: int, cubes: np.ndarray, pose: np.ndarray, gripping: bool) -> np.ndarray:
         """(3, 5) features of batch element `b` this frame -> (3, 5) remembered ones."""
@@ -95,20 +136,29 @@ class CubeMemory:
         out = cubes.copy()
         if not gripping:
             released = self._grasp[b]
-            self._mean[b, released], self._count[b, released] = cubes[released], 1.0
+            if self.anchor_grasp:
+                self._mean[b, released] = self._last_carried[b, released]  # where the closed gripper last held it
+                self._anchored[b, released], self._misses[b, released] = True, 0.0
+            else:
+                self._mean[b, released], self._count[b, released] = cubes[released], 1.0
             self._grasp[b] = False
         elif not self._grasp[b].any():
-            dist = np.linalg.norm(mean_pos - tcp, axis=-1)
-            nearest = int(np.argmin(dist))
-            if dist[nearest] < GRASP_RADIUS_M:
-                self._grasp[b, nearest] = True
-                self._offset[b, nearest] = rot.T @ (mean_pos[nearest] - tcp)
+            nearest, offset = self._grasped(mean_pos, tcp, rot)
+            if nearest is not None:
+                self._grasp[b, nearest], self._anchored[b, nearest] = True, False
+                self._offset[b, nearest] = offset
                 self._grasp_heading[b, nearest] = _heading(pose)
         for i in range(3):
             if self._grasp[b, i]:
-                carried = self._mean[b, i].copy()
-                carried[:3] = (rot @ self._offset[b, i] + tcp - _CENTER) / _SCALE
-                out[i] = _turn_yaw(carried, _heading(pose) - self._grasp_heading[b, i])
+                out[i] = self._last_carried[b, i] = self._carried(b, i, pose)
+            elif self._anchored[b, i]:
+                far = np.linalg.norm(pos[i] - mean_pos[i]) > LOST_M
+                self._misses[b, i] = self._misses[b, i] + 1.0 if far else 0.0
+                if self._misses[b, i] >= LOST_FRAMES:
+                    self._anchored[b, i] = False
+                    self._mean[b, i], self._count[b, i] = cubes[i], 1.0
+                else:
+                    out[i] = self._mean[b, i]
             elif np.linalg.norm(pos[i] - tcp) < HELD_RADIUS_M:
                 continue  # approached, not grasped: this frame as read, the mean kept
             elif np.linalg.norm(pos[i] - mean_pos[i]) > JUMP_M:
@@ -118,3 +168,22 @@ class CubeMemory:
                 self._mean[b, i] += (cubes[i] - self._mean[b, i]) / self._count[b, i]
                 out[i] = self._mean[b, i]
         return out
+
+    def _carried(self, b: int, i: int, pose: np.ndarray) -> np.ndarray:
+        """(5,) features of grasped cube `i` of batch element `b` when the tcp is at `pose`."""
+        carried = self._mean[b, i].copy()
+        carried[:3] = (pose[:3, :3] @ self._offset[b, i] + pose[:3, 3] - _CENTER) / _SCALE
+        return _turn_yaw(carried, _heading(pose) - self._grasp_heading[b, i])
+
+    def _grasped(self, mean_pos: np.ndarray, tcp: np.ndarray, rot: np.ndarray) -> tuple[int | None, np.ndarray]:
+        """The cube the closing gripper takes (or None) and its position in the tcp frame."""
+        offsets = (mean_pos - tcp) @ rot  # rows: rot.T @ (p - tcp)
+        if self.anchor_grasp:
+            lateral = np.linalg.norm(offsets[:, 1:], axis=-1)  # the tcp's x axis is the approach axis
+            nearest = int(np.argmin(lateral))
+            if lateral[nearest] < GRASP_RADIUS_M and abs(offsets[nearest, 0]) < 2 * GRASP_RADIUS_M:
+                return nearest, np.array([offsets[nearest, 0], 0.0, 0.0])
+            return None, offsets[0]
+        dist = np.linalg.norm(offsets, axis=-1)
+        nearest = int(np.argmin(dist))
+        return (nearest if dist[nearest] < GRASP_RADIUS_M else None), offsets[nearest]

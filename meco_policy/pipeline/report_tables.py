@@ -25,10 +25,10 @@ _NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_check
                          "episodes"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
 _EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "num_inference_steps", "cube_memory",
-                "follow_grasp", "env")
+                "follow_grasp", "anchor_grasp", "env")
 # What an unset field meant in results written before the policy's own config was stored beside them.
 _EVAL_UNSET = {"noise_scale": 1.0, "n_action_steps": 8, "object_source": "pixels", "num_inference_steps": 10,
-               "cube_memory": False, "follow_grasp": False}
+               "cube_memory": False, "follow_grasp": False, "anchor_grasp": False}
 
 
 def eval_recipe(res: dict) -> dict:
@@ -68,7 +68,9 @@ def collect_eval_results(run_dirs: Sequence[Path]) -> dict[str, dict[str, dict]]
             if ((res.get("config") or {}).get("object_source") or "pixels") != "pixels":
                 label += ", exact cube poses"
             if eval_recipe(res).get("cube_memory"):
-                label += ", cube memory" + (" following the grasp" if eval_recipe(res).get("follow_grasp") else "")
+                recipe = eval_recipe(res)
+                label += ", cube memory" + (" anchored by the grasp" if recipe.get("anchor_grasp") else
+                                            " following the grasp" if recipe.get("follow_grasp") else "")
             table.setdefault(res["env"], {})[label] = res
     return table
 

@@ -122,6 +122,8 @@ def test_follow_grasp_reaches_the_cube_memory_and_needs_it(run_dir):
     assert load_policy(run_dir, cube_memory=True)._memory.follow_grasp is False
     with pytest.raises(ConfigError, match="cube_memory"):
         PolicyConfig(follow_grasp=True)
+    anchored = load_policy(run_dir, cube_memory=True, anchor_grasp=True)._memory
+    assert anchored.anchor_grasp is True and anchored.follow_grasp is True
 
 
 def test_privileged_source_reads_the_simulator_state(run_dir):

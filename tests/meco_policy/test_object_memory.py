@@ -1,5 +1,6 @@
 """CubeMemory: a resting cube's estimates are averaged, a grasped cube rides with the tcp, an approached or moved
-cube passes through."""
+cube passes through; with `anchor_grasp` a carried cube sits on the tcp's approach axis and a released one stays
+where the tcp left it until it is read far away."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import torch
 
 from meco_policy.errors import ShapeError
 from meco_policy.model.state_targets import WORKSPACE_CENTER_M, WORKSPACE_SCALE_M
-from meco_policy.pipeline.object_memory import CubeMemory
+from meco_policy.pipeline.object_memory import LOST_FRAMES, LOST_M, CubeMemory
+from meco_envs.expert import topdown_pose
 
 CUBES = np.array([[[0.25, -0.05, 0.022], [0.30, 0.05, 0.022], [0.35, 0.0, 0.022]]])
 OPEN, CLOSED = 0.079, 0.042
@@ -40,6 +42,16 @@ class _Arm:
         pose[:2, :2] = [[c, -s], [s, c]]
         pose[:3, 3] = self.xyz
         return pose
+
+
+class _TopDownArm:
+    """The expert's top-down tcp: x (the approach axis) straight down, the fingers (y) at `heading`."""
+
+    def __init__(self, xyz) -> None:
+        self.xyz, self.heading = np.asarray(xyz, dtype=float), 0.3
+
+    def pose(self, q: np.ndarray) -> np.ndarray:
+        return topdown_pose(self.xyz, self.heading)
 
 
 def _q(width: float) -> np.ndarray:
@@ -129,3 +141,83 @@ def test_without_grasp_following_a_grasped_cube_is_read_as_seen():
     read = CUBES.copy()
     read[0, 0] += [0.059, 0.02, 0.10]
     np.testing.assert_allclose(_positions(memory(_features(read), _q(CLOSED)))[0, 0], read[0, 0], atol=1e-6)
+
+
+def _yaw(features: torch.Tensor, cube: int) -> float:
+    f = features.numpy().reshape(-1, 3, 5)[0, cube]
+    return float(np.arctan2(f[3], f[4]) / 4)
+
+
+def test_a_top_down_grasp_turns_the_carried_cube_with_the_fingers():
+    arm = _TopDownArm(CUBES[0, 0] + [0.0, 0.0, 0.01])
+    memory = CubeMemory(arm.pose, follow_grasp=True)
+    memory(_features(CUBES, yaw=0.05), _q(OPEN))
+    memory(_features(CUBES, yaw=0.05), _q(CLOSED))
+    arm.heading += 0.1  # the approach axis stays vertical: the turn is seen in the finger axis only
+    out = memory(_features(CUBES, yaw=0.05), _q(CLOSED))
+    assert _yaw(out, 0) == pytest.approx(0.15, abs=1e-6)
+
+
+def test_an_anchored_grasp_drops_the_lateral_error_read_at_the_grasp():
+    tcp = CUBES[0, 0] + [0.0, 0.0, 0.0103]  # the demonstrations' grasp: the cube 10.3 mm down the approach axis
+    arm = _TopDownArm(tcp)
+    memory = CubeMemory(arm.pose, anchor_grasp=True)
+    read = CUBES.copy()
+    read[0, 0] += [0.008, -0.005, 0.003]  # read 9 mm off sideways and 3 mm high
+    memory(_features(read), _q(OPEN))
+    memory(_features(read), _q(CLOSED))
+    memory(_features(read), _q(CLOSED))  # the fingers stopped: the grasp starts
+    arm.xyz = tcp + [0.05, 0.02, 0.10]
+    out = _positions(memory(_features(read + 0.02), _q(CLOSED)))[0, 0]
+    np.testing.assert_allclose(out[:2], arm.xyz[:2], atol=1e-9)  # on the tcp's axis: x, y of the tcp
+    assert out[2] == pytest.approx(arm.xyz[2] - 0.0103 + 0.003, abs=1e-9)  # the depth as read at the grasp
+    other = _TopDownArm(tcp)
+    follow = CubeMemory(other.pose, follow_grasp=True)  # the reading's offset: its lateral error rides along
+    follow(_features(read), _q(OPEN))
+    follow(_features(read), _q(CLOSED))
+    other.xyz = arm.xyz
+    assert np.linalg.norm(_positions(follow(_features(read), _q(CLOSED)))[0, 0, :2] - arm.xyz[:2]) > 0.009
+
+
+def test_a_released_cube_stays_where_the_tcp_left_it_until_read_far_away():
+    tcp = CUBES[0, 0] + [0.0, 0.0, 0.0103]
+    arm = _TopDownArm(tcp)
+    memory = CubeMemory(arm.pose, anchor_grasp=True)
+    memory(_features(CUBES), _q(OPEN))
+    memory(_features(CUBES), _q(CLOSED))
+    memory(_features(CUBES), _q(CLOSED))
+    arm.xyz = CUBES[0, 2] + [0.0, 0.0, 0.05 + 0.0103]  # put on cube 2
+    placed = arm.xyz - [0.0, 0.0, 0.0103]
+    memory(_features(CUBES), _q(CLOSED))
+    memory(_features(CUBES), _q(CLOSED + 0.004))  # opening: let go
+    arm.xyz = arm.xyz + [0.0, 0.0, 0.08]  # and retreat
+    read = CUBES.copy()
+    read[0, 0] = placed + [0.015, 0.0, 0.0]  # a cube on a cube: read 15 mm off
+    for _ in range(LOST_FRAMES + 2):
+        np.testing.assert_allclose(_positions(memory(_features(read), _q(OPEN)))[0, 0], placed, atol=1e-9)
+    fell = read.copy()
+    fell[0, 0] = placed + [LOST_M, 0.0, -0.04]  # it fell off
+    for k in range(LOST_FRAMES):
+        out = _positions(memory(_features(fell), _q(OPEN)))[0, 0]
+        np.testing.assert_allclose(out, fell[0, 0] if k == LOST_FRAMES - 1 else placed, atol=1e-9)
+
+
+def test_anchor_grasp_without_the_cube_memory_is_a_config_error():
+    from meco_policy.errors import ConfigError
+    from meco_policy.pipeline.configuration_policy import PolicyConfig
+
+    with pytest.raises(ConfigError, match="anchor_grasp"):
+        PolicyConfig(anchor_grasp=True)
+
+
+def test_an_anchored_grasp_waits_for_the_fingers_to_stop():
+    arm = _TopDownArm(CUBES[0, 0] + [0.0, 0.0, 0.0103])
+    memory = CubeMemory(arm.pose, anchor_grasp=True)
+    memory(_features(CUBES), _q(OPEN))
+    for width in (0.066, 0.058, 0.050):  # still closing, through the gripping widths
+        memory(_features(CUBES), _q(width))
+    read = CUBES.copy()
+    read[0, 0] += [0.012, 0.0, 0.0]  # a grasped cube would sit on the tcp's axis instead, 12 mm from this reading
+    np.testing.assert_allclose(_positions(memory(_features(read), _q(0.042)))[0, 0], read[0, 0], atol=1e-6)
+    settled = _positions(memory(_features(read), _q(0.042)))[0, 0]  # stopped: now it is grasped
+    np.testing.assert_allclose(settled[:2], arm.xyz[:2], atol=1e-9)

@@ -97,13 +97,18 @@ def test_closed_loop_summary_keeps_a_row_per_run_and_per_evaluation_input(tmp_pa
     follow["config"]["follow_grasp"] = True
     follow["success_rate"]["mean"] = 60.0
     _write(first / "eval" / "MecoStackCubes-v0-memory-follow" / "results.json", follow)
+    anchor = json.loads(json.dumps(memory))
+    anchor["config"]["anchor_grasp"] = True
+    anchor["success_rate"]["mean"] = 50.0
+    _write(first / "eval" / "MecoStackCubes-v0-memory-anchor" / "results.json", anchor)
     labels = list(collect_eval_results([first, second])["MecoStackCubes-v0"])
     assert labels == ["fastwam (s0, train MecoStackCubes-v0)", "fastwam (s0, train MecoStackCubes-v0), cube memory",
+                      "fastwam (s0, train MecoStackCubes-v0), cube memory anchored by the grasp",
                       "fastwam (s0, train MecoStackCubes-v0), cube memory following the grasp",
                       "fastwam (s0, train MecoStackCubes-v0), exact cube poses",
                       "fastwam (s1, train MecoStackCubes-v0)"]
     rows = summary_table(collect_eval_results([first, second])).splitlines()[2:]
-    assert [r.split(" | ")[3] for r in rows] == ["70.0", "80.0", "60.0", "90.0", "30.0"]
+    assert [r.split(" | ")[3] for r in rows] == ["70.0", "80.0", "50.0", "60.0", "90.0", "30.0"]
 
 
 def test_recipe_table_names_the_lever_each_row_moved(tmp_path):
@@ -151,12 +156,12 @@ def test_recipe_settings_prefer_the_policys_effective_config():
     old = {"config": {"env": "E", "ensemble_decay": None, "n_action_steps": None}}
     assert eval_recipe(old) == {"n_action_steps": 8, "ensemble_decay": None, "object_source": "pixels",
                                 "noise_scale": 1.0, "num_inference_steps": 10, "cube_memory": False,
-                                "follow_grasp": False, "env": "E"}
+                                "follow_grasp": False, "anchor_grasp": False, "env": "E"}
     new = {**old, "policy_config": {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
                                     "noise_scale": 0.0, "num_inference_steps": 20, "cube_memory": True}}
     assert eval_recipe(new) == {"n_action_steps": 8, "ensemble_decay": 0.02, "object_source": "pixels",
                                 "noise_scale": 0.0, "num_inference_steps": 20, "cube_memory": True,
-                                "follow_grasp": False, "env": "E"}
+                                "follow_grasp": False, "anchor_grasp": False, "env": "E"}
 
 
 def test_demo_verdict_names_the_closest_command_when_short():

@@ -58,3 +58,17 @@ def test_set_changes_localiser_fields_and_refuses_unknown_ones(tmp_path):
         with pytest.raises(SystemExit) as stop:
             swap_localiser.main([str(run), "--set", bad, "--out", str(tmp_path / "bad")])
         assert stop.value.code == 2 and not (tmp_path / "bad").exists()
+
+
+def test_dataset_trains_the_localiser_on_another_dataset(tmp_path):
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=20)
+    cfg = small_train_config(dataset, tmp_path / "run", steps=2, model_overrides=json.dumps(LOCALISER_ON))
+    run = train(cfg, quiet=True).run_dir
+    more = write_synthetic_dataset(tmp_path / "more", episodes=5, length=20)
+    assert swap_localiser.main([str(run), "--dataset", str(more), "--out", str(tmp_path / "more-run")]) == 0
+    provenance = json.loads((tmp_path / "more-run" / "provenance.json").read_text())
+    assert provenance["localiser_dataset"] == str(more)
+    assert Path(provenance["localiser_from"]).is_relative_to(more)  # trained and cached beside the other dataset
+    with pytest.raises(SystemExit) as stop:  # no such folder: exit 2, nothing written
+        swap_localiser.main([str(run), "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "bad")])
+    assert stop.value.code == 2 and not (tmp_path / "bad").exists()
