@@ -110,11 +110,14 @@ def located_errors(net, ep: Path, camera: str, frame: str, fk=None, memory: dict
     `memory` is given (`fk`: the tcp pose of the recorded joints, fed frame by frame as the policy feeds it), and
     the (T, 3) classes."""
     calibration = {"world": (), "camera": ("extrinsics",), "image": ("extrinsics", "intrinsics")}[frame]
-    a = read_episode(ep, ("pixels", "environment_state", "agent_pos") + calibration, camera)
+    a = read_episode(ep, ("pixels", "environment_state", "agent_pos", "action") + calibration, camera)
     located = net.locate(a["pixels"], a.get("extrinsics"), a.get("intrinsics"))
     if memory is not None:
         mem = CubeMemory(lambda q: fk(q[:6]), **memory)
-        located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1]) for t in range(len(located))])
+        # As the policy feeds it: each frame with the gripper width commanded by the step before.
+        commands = [None] + [a["action"][t - 1:t, 6] for t in range(1, len(located))]
+        located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1], commands[t])
+                             for t in range(len(located))])
     return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
 
 

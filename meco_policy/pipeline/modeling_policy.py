@@ -108,6 +108,7 @@ class MecoPolicy:
         self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
         self.device = torch.device(config.device)
         self._queue: deque[np.ndarray] = deque(maxlen=config.n_action_steps)
+        self._last_action: np.ndarray | None = None
         self._chunks: deque[np.ndarray] = deque(maxlen=deployed.config.slots.horizon)  # temporal ensemble
         self._sample = TracedActionSampler(self.deployed) if config.traced else self.deployed.predict_actions
 
@@ -116,6 +117,7 @@ class MecoPolicy:
         """Forget queued actions and past chunks; call at every episode start."""
         self._queue.clear()
         self._chunks.clear()
+        self._last_action: np.ndarray | None = None
         if self._memory is not None:
             self._memory.reset()
 
@@ -143,6 +145,12 @@ class MecoPolicy:
             ShapeError: a malformed observation (see `check_observation`), or its batching differs from
                 the queued chunk's (call `reset()` when switching between single and vector envs).
         """
+        action = self._next_action(obs)
+        self._last_action = np.array(action, dtype=np.float32)  # the cube memory reads the gripper command
+        return action
+
+    def _next_action(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """`select_action` without the bookkeeping."""
         if self.config.ensemble_decay is not None:
             return self._ensembled_action(obs)
         if self._queue:
@@ -226,7 +234,11 @@ class MecoPolicy:
         if self.config.object_source == "pixels":
             located = (self.locate(frames, *self._calibration(obs, len(frames))) if self.reads_camera_pose
                        else self.locate(frames)).float().cpu()
-            return located if self._memory is None else self._memory(located, state)
+            if self._memory is None:
+                return located
+            last = self._last_action
+            commanded = None if last is None or last.size != len(state) * 7 else last.reshape(len(state), 7)[:, 6]
+            return self._memory(located, state, commanded)
         if "environment_state" not in obs:
             raise ShapeError("obs: object_source 'privileged' reads obs['environment_state'], which is missing")
         env_state = np.asarray(obs["environment_state"], dtype=np.float32)

@@ -6,8 +6,9 @@ moved (more than `JUMP_M` from its mean). A cube near the tcp is passed through 
 
 Optionally (`follow_grasp`) a grasped cube follows the tcp: in 30 stacking demonstrations a carried cube stays
 within 0.8 mm of one point of the tcp frame, and the localiser reads carried cubes worst (8.7 mm mean against
-2.8 mm on the table, `benchmarks/localiser_errors.py`). When the gripper closes with a cube's mean within
-`GRASP_RADIUS_M` of the tcp, that mean is fixed in the tcp frame until the gripper opens. It cuts the carried
+2.8 mm on the table, `benchmarks/localiser_errors.py`). A grasp is the fingers stopped short of the width the
+policy last commanded (`BLOCKED_M`: a cube is between them); when one starts with a cube's mean within
+`GRASP_RADIUS_M` of the tcp, that mean is fixed in the tcp frame until they are let go. It cuts the carried
 cube's error to 2.7 mm. In closed loop it cost 6 SR points over 100 seeds on the clean stack while the tcp's
 heading was read from its approach axis (which points down and has none); read from the finger axis, it gives the
 memory alone's SR on the randomized stack (README). Off by default.
@@ -43,11 +44,11 @@ LOST_FRAMES = 3
 """... this many frames in a row has fallen: the running mean restarts from the reading."""
 GRIPPING_WIDTH_M = (0.01, 0.07)
 """Gripper widths (m) at which it holds a cube: closed on 28-50 mm cubes, neither open (0.079) nor empty."""
+BLOCKED_M = 0.005
+"""Given the commanded gripper width, the fingers hold something while they are commanded this much narrower than
+they are (a cube stops them; an empty or half-open gripper reaches its command) ..."""
 SETTLED_M = 0.001
-"""With `anchor_grasp`, a grasp starts only once the width moved less than this since the last frame (the fingers
-stopped on the cube; a closing or half-open gripper passes through the gripping widths) ..."""
-HOLD_TOL_M = 0.003
-"""... and lasts while the width stays this close to the width it stopped at (opening lets go)."""
+"""... and a grasp starts once they have also stopped: the width moved less than this since the last frame."""
 
 _SCALE, _CENTER = np.asarray(WORKSPACE_SCALE_M), np.asarray(WORKSPACE_CENTER_M)
 
@@ -92,10 +93,15 @@ class CubeMemory:
         self._offset = self._grasp_heading = None  # (B, 3, 3) position in the tcp frame; (B, 3) tcp heading then
         self._anchored = self._misses = None  # (B, 3) left by the tcp and not yet lost; (B, 3) far readings in a row
         self._last_carried: np.ndarray | None = None  # (B, 3, 5) each cube's features when last grasped
-        self._width = self._grip_width = None  # (B,) last frame's gripper width; (B,) width the grasp stopped at
+        self._width: np.ndarray | None = None  # (B,) last frame's gripper width
 
-    def __call__(self, features: torch.Tensor, agent_pos: np.ndarray) -> torch.Tensor:
-        """(B, 15) localiser features of this frame and (B, 7) agent_pos -> (B, 15) remembered features."""
+    def __call__(self, features: torch.Tensor, agent_pos: np.ndarray,
+                 commanded_width: np.ndarray | None = None) -> torch.Tensor:
+        """(B, 15) localiser features of this frame, (B, 7) agent_pos and the (B,) gripper width last commanded
+        (None: unknown) -> (B, 15) remembered features.
+
+        With the command, a grasp is the fingers stopped short of it (`BLOCKED_M`); without it, a width in
+        `GRIPPING_WIDTH_M`, which also takes a half-open gripper, or a small cube's open one, for a grasp."""
         f = features.detach().cpu().numpy().astype(np.float64)
         agent_pos = np.asarray(agent_pos, dtype=np.float64)
         if f.ndim != 2 or f.shape[1] != CUBE_FEATURE_DIM or agent_pos.shape != (len(f), 7):
@@ -108,25 +114,28 @@ class CubeMemory:
             self._offset, self._grasp_heading = np.zeros((len(f), 3, 3)), np.zeros((len(f), 3))
             self._anchored, self._misses = np.zeros((len(f), 3), dtype=bool), np.zeros((len(f), 3))
             self._last_carried = cubes.copy()
-            self._width, self._grip_width = agent_pos[:, 6].copy(), np.full(len(f), np.nan)
+            self._width = agent_pos[:, 6].copy()
             return features
+        if commanded_width is not None:
+            commanded_width = np.asarray(commanded_width, dtype=np.float64).reshape(-1)
+            if commanded_width.shape != (len(f),):
+                raise ShapeError(f"cube memory: expected ({len(f)},) commanded widths, got {commanded_width.shape}")
         out = cubes.copy()
         for b in range(len(f)):
             pose = np.asarray(self.tcp_pose(agent_pos[b]), dtype=np.float64)
-            out[b] = self._step(b, cubes[b], pose, self._gripping(b, float(agent_pos[b, 6])))
+            command = None if commanded_width is None else float(commanded_width[b])
+            out[b] = self._step(b, cubes[b], pose, self._gripping(b, float(agent_pos[b, 6]), command))
         return torch.from_numpy(out.reshape(len(f), -1)).to(features.dtype)
 
-    def _gripping(self, b: int, width: float) -> bool:
-        """Whether the fingers of batch element `b` hold something at `width` this frame."""
-        closed = self.follow_grasp and GRIPPING_WIDTH_M[0] < width < GRIPPING_WIDTH_M[1]
-        if self.anchor_grasp:
-            if self._grasp[b].any():
-                closed = abs(width - self._grip_width[b]) < HOLD_TOL_M
-            else:
-                closed = closed and abs(width - self._width[b]) < SETTLED_M
-                self._grip_width[b] = width  # kept only if a cube is grasped this frame
-            self._width[b] = width
-        return closed
+    def _gripping(self, b: int, width: float, command: float | None) -> bool:
+        """Whether the fingers of batch element `b` hold something at `width` this frame, commanded to `command`."""
+        settled = abs(width - self._width[b]) < SETTLED_M
+        self._width[b] = width
+        if not self.follow_grasp:
+            return False
+        if command is None:
+            return GRIPPING_WIDTH_M[0] < width < GRIPPING_WIDTH_M[1]
+        return width - command > BLOCKED_M and (settled or bool(self._grasp[b].any()))
 
     def _step(self, b: int, cubes: np.ndarray, pose: np.ndarray, gripping: bool) -> np.ndarray:
         """(3, 5) features of batch element `b` this frame -> (3, 5) remembered ones."""

@@ -15,6 +15,7 @@ from meco_envs.expert import topdown_pose
 
 CUBES = np.array([[[0.25, -0.05, 0.022], [0.30, 0.05, 0.022], [0.35, 0.0, 0.022]]])
 OPEN, CLOSED = 0.079, 0.042
+WIDE, SHUT = np.array([0.079]), np.array([0.032])  # gripper commands: open, closed on a 44 mm cube
 
 
 def _features(positions_m: np.ndarray, yaw: float = 0.0) -> torch.Tensor:
@@ -164,41 +165,42 @@ def test_an_anchored_grasp_drops_the_lateral_error_read_at_the_grasp():
     memory = CubeMemory(arm.pose, anchor_grasp=True)
     read = CUBES.copy()
     read[0, 0] += [0.008, -0.005, 0.003]  # read 9 mm off sideways and 3 mm high
-    memory(_features(read), _q(OPEN))
-    memory(_features(read), _q(CLOSED))
-    memory(_features(read), _q(CLOSED))  # the fingers stopped: the grasp starts
+    memory(_features(read), _q(OPEN), WIDE)
+    memory(_features(read), _q(CLOSED), SHUT)
+    memory(_features(read), _q(CLOSED), SHUT)  # the fingers stopped short of the command: the grasp starts
     arm.xyz = tcp + [0.05, 0.02, 0.10]
-    out = _positions(memory(_features(read + 0.02), _q(CLOSED)))[0, 0]
+    out = _positions(memory(_features(read + 0.02), _q(CLOSED), SHUT))[0, 0]
     np.testing.assert_allclose(out[:2], arm.xyz[:2], atol=1e-9)  # on the tcp's axis: x, y of the tcp
     assert out[2] == pytest.approx(arm.xyz[2] - 0.0103 + 0.003, abs=1e-9)  # the depth as read at the grasp
     other = _TopDownArm(tcp)
     follow = CubeMemory(other.pose, follow_grasp=True)  # the reading's offset: its lateral error rides along
-    follow(_features(read), _q(OPEN))
-    follow(_features(read), _q(CLOSED))
+    follow(_features(read), _q(OPEN), WIDE)
+    follow(_features(read), _q(CLOSED), SHUT)
+    follow(_features(read), _q(CLOSED), SHUT)
     other.xyz = arm.xyz
-    assert np.linalg.norm(_positions(follow(_features(read), _q(CLOSED)))[0, 0, :2] - arm.xyz[:2]) > 0.009
+    assert np.linalg.norm(_positions(follow(_features(read), _q(CLOSED), SHUT))[0, 0, :2] - arm.xyz[:2]) > 0.009
 
 
 def test_a_released_cube_stays_where_the_tcp_left_it_until_read_far_away():
     tcp = CUBES[0, 0] + [0.0, 0.0, 0.0103]
     arm = _TopDownArm(tcp)
     memory = CubeMemory(arm.pose, anchor_grasp=True)
-    memory(_features(CUBES), _q(OPEN))
-    memory(_features(CUBES), _q(CLOSED))
-    memory(_features(CUBES), _q(CLOSED))
+    memory(_features(CUBES), _q(OPEN), WIDE)
+    memory(_features(CUBES), _q(CLOSED), SHUT)
+    memory(_features(CUBES), _q(CLOSED), SHUT)
     arm.xyz = CUBES[0, 2] + [0.0, 0.0, 0.05 + 0.0103]  # put on cube 2
     placed = arm.xyz - [0.0, 0.0, 0.0103]
-    memory(_features(CUBES), _q(CLOSED))
-    memory(_features(CUBES), _q(CLOSED + 0.004))  # opening: let go
+    memory(_features(CUBES), _q(CLOSED), SHUT)
+    memory(_features(CUBES), _q(CLOSED), WIDE)  # commanded open: let go
     arm.xyz = arm.xyz + [0.0, 0.0, 0.08]  # and retreat
     read = CUBES.copy()
     read[0, 0] = placed + [0.015, 0.0, 0.0]  # a cube on a cube: read 15 mm off
     for _ in range(LOST_FRAMES + 2):
-        np.testing.assert_allclose(_positions(memory(_features(read), _q(OPEN)))[0, 0], placed, atol=1e-9)
+        np.testing.assert_allclose(_positions(memory(_features(read), _q(OPEN), WIDE))[0, 0], placed, atol=1e-9)
     fell = read.copy()
     fell[0, 0] = placed + [LOST_M, 0.0, -0.04]  # it fell off
     for k in range(LOST_FRAMES):
-        out = _positions(memory(_features(fell), _q(OPEN)))[0, 0]
+        out = _positions(memory(_features(fell), _q(OPEN), WIDE))[0, 0]
         np.testing.assert_allclose(out, fell[0, 0] if k == LOST_FRAMES - 1 else placed, atol=1e-9)
 
 
@@ -210,14 +212,28 @@ def test_anchor_grasp_without_the_cube_memory_is_a_config_error():
         PolicyConfig(anchor_grasp=True)
 
 
-def test_an_anchored_grasp_waits_for_the_fingers_to_stop():
+def test_a_grasp_needs_the_fingers_stopped_short_of_their_command():
+    arm = _TopDownArm(CUBES[0, 0] + [0.0, 0.0, 0.0103])
+    memory = CubeMemory(arm.pose, anchor_grasp=True)
+    memory(_features(CUBES), _q(OPEN), WIDE)
+    read = CUBES.copy()
+    read[0, 0] += [0.012, 0.0, 0.0]  # a grasped cube would sit on the tcp's axis instead, 12 mm from this reading
+    for width in (0.066, 0.058, 0.050, 0.042):  # still closing: not stopped
+        np.testing.assert_allclose(_positions(memory(_features(read), _q(width), SHUT))[0, 0], read[0, 0], atol=1e-6)
+    half_open = CubeMemory(arm.pose, anchor_grasp=True)  # at its command (a small cube's open width): no grasp
+    for _ in range(3):
+        out = half_open(_features(read), _q(0.065), np.array([0.065]))
+    np.testing.assert_allclose(_positions(out)[0, 0], read[0, 0], atol=1e-6)
+    settled = _positions(memory(_features(read), _q(0.042), SHUT))[0, 0]  # stopped short: now it is grasped
+    np.testing.assert_allclose(settled[:2], arm.xyz[:2], atol=1e-9)
+    with pytest.raises(ShapeError):
+        memory(_features(read), _q(0.042), np.array([0.03, 0.03]))
+
+
+def test_without_the_command_a_width_in_the_gripping_range_is_a_grasp():
     arm = _TopDownArm(CUBES[0, 0] + [0.0, 0.0, 0.0103])
     memory = CubeMemory(arm.pose, anchor_grasp=True)
     memory(_features(CUBES), _q(OPEN))
-    for width in (0.066, 0.058, 0.050):  # still closing, through the gripping widths
-        memory(_features(CUBES), _q(width))
-    read = CUBES.copy()
-    read[0, 0] += [0.012, 0.0, 0.0]  # a grasped cube would sit on the tcp's axis instead, 12 mm from this reading
-    np.testing.assert_allclose(_positions(memory(_features(read), _q(0.042)))[0, 0], read[0, 0], atol=1e-6)
-    settled = _positions(memory(_features(read), _q(0.042)))[0, 0]  # stopped: now it is grasped
-    np.testing.assert_allclose(settled[:2], arm.xyz[:2], atol=1e-9)
+    memory(_features(CUBES), _q(CLOSED))
+    arm.xyz = arm.xyz + [0.0, 0.0, 0.1]
+    np.testing.assert_allclose(_positions(memory(_features(CUBES), _q(CLOSED)))[0, 0, :2], arm.xyz[:2], atol=1e-9)
