@@ -55,12 +55,11 @@ class PolicyConfig:
             100 seeds it gave 82 % SR against 81 % without (f3, README).
         follow_grasp: with `cube_memory`, also fix a grasped cube in the tcp frame until the gripper opens
             (`CubeMemory(follow_grasp=True)`), so a carried cube is placed by the joints, not the image. Off: on
-            the randomized stack 35 % SR over 100 layouts against the memory alone's 36 (r4, README; 26 % on the
-            first 50 before the tcp heading was read from the finger axis).
+            the randomized stack it gave 24-36 % SR over the grasp rules tried, the memory alone 36 (r4, README).
         anchor_grasp: with `cube_memory`, fix a grasped cube on the tcp's approach axis (only its depth along
             it as read at the grasp) and keep a released cube where the tcp left it until it is read far away
             (`CubeMemory(anchor_grasp=True)`): the joints place the carried cube and the one it was put on. Off:
-            34 % SR over 100 layouts of the randomized stack against the memory alone's 36 (r4, README).
+            32-36 % SR on the randomized stack over the grasp rules tried, the memory alone 36 (r4, README).
     """
 
     n_action_steps: int = 8

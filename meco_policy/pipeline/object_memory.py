@@ -13,9 +13,11 @@ cube's error to 2.7 mm. In closed loop it cost 6 SR points over 100 seeds on the
 heading was read from its approach axis (which points down and has none); read from the finger axis, it gives the
 memory alone's SR on the randomized stack (README). Off by default.
 
-`anchor_grasp` follows the grasp with the joints alone: the fingers centre a cube on the tcp's approach axis
-(the demonstrations hold it within 0.4 mm of that axis), so only the reading's depth along the axis is kept at
-the grasp, and the image's lateral error is not frozen into the carried pose. A cube let go stays where the tcp
+`anchor_grasp` follows the grasp with the joints alone. It puts the grasped cube on the tcp's approach axis,
+where the demonstrations hold it (within 0.4 mm: the fingers centre it along their closing axis and the grasp
+aims at its centre), and keeps only the reading's depth along that axis, so the image's lateral error is not
+frozen into the carried pose. A policy's grasp can sit off that axis along the fingers' width by its own aiming
+error, which this does not see. A cube let go stays where the tcp
 left it (its support's reading no longer matters) until it is grasped again or `LOST_FRAMES` readings in a row
 put it more than `LOST_M` away: it fell.
 """
