@@ -186,15 +186,16 @@ class CubeMemory:
         carried[:3] = (pose[:3, :3] @ self._offset[b, i] + pose[:3, 3] - _CENTER) / _SCALE
         return _turn_yaw(carried, _heading(pose) - self._grasp_heading[b, i])
 
-    def _grasped(self, mean_pos: np.ndarray, tcp: np.ndarray, rot: np.ndarray) -> tuple[int | None, np.ndarray]:
-        """The cube the closing gripper takes (or None) and its position in the tcp frame."""
+    def _grasped(self, mean_pos: np.ndarray, tcp: np.ndarray, rot: np.ndarray
+                 ) -> tuple[int, np.ndarray] | tuple[None, None]:
+        """The cube the closing gripper takes and its position in the tcp frame, or (None, None)."""
         offsets = (mean_pos - tcp) @ rot  # rows: rot.T @ (p - tcp)
         if self.anchor_grasp:
             lateral = np.linalg.norm(offsets[:, 1:], axis=-1)  # the tcp's x axis is the approach axis
             nearest = int(np.argmin(lateral))
             if lateral[nearest] < GRASP_RADIUS_M and abs(offsets[nearest, 0]) < 2 * GRASP_RADIUS_M:
                 return nearest, np.array([offsets[nearest, 0], 0.0, 0.0])
-            return None, offsets[0]
+            return None, None
         dist = np.linalg.norm(offsets, axis=-1)
         nearest = int(np.argmin(dist))
-        return (nearest if dist[nearest] < GRASP_RADIUS_M else None), offsets[nearest]
+        return (nearest, offsets[nearest]) if dist[nearest] < GRASP_RADIUS_M else (None, None)
