@@ -446,6 +446,13 @@ class LocaliserConfig:
         augment: Photometric jitter of its training frames (`localiser_training.photometric_jitter`: brightness,
             contrast, channel gains, pixel noise); the targets do not move. Off: on the randomized stack it left
             the held-out error where it was (14.1 mm mean against 14.0 without, README).
+        peak_window: Soft-argmax each keypoint map over the (2w + 1) x (2w + 1) cells around its peak instead of
+            the whole map, so two bright spots give one of them rather than a point between them; 0 uses the
+            whole map. Training uses the whole map for its first `PEAK_WINDOW_WARMUP` of the budget, so a peak
+            on the wrong object can still move.
+        cube_keypoints: ``image`` frame only: keypoints 0, 1 and 2 are the three cubes' centres. Their
+            soft-argmax positions are added to the head's pixel outputs, so the head learns a correction, not the
+            position.
     """
 
     enabled: bool = True
@@ -459,6 +466,8 @@ class LocaliserConfig:
     train_beside_wam: bool = True
     frame: str = "world"
     augment: bool = False
+    peak_window: int = 0
+    cube_keypoints: bool = False
 
     def __post_init__(self) -> None:
         _check(self.frame in LOCALISER_FRAMES, f"localiser.frame: expected one of {LOCALISER_FRAMES}, got {self.frame!r}")
@@ -469,6 +478,9 @@ class LocaliserConfig:
             _check(math.isfinite(value) and value > 0, f"localiser.{name}: expected finite > 0, got {value}")
         _check(math.isfinite(self.position_noise_m) and self.position_noise_m >= 0,
                f"localiser.position_noise_m: expected finite >= 0, got {self.position_noise_m}")
+        _check(self.peak_window >= 0, f"localiser.peak_window: expected >= 0, got {self.peak_window}")
+        _check(not self.cube_keypoints or self.keypoints >= 3,
+               f"localiser.cube_keypoints: needs keypoints >= 3 (one per cube), got {self.keypoints}")
 
 
 @dataclass

@@ -3,7 +3,9 @@
 Conv features at a quarter of the resolution, a spatial soft-argmax per keypoint map (its expected image
 position, with a peak strength saying how present it is), then an MLP to 3 x (x, y, z, sin 4yaw, cos 4yaw).
 The soft-argmax keeps sub-cell position, which pooling and patch tokens lose. Pixel-coordinate channels are
-appended to the input so the convs know where they are. A ``camera``-frame localiser (`LocaliserConfig.frame`)
+appended to the input so the convs know where they are. Optionally the soft-argmax looks only near each
+map's peak (`LocaliserConfig.peak_window`), and in the image frame keypoints 0-2 give the cubes' pixels directly
+(`LocaliserConfig.cube_keypoints`). A ``camera``-frame localiser (`LocaliserConfig.frame`)
 keeps its reference camera pose as a buffer and maps its output to the base frame with each frame's extrinsics
 (`camera_frame`); an ``image``-frame one reads pixels and heights and lifts them with each frame's intrinsics and
 extrinsics (`image_frame`).
@@ -23,7 +25,7 @@ from meco_policy.errors import ConfigError, ShapeError
 from meco_policy.model.camera_frame import reference_to_base
 from meco_policy.model.configuration_meco import LocaliserConfig
 from meco_policy.model.image_frame import image_to_base
-from meco_policy.model.state_targets import CUBE_FEATURE_DIM
+from meco_policy.model.state_targets import CUBE_FEATURE_DIM, FEATURES_PER_CUBE
 
 WEIGHTS_FILE = "localiser.safetensors"
 
@@ -38,7 +40,11 @@ class CubeLocaliser(nn.Module):
         if cfg.frame not in ("world", "camera", "image"):
             raise ConfigError(f"localiser.frame: a localiser is built in the world, camera or image frame, got {cfg.frame!r} "
                               "(training resolves 'auto' from its dataset)")
+        if cfg.cube_keypoints and cfg.frame != "image":
+            raise ConfigError(f"localiser.cube_keypoints: keypoints are cube pixels in the image frame only, got frame {cfg.frame!r}")
         self.frame = cfg.frame
+        self.peak_window, self.cube_keypoints = cfg.peak_window, cfg.cube_keypoints
+        self.peak_window_on = True  # training turns it off for its warm-up
         if cfg.frame == "camera":  # set by training; saved and loaded with the weights
             self.register_buffer("reference_extrinsics", torch.eye(4, dtype=torch.float64))
         c, k = cfg.channels, cfg.keypoints
@@ -59,12 +65,20 @@ class CubeLocaliser(nn.Module):
         xs = torch.linspace(-1, 1, w, device=images.device).view(1, 1, 1, w).expand(b, 1, h, w)
         maps = self.conv(torch.cat([images, xs, ys], dim=1))  # (B, K, h', w')
         k, gh, gw = maps.shape[1:]
-        attn = torch.softmax(maps.flatten(2), dim=-1).view(b, k, gh, gw)
+        logits = maps.flatten(2)
+        if self.peak_window and self.peak_window_on:
+            logits = around_peak(logits, gh, gw, self.peak_window)
+        attn = torch.softmax(logits, dim=-1).view(b, k, gh, gw)
         gy = torch.linspace(-1, 1, gh, device=images.device).view(1, 1, gh, 1)
         gx = torch.linspace(-1, 1, gw, device=images.device).view(1, 1, 1, gw)
         kx, ky = (attn * gx).sum((2, 3)), (attn * gy).sum((2, 3))
         peak = maps.flatten(2).max(-1).values
-        return self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
+        out = self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
+        if not self.cube_keypoints:
+            return out
+        pixels = torch.stack([kx[:, :3], ky[:, :3]], dim=-1)  # (B, 3, 2): cube i's (u, v) is keypoint i's
+        rest = torch.zeros(b, 3, FEATURES_PER_CUBE - 2, dtype=out.dtype, device=out.device)
+        return out + torch.cat([pixels, rest], dim=-1).reshape(b, CUBE_FEATURE_DIM)
 
     @torch.no_grad()
     def locate(self, frames: np.ndarray, extrinsics: np.ndarray | None = None,
@@ -92,6 +106,16 @@ class CubeLocaliser(nn.Module):
             return reference_to_base(features, ext, self.reference_extrinsics)
         lifted = image_to_base(features, _batched(intrinsics, (3, 3), len(frames)), ext, frames.shape[1:3])
         return lifted.to(features.dtype)
+
+
+def around_peak(logits: torch.Tensor, height: int, width: int, radius: int) -> torch.Tensor:
+    """(B, K, height * width) map logits -> the same with every cell farther than `radius` cells (in either
+    axis) from its map's largest one set to -inf."""
+    peak = logits.argmax(dim=-1, keepdim=True)  # (B, K, 1)
+    rows = torch.arange(height, device=logits.device).repeat_interleave(width)
+    cols = torch.arange(width, device=logits.device).repeat(height)
+    near = ((rows - peak // width).abs() <= radius) & ((cols - peak % width).abs() <= radius)
+    return logits.masked_fill(~near, float("-inf"))
 
 
 def _batched(matrix: np.ndarray, shape: tuple[int, int], batch: int) -> torch.Tensor:

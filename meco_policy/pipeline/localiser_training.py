@@ -27,6 +27,8 @@ from meco_policy.pipeline.windows import split_episodes
 LOG_FILE = "localiser_log.json"
 HELD_OUT_FRACTION = 0.1
 EVAL_EVERY = 500
+PEAK_WINDOW_WARMUP = 1 / 3
+"""Fraction of the budget a `LocaliserConfig.peak_window` localiser trains with whole-map soft-argmax first."""
 
 
 class LocaliserFrames(NamedTuple):
@@ -158,6 +160,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
     while (elapsed := time.perf_counter() - t0) < budget_s:
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
+        net.peak_window_on = elapsed >= PEAK_WINDOW_WARMUP * budget_s
         idx = rng.integers(0, len(images), cfg.batch_size)
         loss = (readout(net, train, idx, jitter) - torch.from_numpy(targets[idx])).abs().mean()
         opt.zero_grad(set_to_none=True)
@@ -169,6 +172,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
             curve.append({"step": step, "s": elapsed, "held_out_mm": evaluate_localiser(net, held)["mean"]})
             bar.set_postfix(loss=f"{loss.item():.4f}", held_mm=f"{curve[-1]['held_out_mm']:.1f}")
     bar.close()
+    net.peak_window_on = True
     final = evaluate_localiser(net, held) if len(held.images) else {}
     return net.eval(), {"steps": step, "train_s": time.perf_counter() - t0, "frames": len(images),
                         "curve": curve, "held_out_mm": final}

@@ -287,7 +287,7 @@ def resolve_localiser_frame(model_cfg: MecoConfig, dataset_dir: Path, camera: st
     return dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
 
 
-LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False}
+LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False, "peak_window": 0, "cube_keypoints": False}
 """Localiser config fields added after cached localisers were first named, with their defaults."""
 
 

@@ -113,6 +113,10 @@ def test_image_frame_training_compares_lifted_readings_with_base_frame_targets(t
     cfg = LocaliserConfig(channels=8, keypoints=4, frame="image", train_minutes=0.01, batch_size=8)
     net, log = train_localiser(frames, frames, cfg, seed=0, quiet=True)
     assert log["steps"] > 0 and np.isfinite(log["held_out_mm"]["mean"])
+    windowed = LocaliserConfig(channels=8, keypoints=4, frame="image", train_minutes=0.01, batch_size=8,
+                               peak_window=2, cube_keypoints=True)
+    net, log = train_localiser(frames, frames, windowed, seed=0, quiet=True)
+    assert log["steps"] > 0 and np.isfinite(log["held_out_mm"]["mean"]) and net.peak_window_on  # on after warm-up
     with pytest.raises(ConfigError, match="reference"):
         load_localiser_frames(paths, "front", 2, np.eye(4), frame="image")
 

@@ -307,3 +307,57 @@ def test_augment_names_its_own_localiser_folder_and_the_default_keeps_the_old_na
     # the folder name a default localiser had before the `augment` field existed (commit 3298584)
     assert localiser_dir(tmp_path, base, 0).name == "localiser-f15478c5f248"
     assert localiser_dir(tmp_path, augmented, 0) != localiser_dir(tmp_path, base, 0)
+
+
+def test_peak_window_reads_the_strongest_spot_not_the_middle_of_two():
+    from meco_policy.model.localiser import around_peak
+
+    logits = torch.full((1, 1, 16 * 16), -5.0)
+    logits[0, 0, 2 * 16 + 2] = 6.0  # the stronger spot, at row 2, col 2
+    logits[0, 0, 12 * 16 + 12] = 5.5
+    cols = torch.linspace(-1, 1, 16).repeat(16)
+    whole = (torch.softmax(logits, -1) * cols).sum(-1)
+    near = (torch.softmax(around_peak(logits, 16, 16, 2), -1) * cols).sum(-1)
+    assert abs(float(near) - float(cols[2])) < 1e-3 and float(whole) > float(cols[2]) + 0.3
+    far = logits.clone()
+    far[0, 0, 15 * 16 + 15] = 5.9  # a change outside the window moves the whole-map reading only
+    assert float((torch.softmax(around_peak(far, 16, 16, 2), -1) * cols).sum(-1)) == pytest.approx(float(near))
+    assert float((torch.softmax(far, -1) * cols).sum(-1)) != pytest.approx(float(whole))
+
+
+def test_cube_keypoints_put_keypoint_i_on_cube_i_pixel():
+    net = CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, frame="image", cube_keypoints=True, peak_window=3))
+    with torch.no_grad():
+        net.head[-1].weight.zero_()
+        net.head[-1].bias.zero_()
+    images = torch.rand(2, 3, 96, 96)
+    out = net(images).view(2, 3, 5)
+    b = images.shape[0]
+    ys = torch.linspace(-1, 1, 96).view(1, 1, 96, 1).expand(b, 1, 96, 96)
+    xs = torch.linspace(-1, 1, 96).view(1, 1, 1, 96).expand(b, 1, 96, 96)
+    from meco_policy.model.localiser import around_peak
+    maps = net.conv(torch.cat([images, xs, ys], 1))
+    attn = torch.softmax(around_peak(maps.flatten(2), 24, 24, 3), -1).view(b, 4, 24, 24)
+    kx = (attn * torch.linspace(-1, 1, 24).view(1, 1, 1, 24)).sum((2, 3))
+    ky = (attn * torch.linspace(-1, 1, 24).view(1, 1, 24, 1)).sum((2, 3))
+    torch.testing.assert_close(out[..., 0], kx[:, :3])
+    torch.testing.assert_close(out[..., 1], ky[:, :3])
+    assert (out[..., 2:] == 0).all()
+
+
+def test_cube_keypoints_need_the_image_frame_and_three_keypoints():
+    with pytest.raises(ConfigError, match="image frame"):
+        CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, frame="world", cube_keypoints=True))
+    with pytest.raises(ConfigError, match="keypoints >= 3"):
+        LocaliserConfig(keypoints=2, cube_keypoints=True)
+    with pytest.raises(ConfigError, match="peak_window"):
+        LocaliserConfig(peak_window=-1)
+
+
+def test_peak_window_names_its_own_localiser_folder(tmp_path):
+    from meco_policy.pipeline.run_assets import localiser_dir
+
+    base = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True})
+    windowed = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, "localiser.peak_window": 2})
+    assert localiser_dir(tmp_path, base, 0).name == "localiser-f15478c5f248"
+    assert localiser_dir(tmp_path, windowed, 0) != localiser_dir(tmp_path, base, 0)
