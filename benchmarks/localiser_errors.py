@@ -18,12 +18,14 @@ height error (mm), and the position error its pixels would give lifted at the tr
 height would leave).
 
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
-       [--seed 0] [--camera front] [--frame FRAME] [--out benchmarks/results/localiser_errors/NAME.json]
+       [--seed 0] [--camera front] [--frame FRAME] [--peak-window W]
+       [--out benchmarks/results/localiser_errors/NAME.json]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -36,9 +38,8 @@ import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
-from meco_policy.model.configuration_meco import LocaliserConfig  # noqa: E402
 from meco_policy.model.image_frame import image_to_base  # noqa: E402
-from meco_policy.model.localiser import WEIGHTS_FILE, frames_to_input, load_localiser, stored_frame  # noqa: E402
+from meco_policy.model.localiser import WEIGHTS_FILE, frames_to_input, load_localiser, stored_config  # noqa: E402
 from meco_policy.model.state_targets import CUBE_FIELDS, FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets  # noqa: E402,E501
 from meco_policy.pipeline.localiser_training import position_error_vectors_mm, split_paths  # noqa: E402
 from meco_policy.pipeline.object_memory import CubeMemory  # noqa: E402
@@ -157,6 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frame", choices=("world", "camera", "image"), default=None,
                         help="the localiser's frame (default: from its file; needed for image-frame files written "
                              "before the frame was stored)")
+    parser.add_argument("--peak-window", type=int, default=None,
+                        help="read with this `LocaliserConfig.peak_window` instead of the file's (0: whole map)")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
     path = Path(args.localiser)
@@ -167,13 +170,21 @@ def main(argv: list[str] | None = None) -> int:
     if not episodes:
         parser.error(f"--dataset: no episodes in {args.dataset}")
     try:
-        frame = args.frame or stored_frame(path)
+        config = stored_config(path)
     except Exception as exc:  # safetensors raises its own error type for a file that is not one
         parser.error(f"--localiser: {path} is not a safetensors file ({exc})")
-    net = load_localiser(path, LocaliserConfig(frame=frame))
+    changes = {"frame": args.frame} if args.frame else {}
+    if args.peak_window is not None:
+        if args.peak_window < 0:
+            parser.error(f"--peak-window: expected >= 0, got {args.peak_window}")
+        changes["peak_window"] = args.peak_window
+    config = dataclasses.replace(config, **changes)
+    frame = config.frame
+    net = load_localiser(path, config)
     _, held = split_paths(episodes, args.seed)
-    doc = {"localiser": str(path), "frame": frame, "dataset": args.dataset, "held_out_episodes": len(held)}
-    print(f"{path} ({frame} frame) on {len(held)} held-out episodes of {args.dataset}, every step")
+    doc = {"localiser": str(path), "frame": frame, "peak_window": config.peak_window,
+           "cube_keypoints": config.cube_keypoints, "dataset": args.dataset, "held_out_episodes": len(held)}
+    print(f"{path} ({frame} frame, peak window {config.peak_window}) on {len(held)} held-out episodes of {args.dataset}, every step")
     print("| reading | class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|---|")
     with torch.no_grad():
         fk = ArmKinematics().fk_tcp

@@ -133,11 +133,13 @@ def frames_to_input(frames: np.ndarray) -> torch.Tensor:
 
 
 def save_localiser(net: CubeLocaliser, path: Path) -> None:
-    """Write the weights to `path` (safetensors, its frame in the metadata), through a temporary file."""
+    """Write the weights to `path` (safetensors, its frame and readout options in the metadata), through a
+    temporary file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp), metadata={"frame": net.frame})
+    meta = {"frame": net.frame, "peak_window": str(net.peak_window), "cube_keypoints": str(net.cube_keypoints).lower()}
+    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp), metadata=meta)
     tmp.replace(path)
 
 
@@ -147,6 +149,17 @@ def stored_frame(path: Path) -> str:
     with safe_open(str(path), "pt") as f:
         meta = f.metadata() or {}
         return meta.get("frame") or ("camera" if "reference_extrinsics" in f.keys() else "world")
+
+
+def stored_config(path: Path) -> LocaliserConfig:
+    """The localiser config that rebuilds the weights at `path`: widths from their shapes, frame and readout
+    options from their metadata (`stored_frame`; files from before the options were stored read at defaults)."""
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+        channels, keypoints = f.get_slice("conv.2.weight").get_shape()[0], f.get_slice("conv.6.weight").get_shape()[0]
+    return LocaliserConfig(channels=channels, keypoints=keypoints, frame=stored_frame(path),
+                           peak_window=int(meta.get("peak_window", 0)),
+                           cube_keypoints=meta.get("cube_keypoints", "false") == "true")
 
 
 def load_localiser(path: Path, config: LocaliserConfig) -> CubeLocaliser:

@@ -105,3 +105,19 @@ def test_the_stored_frame_is_read_from_the_weights_metadata_or_their_keys(tmp_pa
     old = CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, frame="camera")).state_dict()
     save_file({k: v.contiguous() for k, v in old.items()}, str(tmp_path / "legacy.st"))  # no metadata
     assert stored_frame(tmp_path / "legacy.st") == "camera"
+
+
+def test_the_stored_config_rebuilds_widths_and_readout_options(tmp_path):
+    from safetensors.torch import save_file
+
+    from meco_policy.model.configuration_meco import LocaliserConfig
+    from meco_policy.model.localiser import CubeLocaliser, save_localiser, stored_config
+
+    cfg = LocaliserConfig(channels=8, keypoints=4, frame="image", peak_window=2, cube_keypoints=True)
+    save_localiser(CubeLocaliser(cfg), tmp_path / "new.st")
+    got = stored_config(tmp_path / "new.st")
+    assert (got.channels, got.keypoints, got.frame, got.peak_window, got.cube_keypoints) == (8, 4, "image", 2, True)
+    old = CubeLocaliser(LocaliserConfig(channels=8, keypoints=6)).state_dict()
+    save_file({k: v.contiguous() for k, v in old.items()}, str(tmp_path / "legacy.st"))  # no metadata
+    got = stored_config(tmp_path / "legacy.st")
+    assert (got.channels, got.keypoints, got.frame, got.peak_window, got.cube_keypoints) == (8, 6, "world", 0, False)
