@@ -30,8 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from meco_envs.expert import EXPERT_VERSION  # noqa: E402
 from meco_policy.pipeline.confidence import mean_ci95  # noqa: E402
-from meco_policy.pipeline.configuration_policy import default_values  # noqa: E402
-from meco_policy.pipeline.report_tables import recipe_changes, run_expert_version, todays_frame  # noqa: E402
+from meco_policy.pipeline.configuration_policy import EPISODES, default_episodes, default_values  # noqa: E402
+from meco_policy.pipeline.report_tables import (  # noqa: E402
+    recipe_changes, run_dataset_episodes, run_expert_version, todays_frame,
+)
 from meco_policy.report import replace_block  # noqa: E402
 
 MARKS = ("<!-- meco-targets:start -->", "<!-- meco-targets:end -->")
@@ -44,11 +46,15 @@ def recipe_label(row: dict) -> str:
     "not recorded" for a row stored before rows kept their run's config."""
     if "train" not in row:
         return "not recorded"
-    today = default_values() | {"expert_version": EXPERT_VERSION, "env": row["env"]}
+    today = default_values(row["env"]) | {"expert_version": EXPERT_VERSION, "env": row["env"]}
     overrides = json.loads(today["model_overrides"]) | {"localiser.frame": todays_frame(row["env"])}
     today["model_overrides"] = json.dumps(overrides)  # today's auto, resolved as a run records it
     change = recipe_changes(today, {"expert_version": 1} | row["train"], ignore=_NOT_A_RECIPE)
-    return "defaults" if change == "baseline" else change
+    changes = [] if change == "baseline" else [change]
+    trained_on = row.get("dataset_episodes", EPISODES)  # rows recorded before the key all trained on 1000
+    if trained_on != default_episodes(row["env"]):
+        changes.insert(0, f"episodes={trained_on}")
+    return ", ".join(changes) or "defaults"
 
 
 def run_one(env: str, variant: str, seed: int, out: Path, extra: list[str]) -> dict:
@@ -72,6 +78,7 @@ def run_row(env: str, variant: str, seed: int, run_dir: Path, wall_min: float, e
     cfg_path = run_dir / "train_config.json"
     if cfg_path.is_file():  # the recipe it ran, so a later change of the defaults does not relabel it
         row["train"] = json.loads(cfg_path.read_text()) | {"expert_version": run_expert_version(run_dir)}
+        row["dataset_episodes"] = run_dataset_episodes(run_dir)  # what it trained on, not what it would collect
     if res_path.is_file():
         res = json.loads(res_path.read_text())
         row.update(success_rate=res["success_rate"]["mean"], progress_rate=res["progress_rate"]["mean"],

@@ -106,14 +106,16 @@ class TrainConfig:
     """Everything `python -m meco_policy.train` needs. With no arguments it is the embedded default.
 
     The defaults are the issue's 60-minute budget on 2 CPU cores: 1000 demonstrations (about 2 min to
-    collect), the frame cache (about 2 min with the pixels tokenizer of `CPU_RECIPE`), then 45 min of
-    optimisation with the localiser training beside the WAM for its first 30, then the 50-episode evaluation
-    (about 4 min on 2 workers).
+    collect; 2000 on the randomized ids, about 7), the frame cache (about 2 min with the pixels tokenizer of
+    `CPU_RECIPE`; 3 for 2000), then 45 min of optimisation with the localiser training beside the WAM for its
+    first 30, then the 50-episode evaluation (about 4 min on 2 workers).
 
     Attributes:
         env: env id; demonstrations are collected from it when the dataset is missing.
         dataset: dataset folder; default `data/<env id>`, or `data/<env id>-place<mm>mm` with placement noise.
-        episodes: demonstrations to collect when the dataset is missing.
+        episodes: demonstrations to collect when the dataset is missing; None: `default_episodes(env)`, 1000, or
+            2000 on the randomized ids, whose localiser needs the layouts (README, run r8: 28 -> 50 % SR on the
+            randomized stack against 1000, 56.5 min to the final checkpoint).
         place_noise_m: std (m) of the expert's placement offset when the demonstrations are collected
             (recovery data, `meco_envs.expert`); used only when the dataset is missing.
         preset: model preset (tiny / base / paper).
@@ -163,7 +165,7 @@ class TrainConfig:
 
     env: str = "MecoStackCubes-v0"
     dataset: str | None = None
-    episodes: int = 1000
+    episodes: int | None = None
     place_noise_m: float = 0.0
     preset: str = "tiny"
     variant: str = "meco"
@@ -191,6 +193,8 @@ class TrainConfig:
     eval_episodes: int = 50
 
     def __post_init__(self) -> None:
+        if self.episodes is None:
+            self.episodes = default_episodes(self.env)
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes",
                      "tokenizer_batch_size"):
             _require(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
@@ -233,9 +237,20 @@ class TrainConfig:
 _BEFORE_THE_FIELD: dict[str, Any] = {"action_windows": 0}
 
 
-def default_values() -> dict[str, Any]:
-    """Today's default of every `TrainConfig` field."""
-    return {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+EPISODES = 1000
+RANDOMIZED_EPISODES = 2000
+
+
+def default_episodes(env: str) -> int:
+    """Demonstrations a run of `env` collects by default: `RANDOMIZED_EPISODES` on a randomized id, whose
+    localiser learns from the layouts' variety, else `EPISODES`."""
+    return RANDOMIZED_EPISODES if "Randomized" in env else EPISODES
+
+
+def default_values(env: str | None = None) -> dict[str, Any]:
+    """Today's default of every `TrainConfig` field, for a run of `env` (None: the default env)."""
+    values = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    return values | {"episodes": default_episodes(env or values["env"])}
 
 
 def absent_field_values() -> dict[str, Any]:

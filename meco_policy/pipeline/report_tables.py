@@ -15,7 +15,9 @@ from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
-from meco_policy.pipeline.configuration_policy import DATASET_FILE, AblateConfig, PolicyConfig, absent_field_values
+from meco_policy.pipeline.configuration_policy import (
+    DATASET_FILE, EPISODES, AblateConfig, PolicyConfig, absent_field_values,
+)
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
@@ -305,9 +307,18 @@ def run_expert_version(run_dir: Path) -> int | None:
     return json.loads(record.read_text()).get("expert_version") if record.is_file() else 1
 
 
+def run_dataset_episodes(run_dir: Path) -> int:
+    """How many demonstrations a run trained on, from its `dataset.json`; `EPISODES` (every run's count then)
+    for a run from before the file was written."""
+    record = Path(run_dir) / DATASET_FILE
+    return int(json.loads(record.read_text()).get("episodes", EPISODES)) if record.is_file() else EPISODES
+
+
 def _data_label(run_dir: Path) -> str:
     version = run_expert_version(run_dir)
-    return ", recorded data" if version is None else f", expert v{version}"
+    label = ", recorded data" if version is None else f", expert v{version}"
+    episodes = run_dataset_episodes(run_dir)
+    return label if episodes == EPISODES else f"{label}, {episodes} demos"
 
 
 def recipe_table(run_dirs: Sequence[Path]) -> str:
@@ -321,6 +332,7 @@ def recipe_table(run_dirs: Sequence[Path]) -> str:
         run = Path(run)
         cfg, summary = json.loads((run / "train_config.json").read_text()), run_summary(run)
         cfg["expert_version"] = run_expert_version(run)
+        cfg["demos"] = run_dataset_episodes(run)  # what it trained on (`episodes` only sizes a collection)
         for res_path in sorted(run.glob("eval/*/results.json")):
             res = json.loads(res_path.read_text())
             ecfg = eval_recipe(res)
@@ -394,6 +406,6 @@ def ladder_table(learnability_docs: Sequence[dict], run_dirs: Sequence[Path]) ->
     lines = ["| env id | policy | reads | training | eval seeds | SR % | PR % |", "|---|---|---|---|---|---|---|"]
     for env, _, policy, inputs, budget, seeds, sr, pr in sorted(rows, key=lambda r: (r[0], r[1])):
         lines.append(f"| {env} | {policy} | {inputs} | {budget} | {seeds} | {sr:.0f} | {pr:.0f} |")
-    lines += ["", "50 held-out episodes per row. The WAM rows are the `tiny` preset on 1000 demonstrations, one "
-              "training seed each."]
+    lines += ["", "50 held-out episodes per row. The WAM rows are the `tiny` preset on 1000 demonstrations where "
+              "the training column names no other count, one training seed each."]
     return "\n".join(lines)

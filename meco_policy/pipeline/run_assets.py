@@ -59,6 +59,9 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
         return ensure_converted(dataset_dir, quiet=quiet)
     if Path(dataset_dir).is_dir() and (files := list_episodes(dataset_dir)):
         check_expert_version(files)
+        if len(files) < episodes and not quiet:
+            print(f"{dataset_dir}: training on its {len(files)} episodes, fewer than the {episodes} asked for; top it up "
+                  f"with `python -m meco_envs.collect --env {env_id} --out {dataset_dir} --episodes {episodes} --resume`")
         return Path(dataset_dir)
     if not quiet:
         print(f"collecting {episodes} demonstrations of {env_id} into {dataset_dir}")

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from meco_envs.expert import EXPERT_VERSION
-from meco_policy.pipeline.configuration_policy import TrainConfig
+from meco_policy.pipeline.configuration_policy import TrainConfig, default_episodes
 
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pixel_targets.py"
 _spec = importlib.util.spec_from_file_location("pixel_targets", _SCRIPT)
@@ -53,7 +53,7 @@ def _finished_run(run: Path, env: str, variant: str, seed: int, sr: float) -> No
     (run / "eval" / env).mkdir(parents=True)
     (run / "train_config.json").write_text(json.dumps({"env": env, "variant": variant, "seed": seed,
                                                        "action_windows": TrainConfig.action_windows}))
-    (run / "dataset.json").write_text(json.dumps({"dataset": "d", "episodes": 10, "expert_version": EXPERT_VERSION}))
+    (run / "dataset.json").write_text(json.dumps({"dataset": "d", "episodes": 1000, "expert_version": EXPERT_VERSION}))
     per_episode = [100.0 if i < sr / 10 else 0.0 for i in range(10)]
     (run / "eval" / env / "results.json").write_text(json.dumps(
         {"success_rate": {"mean": sr, "per_episode": per_episode}, "progress_rate": {"mean": sr + 5}}))
@@ -124,7 +124,7 @@ def test_the_localiser_frame_label_is_the_frame_the_run_used():
 
     def row(env: str, **overrides) -> dict:
         r = _row("meco", 0, 50, model_overrides=json.dumps({**json.loads(TrainConfig.model_overrides), **overrides}))
-        return {**r, "env": env, "train": {**r["train"], "env": env}}
+        return {**r, "env": env, "train": {**r["train"], "env": env}, "dataset_episodes": default_episodes(env)}
     assert targets.recipe_label(row(rand, **{"localiser.frame": "image"})) == "defaults"  # a run records auto resolved
     assert targets.recipe_label(row("MecoStackCubes-v0", **{"localiser.frame": "world"})) == "defaults"
     assert targets.recipe_label(row(rand, **{"localiser.frame": "auto"})) == "localiser.frame=camera"  # auto before
@@ -132,3 +132,22 @@ def test_the_localiser_frame_label_is_the_frame_the_run_used():
     old = row(rand)
     old["train"]["model_overrides"] = json.dumps(no_frame)  # from before the frame field: the base frame
     assert targets.recipe_label(old) == "localiser.frame=world"
+
+
+def test_the_randomized_ids_default_to_more_demonstrations_and_label_runs_by_them():
+    assert TrainConfig().episodes == 1000 and TrainConfig(env="MecoSortCubes-v0").episodes == 1000
+    assert TrainConfig(env="MecoStackCubesRandomized-v0").episodes == 2000
+    assert TrainConfig(env="MecoStackCubesRandomized-v0", episodes=300).episodes == 300
+    rand = "MecoStackCubesRandomized-v0"
+    at = {**_row("meco", 0, 50), "env": rand}
+    recorded = json.loads(TrainConfig().model_overrides) | {"localiser.frame": "image"}  # what a run records
+    at["train"] = {**at["train"], "env": rand, "episodes": 2000, "model_overrides": json.dumps(recorded)}
+    at["dataset_episodes"] = 2000
+    before = {**at, "dataset_episodes": 1000, "train": {**at["train"], "episodes": 1000}}
+    older = {k: v for k, v in before.items() if k != "dataset_episodes"}  # recorded before the key: 1000 then
+    smaller = {**at, "dataset_episodes": 300, "train": {**at["train"], "lr": 0.003}}  # an existing, smaller dataset
+    assert [targets.recipe_label(r) for r in (at, before, older, smaller)] == [
+        "defaults", "episodes=1000", "episodes=1000", "episodes=300, lr=0.003"]
+    clean = _row("meco", 0, 80)
+    assert targets.recipe_label(clean) == "defaults" and targets.recipe_label({**clean, "dataset_episodes": 2000}) \
+        == "episodes=2000"

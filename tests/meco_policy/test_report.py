@@ -144,10 +144,10 @@ def test_recipe_table_and_ladder_name_the_expert_version_of_the_data(tmp_path):
     new = _fake_run(tmp_path, "new", {}, sr=8)
     _write(new / "dataset.json", {"dataset": "d", "episodes": 10, "expert_version": 2})
     rows = recipe_table([old, new]).splitlines()[2:]
-    assert rows[0].startswith("| old | baseline |") and rows[1].startswith("| new | expert_version=2 |")
+    assert rows[0].startswith("| old | baseline |") and rows[1].startswith("| new | demos=10, expert_version=2 |")
     ladder = ladder_table([], [old, new])
     assert "| pixels + joints | 100 steps, 2 min, expert v1 |" in ladder
-    assert "| pixels + joints | 100 steps, 2 min, expert v2 |" in ladder
+    assert "| pixels + joints | 100 steps, 2 min, expert v2, 10 demos |" in ladder  # not the usual 1000
 
 
 def test_recipe_settings_prefer_the_policys_effective_config():
