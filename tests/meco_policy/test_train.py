@@ -341,7 +341,7 @@ def test_placement_noise_names_its_own_dataset_and_reaches_the_collector(tmp_pat
     assert seen[0].place_noise_m == 0.004 and seen[0].episodes == 3
 
 
-def test_a_dataset_from_another_expert_version_is_refused_and_kept(tmp_path, monkeypatch):
+def test_a_dataset_from_another_expert_version_is_refused_and_kept(tmp_path, monkeypatch, capsys):
     import h5py
 
     from meco_envs.collect import collect
@@ -352,6 +352,9 @@ def test_a_dataset_from_another_expert_version_is_refused_and_kept(tmp_path, mon
     out = tmp_path / "old"
     collect(episodes=2, out=str(out), seed=3, image_size=16)
     assert run_assets.ensure_dataset(out, "MecoStackCubes-v0", 2, 0, quiet=True) == out
+    monkeypatch.setattr(run_assets, "collect", lambda cfg: pytest.fail("an existing dataset is never topped up"))
+    assert run_assets.ensure_dataset(out, "MecoStackCubes-v0", 5, 0) == out  # fewer than asked: said, then used
+    assert "training on its 2 episodes, fewer than the 5 asked for" in capsys.readouterr().out
     with h5py.File(out / "episode_000001.h5", "r+") as f:
         f.attrs["expert_version"] = EXPERT_VERSION - 1
     before = sorted((p.name, p.stat().st_size) for p in out.iterdir())
