@@ -40,7 +40,7 @@ LADDER_RUNS = (
     "f2-fastwam-s1", "a1-meco-aw48", "a2-meco-aw48-s1", "a3-fastwam-aw48", "c1-sort-meco", "c2-sort-fastwam",
     "n1-meco-align", "n2-fastwam-align", "n3-meco-alone", "f3-fastwam-alone", "r2-meco-rand-camframe",
     "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default", "d1-sort-meco-default", "d2-sort-fastwam-default",
-    "r6-r4-loc-3k", "r7-rand-fastwam-default", "r8-rand-2000ep",
+    "r6-r4-loc-3k", "r7-rand-fastwam-default", "r8-rand-2000ep", "r9-r8-loc-cubekp", "r10-r8-loc-peak2",
 )
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 

@@ -449,10 +449,12 @@ class LocaliserConfig:
         peak_window: Soft-argmax each keypoint map over the (2w + 1) x (2w + 1) cells around its peak instead of
             the whole map, so two bright spots give one of them rather than a point between them; 0 uses the
             whole map. Training uses the whole map for its first `PEAK_WINDOW_WARMUP` of the budget, so a peak
-            on the wrong object can still move.
+            on the wrong object can still move. Off: on r8's randomized data, 2 gave 15.1 mm held-out against
+            11.8 and 34 % SR against 50 (README).
         cube_keypoints: ``image`` frame only: keypoints 0, 1 and 2 are the three cubes' centres. Their
             soft-argmax positions are added to the head's pixel outputs, so the head learns a correction, not the
-            position.
+            position. Off: on r8's randomized data, 11.4 mm held-out against 11.8, and no gain in closed loop
+            (46 and 52 % SR on two 50-layout ranges against 50 and 58, README).
     """
 
     enabled: bool = True
