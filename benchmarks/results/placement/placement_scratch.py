@@ -1,8 +1,9 @@
 """Scratch: at each placement, how far the released cube lands from the cube below, split into the grasp
 offset (cube vs tcp at release, true) and the reading error of the lower cube (pixels source).
-usage: diag_place.py CKPT SOURCE SEED0 N [key=value overrides]"""
+usage: placement_scratch.py CKPT SOURCE SEED0 N [key=value overrides]"""
 import sys, json, numpy as np, gymnasium as gym
-sys.path.insert(0, '/work/main')
+from pathlib import Path
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))  # the project root
 import meco_envs  # noqa
 from meco_policy.pipeline.modeling_policy import load_policy
 from meco_policy.model.state_targets import WORKSPACE_CENTER_M, WORKSPACE_SCALE_M
