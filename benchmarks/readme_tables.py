@@ -52,7 +52,7 @@ CLOSED_LOOP_RUNS = (
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
-CAN_PARITY_RUNS = ("r4-meco-rand-default", "d1-sort-meco-default")
+CAN_PARITY_RUNS = ("r4-meco-rand-default", "d1-sort-meco-default", "r8-rand-2000ep")
 """The CAN-path parity page: runs with `drivers.run_arm --can sim` results beside their Gym evaluation."""
 
 LEARNABILITY = ("learnability", "learnability-dart", "learnability-v2")
