@@ -53,7 +53,7 @@ def recipe_label(row: dict) -> str:
     changes = [] if change == "baseline" else [change]
     trained_on = row.get("dataset_episodes", EPISODES)  # rows recorded before the key all trained on 1000
     if trained_on != default_episodes(row["env"]):
-        changes.insert(0, f"episodes={trained_on}")
+        changes.insert(0, f"demos={trained_on}")  # the recipe table's name for it too
     return ", ".join(changes) or "defaults"
 
 

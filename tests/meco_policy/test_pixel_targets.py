@@ -147,7 +147,7 @@ def test_the_randomized_ids_default_to_more_demonstrations_and_label_runs_by_the
     older = {k: v for k, v in before.items() if k != "dataset_episodes"}  # recorded before the key: 1000 then
     smaller = {**at, "dataset_episodes": 300, "train": {**at["train"], "lr": 0.003}}  # an existing, smaller dataset
     assert [targets.recipe_label(r) for r in (at, before, older, smaller)] == [
-        "defaults", "episodes=1000", "episodes=1000", "episodes=300, lr=0.003"]
+        "defaults", "demos=1000", "demos=1000", "demos=300, lr=0.003"]
     clean = _row("meco", 0, 80)
     assert targets.recipe_label(clean) == "defaults" and targets.recipe_label({**clean, "dataset_episodes": 2000}) \
-        == "episodes=2000"
+        == "demos=2000"
