@@ -29,6 +29,7 @@ from meco_envs.dataset import list_episodes
 from meco_policy.cli import add_dataclass_args, exit_with_error, parse_config, run_cli
 from meco_policy.pipeline.configuration_policy import EvalConfig, TrainConfig
 from meco_policy.pipeline.evaluation import evaluate
+from meco_policy.pipeline.run_assets import top_up_command
 from meco_policy.pipeline.training import TrainResult, train
 
 
@@ -40,8 +41,7 @@ def _check_cli_paths(parser: argparse.ArgumentParser, cfg: TrainConfig, episodes
         present = len(list_episodes(dataset))
         if 0 < present < cfg.episodes:
             exit_with_error(parser, f"--episodes {cfg.episodes}: {dataset} holds only {present} episodes; top it "
-                            f"up with `python -m meco_envs.collect --env {cfg.env} --out {dataset} --episodes "
-                            f"{cfg.episodes} --resume` or pass --episodes {present}")
+                            f"up with {top_up_command(cfg.env, dataset, cfg.episodes)} or pass --episodes {present}")
     out = Path(cfg.out_dir())
     existing = next(p for p in (out, *out.absolute().parents) if p.exists())  # nothing is created here
     if not existing.is_dir():

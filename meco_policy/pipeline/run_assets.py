@@ -61,7 +61,7 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
         check_expert_version(files)
         if len(files) < episodes and not quiet:
             print(f"{dataset_dir}: training on its {len(files)} episodes, fewer than the {episodes} asked for; top it up "
-                  f"with `python -m meco_envs.collect --env {env_id} --out {dataset_dir} --episodes {episodes} --resume`")
+                  f"with {top_up_command(env_id, dataset_dir, episodes)}")
         return Path(dataset_dir)
     if not quiet:
         print(f"collecting {episodes} demonstrations of {env_id} into {dataset_dir}")
@@ -69,6 +69,11 @@ def ensure_dataset(dataset_dir: Path, env_id: str, episodes: int, seed: int, qui
     collect(CollectConfig(env_id=env_id, episodes=episodes, out=str(dataset_dir), seed=seed, workers=workers,
                           place_noise_m=place_noise_m))
     return Path(dataset_dir)
+
+
+def top_up_command(env_id: str, dataset_dir: Path, episodes: int) -> str:
+    """The command, in backticks, that adds demonstrations to `dataset_dir` until it holds `episodes`."""
+    return f"`python -m meco_envs.collect --env {env_id} --out {dataset_dir} --episodes {episodes} --resume`"
 
 
 def check_expert_version(files: list[Path]) -> None:
