@@ -455,6 +455,13 @@ class LocaliserConfig:
             soft-argmax positions are added to the head's pixel outputs, so the head learns a correction, not the
             position. Off: on r8's randomized data, 11.4 mm held-out against 11.8, and no gain in closed loop
             (46 and 52 % SR on two 50-layout ranges against 50 and 58, README).
+        relit_copies: ``image`` frame only: add this many copies of every training frame, its recorded state
+            rendered again under a fresh draw of the randomized scene's colours, textures, light, distractors
+            and camera jitter (`meco_envs.relight`), so the localiser sees more looks than the dataset has
+            episodes. 0: the recorded frames alone. The held-out error is measured on recorded frames.
+        global_context: The mean of the last conv features over the image gives a per-channel scale and shift
+            of those features before the keypoint maps (zero-initialised), so a map can read a cube's colour
+            against the whole scene's light and table, which its 23-pixel receptive field does not see.
     """
 
     enabled: bool = True
@@ -470,6 +477,8 @@ class LocaliserConfig:
     augment: bool = False
     peak_window: int = 0
     cube_keypoints: bool = False
+    relit_copies: int = 0
+    global_context: bool = False
 
     def __post_init__(self) -> None:
         _check(self.frame in LOCALISER_FRAMES, f"localiser.frame: expected one of {LOCALISER_FRAMES}, got {self.frame!r}")
@@ -481,6 +490,10 @@ class LocaliserConfig:
         _check(math.isfinite(self.position_noise_m) and self.position_noise_m >= 0,
                f"localiser.position_noise_m: expected finite >= 0, got {self.position_noise_m}")
         _check(self.peak_window >= 0, f"localiser.peak_window: expected >= 0, got {self.peak_window}")
+        _check(self.relit_copies >= 0, f"localiser.relit_copies: expected >= 0, got {self.relit_copies}")
+        _check(not self.relit_copies or self.frame in ("image", "auto"),
+               f"localiser.relit_copies: relit frames have their own camera jitter, which only the image frame "
+               f"reads from each frame's calibration; got frame {self.frame!r}")
         _check(not self.cube_keypoints or self.keypoints >= 3,
                f"localiser.cube_keypoints: needs keypoints >= 3 (one per cube), got {self.keypoints}")
 

@@ -4,7 +4,8 @@ Conv features at a quarter of the resolution, a spatial soft-argmax per keypoint
 position, with a peak strength saying how present it is), then an MLP to 3 x (x, y, z, sin 4yaw, cos 4yaw).
 The soft-argmax keeps sub-cell position, which pooling and patch tokens lose. Pixel-coordinate channels are
 appended to the input so the convs know where they are. Optionally the soft-argmax looks only near each
-map's peak (`LocaliserConfig.peak_window`), and in the image frame keypoints 0-2 give the cubes' pixels directly
+map's peak (`LocaliserConfig.peak_window`), the whole image's mean features may scale and shift the last
+features (`LocaliserConfig.global_context`), and in the image frame keypoints 0-2 give the cubes' pixels directly
 (`LocaliserConfig.cube_keypoints`). A ``camera``-frame localiser (`LocaliserConfig.frame`)
 keeps its reference camera pose as a buffer and maps its output to the base frame with each frame's extrinsics
 (`camera_frame`); an ``image``-frame one reads pixels and heights and lifts them with each frame's intrinsics and
@@ -55,15 +56,18 @@ class CubeLocaliser(nn.Module):
             nn.Conv2d(c, k, 3, stride=1, padding=1),
         )
         self.head = nn.Sequential(nn.Linear(3 * k, 256), nn.GELU(), nn.Linear(256, CUBE_FEATURE_DIM))
+        self.context = None
+        if cfg.global_context:  # per-channel scale and shift from the whole image's mean features
+            self.context = nn.Linear(c, 2 * c)
+            nn.init.zeros_(self.context.weight)  # starts as the plain localiser
+            nn.init.zeros_(self.context.bias)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, 15)."""
         if images.ndim != 4 or images.shape[1] != 3:
             raise ShapeError(f"images: expected (B, 3, H, W), got {tuple(images.shape)}")
-        b, _, h, w = images.shape
-        ys = torch.linspace(-1, 1, h, device=images.device).view(1, 1, h, 1).expand(b, 1, h, w)
-        xs = torch.linspace(-1, 1, w, device=images.device).view(1, 1, 1, w).expand(b, 1, h, w)
-        maps = self.conv(torch.cat([images, xs, ys], dim=1))  # (B, K, h', w')
+        b = images.shape[0]
+        maps = self.keypoint_maps(images)
         k, gh, gw = maps.shape[1:]
         logits = maps.flatten(2)
         if self.peak_window and self.peak_window_on:
@@ -79,6 +83,17 @@ class CubeLocaliser(nn.Module):
         pixels = torch.stack([kx[:, :3], ky[:, :3]], dim=-1)  # (B, 3, 2): cube i's (u, v) is keypoint i's
         rest = torch.zeros(b, 3, FEATURES_PER_CUBE - 2, dtype=out.dtype, device=out.device)
         return out + torch.cat([pixels, rest], dim=-1).reshape(b, CUBE_FEATURE_DIM)
+
+    def keypoint_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> (B, K, H / 4, W / 4) keypoint map logits."""
+        b, _, h, w = images.shape
+        ys = torch.linspace(-1, 1, h, device=images.device).view(1, 1, h, 1).expand(b, 1, h, w)
+        xs = torch.linspace(-1, 1, w, device=images.device).view(1, 1, 1, w).expand(b, 1, h, w)
+        feats = self.conv[:-1](torch.cat([images, xs, ys], dim=1))
+        if self.context is not None:
+            scale, shift = self.context(feats.mean((2, 3))).chunk(2, dim=-1)
+            feats = feats * (1 + scale[..., None, None]) + shift[..., None, None]
+        return self.conv[-1](feats)
 
     @torch.no_grad()
     def locate(self, frames: np.ndarray, extrinsics: np.ndarray | None = None,
@@ -157,9 +172,10 @@ def stored_config(path: Path) -> LocaliserConfig:
     with safe_open(str(path), "pt") as f:
         meta = f.metadata() or {}
         channels, keypoints = f.get_slice("conv.2.weight").get_shape()[0], f.get_slice("conv.6.weight").get_shape()[0]
+        context = "context.weight" in f.keys()
     return LocaliserConfig(channels=channels, keypoints=keypoints, frame=stored_frame(path),
                            peak_window=int(meta.get("peak_window", 0)),
-                           cube_keypoints=meta.get("cube_keypoints", "false") == "true")
+                           cube_keypoints=meta.get("cube_keypoints", "false") == "true", global_context=context)
 
 
 def load_localiser(path: Path, config: LocaliserConfig) -> CubeLocaliser:

@@ -15,7 +15,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from meco_envs.dataset import read_episode
+from meco_envs.dataset import episode_info, read_episode
+from meco_envs.errors import DatasetError
 from meco_policy.errors import ConfigError
 from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.model.configuration_meco import LocaliserConfig
@@ -68,6 +69,54 @@ def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int, refer
         targets.append(feats.numpy())
     calibration = (np.concatenate(intrinsics), np.concatenate(extrinsics)) if frame == "image" else (None, None)
     return LocaliserFrames(np.concatenate(images), np.concatenate(targets), *calibration)
+
+
+def relit_localiser_frames(paths: Sequence[Path], camera: str, stride: int, copies: int, seed: int,
+                           quiet: bool = False) -> LocaliserFrames:
+    """Image-frame localiser frames of every `stride`-th recorded state of `paths`, each rendered `copies` times
+    under fresh randomizations of its task's scene (`meco_envs.relight`); base-frame targets.
+
+    Raises:
+        DatasetError: an episode without ``obs/environment_state``, or from an env that is not a randomized id.
+    """
+    from meco_envs.relight import Relighter  # the renderer and its GL context only where frames are relit
+
+    if not paths:
+        raise ConfigError("localiser: no training episodes to relight")
+    import gymnasium as gym
+
+    import meco_envs  # noqa: F401  (registers the ids)
+
+    env_id = episode_info(paths[0]).attrs.get("env_id")
+    spec = gym.registry.get(env_id) if isinstance(env_id, str) else None
+    if spec is None or not spec.kwargs.get("randomized"):
+        raise DatasetError(f"{paths[0]}: relit frames re-draw a randomized scene; the episode comes from {env_id!r}, "
+                           "not a registered randomized id")
+    task = spec.kwargs["task"]
+    size = read_episode(Path(paths[0]), ("pixels",), camera, steps=slice(0, 1))["pixels"].shape[1:3]
+    relighter, rng = Relighter(task, camera, size), np.random.default_rng([seed, 1])
+    parts: list = []
+    try:
+        for path in tqdm(paths, desc="relit localiser frames", unit="ep", mininterval=5, disable=quiet):
+            a = read_episode(Path(path), ("agent_pos", "environment_state"), camera, steps=slice(None, None, stride))
+            for _ in range(copies):
+                lit = relighter.render(a["agent_pos"], a["environment_state"], rng)
+                parts.append((lit, state_head_targets(a["environment_state"]).numpy()))
+    finally:
+        relighter.close()
+    frames, targets = [p[0] for p in parts], [p[1] for p in parts]
+    return LocaliserFrames(np.concatenate([f.images for f in frames]), np.concatenate(targets),
+                           np.concatenate([f.intrinsics for f in frames]), np.concatenate([f.extrinsics for f in frames]))
+
+
+def joined(a: LocaliserFrames, b: LocaliserFrames) -> LocaliserFrames:
+    """The frames of `a` then `b` (same frame and image size)."""
+    if a.images.shape[1:] != b.images.shape[1:] or (a.intrinsics is None) != (b.intrinsics is None):
+        raise ConfigError(f"localiser frames: cannot join {a.images.shape[1:]} images with {b.images.shape[1:]}, "
+                          "or frames with and without calibration")
+    calib = (None, None) if a.intrinsics is None else (np.concatenate([a.intrinsics, b.intrinsics]),
+                                                       np.concatenate([a.extrinsics, b.extrinsics]))
+    return LocaliserFrames(np.concatenate([a.images, b.images]), np.concatenate([a.targets, b.targets]), *calib)
 
 
 def reference_pose(paths: Sequence[Path], camera: str) -> np.ndarray:

@@ -26,7 +26,8 @@ from meco_policy.model.tokenizer import train_tokenizer
 from meco_policy.pipeline.encoders import TOKENIZER_CONFIG_FILE, TOKENIZER_FILE, make_encoders
 from meco_policy.pipeline.frame_cache import CACHE_DIR, CacheError, FrameCache, file_hash, get_or_build_cache
 from meco_policy.pipeline.localiser_training import (
-    load_localiser_frames, reference_pose, split_paths, summary_line, train_localiser, write_log,
+    joined, load_localiser_frames, reference_pose, relit_localiser_frames, split_paths, summary_line, train_localiser,
+    write_log,
 )
 
 TOKENIZER_MAX_FRAMES = 8000  # frames sampled for tokenizer training (bounds memory: 8000 x 96 x 96 x 3 B = 221 MB)
@@ -295,7 +296,8 @@ def resolve_localiser_frame(model_cfg: MecoConfig, dataset_dir: Path, camera: st
     return dataclasses.replace(model_cfg, localiser=dataclasses.replace(model_cfg.localiser, frame=frame))
 
 
-LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False, "peak_window": 0, "cube_keypoints": False}
+LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False, "peak_window": 0, "cube_keypoints": False,
+                          "relit_copies": 0, "global_context": False}
 """Localiser config fields added after cached localisers were first named, with their defaults."""
 
 
@@ -328,6 +330,9 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
         frame = model_cfg.localiser.frame
         train = load_localiser_frames(train_files, camera, stride, reference, frame)
         held = load_localiser_frames(held_files, camera, stride, reference, frame)
+        if model_cfg.localiser.relit_copies:
+            train = joined(train, relit_localiser_frames(train_files, camera, stride, model_cfg.localiser.relit_copies,
+                                                         seed, quiet=quiet))
     except DatasetError as exc:
         raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state (and "
                          f"the camera calibration in the camera and image frames): {exc}; re-collect with `python -m "

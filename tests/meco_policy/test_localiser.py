@@ -361,3 +361,79 @@ def test_peak_window_names_its_own_localiser_folder(tmp_path):
     windowed = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, "localiser.peak_window": 2})
     assert localiser_dir(tmp_path, base, 0).name == "localiser-f15478c5f248"
     assert localiser_dir(tmp_path, windowed, 0) != localiser_dir(tmp_path, base, 0)
+
+
+def test_global_context_starts_as_the_plain_localiser_and_lets_far_pixels_reach_a_map():
+    torch.manual_seed(0)
+    plain = CubeLocaliser(LocaliserConfig(channels=8, keypoints=4))
+    context = CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, global_context=True))
+    context.load_state_dict({**plain.state_dict(), **{k: v for k, v in context.state_dict().items()
+                                                      if k.startswith("context.")}})
+    images = torch.rand(2, 3, 96, 96)
+    torch.testing.assert_close(context(images), plain(images))  # zero-initialised: no change until it trains
+    with torch.no_grad():
+        context.context.weight.normal_()
+    far = images.clone()
+    far[:, :, 72:, 72:] = 1.0 - far[:, :, 72:, 72:]  # the bottom-right corner only
+    for net, reaches in ((plain, False), (context, True)):
+        corner = net.keypoint_maps(images)[:, :, :4, :4]  # top-left cells: 23-pixel receptive field
+        moved = net.keypoint_maps(far)[:, :, :4, :4]
+        assert (not torch.allclose(corner, moved)) == reaches
+
+
+def test_global_context_is_read_back_from_its_file(tmp_path):
+    from meco_policy.model.localiser import stored_config
+
+    net = CubeLocaliser(LocaliserConfig(channels=8, keypoints=4, global_context=True))
+    save_localiser(net, tmp_path / WEIGHTS_FILE)
+    cfg = stored_config(tmp_path / WEIGHTS_FILE)
+    assert cfg.global_context and load_localiser(tmp_path / WEIGHTS_FILE, cfg).context is not None
+    save_localiser(CubeLocaliser(LocaliserConfig(channels=8, keypoints=4)), tmp_path / "plain.safetensors")
+    assert not stored_config(tmp_path / "plain.safetensors").global_context
+
+
+def test_relit_copies_need_the_image_frame_and_name_their_own_folder(tmp_path):
+    from meco_policy.pipeline.run_assets import localiser_dir
+
+    with pytest.raises(ConfigError, match="image frame"):
+        LocaliserConfig(frame="world", relit_copies=1)
+    with pytest.raises(ConfigError, match="relit_copies"):
+        LocaliserConfig(frame="image", relit_copies=-1)
+    base = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True})
+    assert localiser_dir(tmp_path, base, 0).name == "localiser-f15478c5f248"
+    for change in ({"localiser.frame": "image", "localiser.relit_copies": 1}, {"localiser.global_context": True}):
+        other = MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, **change})
+        assert localiser_dir(tmp_path, other, 0) != localiser_dir(tmp_path, base, 0)
+
+
+def test_relit_frames_add_copies_of_the_recorded_states_under_new_looks(tmp_path):
+    from meco_envs.collect import collect
+    from meco_envs.dataset import list_episodes, read_episode
+    from meco_policy.pipeline.localiser_training import joined, load_localiser_frames, relit_localiser_frames
+
+    collect(env_id="MecoStackCubesRandomized-v0", episodes=1, out=str(tmp_path / "d"), seed=5, image_size=16)
+    paths = list_episodes(tmp_path / "d")
+    recorded = load_localiser_frames(paths, "front", 10, frame="image")
+    relit = relit_localiser_frames(paths, "front", 10, copies=2, seed=0, quiet=True)
+    n = len(recorded.images)
+    assert relit.images.shape == (2 * n, 16, 16, 3)
+    np.testing.assert_allclose(relit.targets, np.concatenate([recorded.targets] * 2))  # the recorded poses
+    np.testing.assert_allclose(relit.intrinsics, np.concatenate([recorded.intrinsics] * 2))
+    assert not np.allclose(relit.extrinsics[:n], recorded.extrinsics)  # another camera jitter
+    assert not np.array_equal(relit.images[:n], relit.images[n:])
+    both = joined(recorded, relit)
+    assert len(both.images) == 3 * n and both.extrinsics.shape == (3 * n, 4, 4)
+    with pytest.raises(ConfigError, match="cannot join"):
+        joined(recorded, recorded._replace(images=recorded.images[:, :8], intrinsics=None))
+    assert read_episode(paths[0], ("pixels",), "front")["pixels"].shape[1:3] == (16, 16)
+
+
+def test_relit_frames_refuse_a_dataset_of_a_clean_id(tmp_path):
+    from meco_envs.collect import collect
+    from meco_envs.dataset import list_episodes
+    from meco_envs.errors import DatasetError
+    from meco_policy.pipeline.localiser_training import relit_localiser_frames
+
+    collect(env_id="MecoStackCubes-v0", episodes=1, out=str(tmp_path / "d"), seed=5, image_size=16)
+    with pytest.raises(DatasetError, match="randomized"):
+        relit_localiser_frames(list_episodes(tmp_path / "d"), "front", 10, copies=1, seed=0, quiet=True)
