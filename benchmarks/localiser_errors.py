@@ -18,7 +18,7 @@ height error (mm), and the position error its pixels would give lifted at the tr
 height would leave).
 
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
-       [--seed 0] [--camera front] [--frame FRAME] [--peak-window W]
+       [--seed 0] [--camera front] [--frame FRAME] [--peak-window W] [--split held-out|train] [--max-episodes N]
        [--out benchmarks/results/localiser_errors/NAME.json]
 """
 
@@ -160,8 +160,14 @@ def main(argv: list[str] | None = None) -> int:
                              "before the frame was stored)")
     parser.add_argument("--peak-window", type=int, default=None,
                         help="read with this `LocaliserConfig.peak_window` instead of the file's (0: whole map)")
+    parser.add_argument("--split", choices=("held-out", "train"), default="held-out",
+                        help="measure on the held-out episodes, or on training episodes (their gap says whether the "
+                             "localiser overfits its episodes' looks or underfits)")
+    parser.add_argument("--max-episodes", type=int, default=None, help="at most this many episodes of the split")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
+    if args.max_episodes is not None and args.max_episodes < 1:
+        parser.error(f"--max-episodes: expected >= 1, got {args.max_episodes}")
     path = Path(args.localiser)
     path = path / WEIGHTS_FILE if path.is_dir() else path
     if not path.is_file():
@@ -181,10 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     config = dataclasses.replace(config, **changes)
     frame = config.frame
     net = load_localiser(path, config)
-    _, held = split_paths(episodes, args.seed)
+    train, held = split_paths(episodes, args.seed)
+    held = (held if args.split == "held-out" else train)[:args.max_episodes]
     doc = {"localiser": str(path), "frame": frame, "peak_window": config.peak_window,
-           "cube_keypoints": config.cube_keypoints, "dataset": args.dataset, "held_out_episodes": len(held)}
-    print(f"{path} ({frame} frame, peak window {config.peak_window}) on {len(held)} held-out episodes of {args.dataset}, every step")
+           "cube_keypoints": config.cube_keypoints, "dataset": args.dataset, "split": args.split,
+           f"{args.split.replace('-', '_')}_episodes": len(held)}
+    print(f"{path} ({frame} frame, peak window {config.peak_window}) on {len(held)} {args.split} episodes of "
+          f"{args.dataset}, every step")
     print("| reading | class | share % | mean mm | median mm | p90 mm |\n|---|---|---|---|---|---|")
     with torch.no_grad():
         fk = ArmKinematics().fk_tcp

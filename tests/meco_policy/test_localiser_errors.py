@@ -121,3 +121,30 @@ def test_the_stored_config_rebuilds_widths_and_readout_options(tmp_path):
     save_file({k: v.contiguous() for k, v in old.items()}, str(tmp_path / "legacy.st"))  # no metadata
     got = stored_config(tmp_path / "legacy.st")
     assert (got.channels, got.keypoints, got.frame, got.peak_window, got.cube_keypoints) == (8, 6, "world", 0, False)
+
+
+def test_the_split_option_measures_training_episodes_or_the_held_out_ones(tmp_path):
+    import json
+    import sys
+
+    import pytest
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _policy_fixtures import write_synthetic_dataset
+    from meco_policy.model.configuration_meco import LocaliserConfig
+    from meco_policy.model.localiser import WEIGHTS_FILE, CubeLocaliser, save_localiser
+
+    from meco_envs.dataset import list_episodes
+
+    data = write_synthetic_dataset(tmp_path / "d", episodes=6, length=12)
+    save_localiser(CubeLocaliser(LocaliserConfig(channels=8, keypoints=4)), tmp_path / WEIGHTS_FILE)
+    held = len(localiser_errors.split_paths(list_episodes(data), 0)[1])
+    assert 0 < held < 4
+    for split, key, count in (("train", "train_episodes", 2), ("held-out", "held_out_episodes", held)):
+        out = tmp_path / f"{split}.json"
+        args = ["--localiser", str(tmp_path), "--dataset", str(data), "--split", split, "--out", str(out)]
+        assert localiser_errors.main(args + (["--max-episodes", "2"] if split == "train" else [])) == 0
+        doc = json.loads(out.read_text())
+        assert doc["split"] == split and doc[key] == count
+    with pytest.raises(SystemExit):
+        localiser_errors.main(["--localiser", str(tmp_path), "--dataset", str(data), "--max-episodes", "0"])
