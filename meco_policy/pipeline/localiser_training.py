@@ -79,13 +79,13 @@ def relit_localiser_frames(paths: Sequence[Path], camera: str, stride: int, copi
     Raises:
         DatasetError: an episode without ``obs/environment_state``, or from an env that is not a randomized id.
     """
-    from meco_envs.relight import Relighter  # the renderer and its GL context only where frames are relit
+    from meco_envs.relight import Relighter  # here: MuJoCo's renderer loads only where frames are relit
 
     if not paths:
         raise ConfigError("localiser: no training episodes to relight")
     import gymnasium as gym
 
-    import meco_envs  # noqa: F401  (registers the ids)
+    import meco_envs  # noqa: F401  # here: registers the ids, which only relit frames look up
 
     env_id = episode_info(paths[0]).attrs.get("env_id")
     spec = gym.registry.get(env_id) if isinstance(env_id, str) else None
