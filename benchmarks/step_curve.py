@@ -1,0 +1,164 @@
+"""Closed-loop success against training step, from one run's kept checkpoints: what a shorter budget gives up.
+
+    python benchmarks/step_curve.py runs/s2-meco-stack --steps 3000 5000 7500 [--episodes 50] [--workers 2]
+        [--out benchmarks/results/step_curve/s2-meco-stack]
+    python benchmarks/step_curve.py runs/s2-meco-stack --plot-only --out benchmarks/results/step_curve/s2-meco-stack
+
+The run must still hold those checkpoints (train with `--keep-checkpoints 40` to keep every one). Each is
+evaluated as `python -m meco_policy.evaluate` evaluates a run, on the same held-out seeds, with the localiser
+saved beside it (a run trains its localiser during its first 30 minutes, so an early checkpoint carries an
+early localiser). An intermediate checkpoint's learning rate has not annealed, so each point is what stopping
+there gave, not what a run budgeted for that many steps would give. The run's own final evaluation is the
+last point. Writes step_curve.json and step_curve.png into `--out`; a point already evaluated there is reused,
+and `--plot-only` redraws the figure from a step_curve.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from meco_policy.pipeline.atomic import atomic_write_json  # noqa: E402
+from meco_policy.pipeline.checkpoint import CHECKPOINTS_DIR, resolve_checkpoint  # noqa: E402
+from meco_policy.pipeline.configuration_policy import EvalConfig  # noqa: E402
+from meco_policy.pipeline.localiser_training import LOG_FILE  # noqa: E402
+
+
+def wilson95(successes: int, n: int) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a success rate, in percent."""
+    if n <= 0:
+        raise ValueError(f"n: expected > 0, got {n}")
+    z = 1.959964
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * (centre - half), 100 * (centre + half)
+
+
+def checkpoint_step(ckpt: Path) -> int:
+    """The training step of a `step_NNNNNN` checkpoint folder."""
+    name = ckpt.name
+    if not name.startswith("step_") or not name[5:].isdigit():
+        raise ValueError(f"{ckpt}: not a step_NNNNNN checkpoint folder")
+    return int(name[5:])
+
+
+def point(results: dict, step: int, ckpt: Path) -> dict:
+    """One curve point: the step, SR / PR with the SR's interval, and the localiser saved with the checkpoint."""
+    wins = [bool(s) for s in results["success_rate"]["per_episode"]]
+    low, high = wilson95(sum(wins), len(wins))
+    row = {"step": step, "episodes": len(wins), "success_rate": results["success_rate"]["mean"],
+           "sr_ci95": [round(low, 1), round(high, 1)], "progress_rate": results["progress_rate"]["mean"],
+           "seed": results["config"]["seed"], "checkpoint": ckpt.name}
+    log = ckpt / LOG_FILE
+    if log.is_file():
+        doc = json.loads(log.read_text())
+        row["localiser_steps"] = doc.get("steps")
+        row["localiser_mm"] = (doc.get("held_out_mm") or {}).get("mean")
+    return row
+
+
+def evaluate_step(run: Path, step: int, out: Path, env: str, episodes: int, workers: int, seed: int) -> dict:
+    """Evaluate RUN's checkpoint at `step` (reusing an earlier evaluation in `out`); its curve point."""
+    ckpt = run / CHECKPOINTS_DIR / f"step_{step:06d}"
+    if not ckpt.is_dir():
+        kept = sorted(p.name for p in (run / CHECKPOINTS_DIR).glob("step_*"))
+        raise FileNotFoundError(f"{ckpt} is not kept (the run has {', '.join(kept) or 'none'}); "
+                                "train with --keep-checkpoints 40 to keep them all")
+    target = out / f"step_{step:06d}"
+    done = target / "results.json"
+    if not done.is_file():
+        from meco_policy.pipeline.evaluation import evaluate  # here: imports MuJoCo and torch, not needed to plot
+        evaluate(EvalConfig(ckpt=str(ckpt), env=env, episodes=episodes, workers=workers, seed=seed, videos=0,
+                            out=str(target)))
+    return point(json.loads(done.read_text()), step, ckpt)
+
+
+def final_point(run: Path, env: str) -> dict | None:
+    """The run's own evaluation (its last checkpoint) as a curve point, when it has one."""
+    res = run / "eval" / env / "results.json"
+    if not res.is_file():
+        return None
+    return point(json.loads(res.read_text()), checkpoint_step(resolve_checkpoint(run)), resolve_checkpoint(run))
+
+
+def plot(rows: list[dict], title: str, png: Path) -> Path:
+    """SR (with its 95 % interval) and PR against training step."""
+    import matplotlib  # here: slow to import, only for the figure
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in rows]
+    sr = [r["success_rate"] for r in rows]
+    err = [[s - r["sr_ci95"][0] for s, r in zip(sr, rows)], [r["sr_ci95"][1] - s for s, r in zip(sr, rows)]]
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    ax.errorbar(steps, sr, yerr=err, marker="o", capsize=3, label="SR % (95 % Wilson interval)")
+    ax.plot(steps, [r["progress_rate"] for r in rows], marker="s", ls="--", label="PR %")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("% of held-out episodes")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown table of the curve."""
+    lines = ["| step | SR % | 95 % interval | PR % | localiser steps | localiser mm (held out) |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        mm = r.get("localiser_mm")
+        lines.append(f"| {r['step']} | {r['success_rate']:.0f} | {r['sr_ci95'][0]:.0f}-{r['sr_ci95'][1]:.0f} | "
+                     f"{r['progress_rate']:.0f} | {r.get('localiser_steps', '--')} | "
+                     f"{'--' if mm is None else f'{mm:.1f}'} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path, help="training run folder")
+    parser.add_argument("--steps", type=int, nargs="*", default=[], help="checkpoint steps to evaluate")
+    parser.add_argument("--env", default=None, help="env id; default: the run's training env")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=EvalConfig.seed, help="first held-out seed")
+    parser.add_argument("--out", type=Path, default=None, help="default: RUN/step_curve")
+    parser.add_argument("--plot-only", action="store_true", help="reuse the evaluations already in --out")
+    args = parser.parse_args(argv)
+    cfg_file = args.run / "train_config.json"
+    if not cfg_file.is_file():
+        parser.error(f"{args.run}: not a training run (no train_config.json)")
+    env = args.env or json.loads(cfg_file.read_text())["env"]
+    out = args.out or args.run / "step_curve"
+    if args.plot_only:  # the saved points: the run's checkpoints may be gone by now
+        saved = out / "step_curve.json"
+        if not saved.is_file():
+            parser.error(f"--plot-only: {saved} does not exist yet")
+        rows = json.loads(saved.read_text())["rows"]
+    else:
+        rows = [evaluate_step(args.run, s, out, env, args.episodes, args.workers, args.seed) for s in sorted(args.steps)]
+        last = final_point(args.run, env)
+        if last is not None and last["seed"] == args.seed and all(r["step"] != last["step"] for r in rows):
+            rows.append(last)
+    if not rows:
+        parser.error("no curve points: pass --steps, or evaluate some first")
+    rows.sort(key=lambda r: r["step"])
+    doc = {"run": args.run.name, "env": env, "rows": rows}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "step_curve.json", doc)
+    png = plot(rows, f"{args.run.name} on {env}: SR against training step", out / "step_curve.png")
+    print(table(rows))
+    print(f"wrote {out / 'step_curve.json'} and {png}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+"""benchmarks/step_curve.py: one point per kept checkpoint, the run's own evaluation last, honest intervals."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "step_curve.py"
+_spec = importlib.util.spec_from_file_location("step_curve", _SCRIPT)
+step_curve = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(step_curve)
+
+
+def _results(wins: list[int], seed: int = 100000) -> str:
+    return json.dumps({"success_rate": {"mean": 100 * sum(wins) / len(wins), "per_episode": wins},
+                       "progress_rate": {"mean": 50.0}, "config": {"seed": seed}})
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def test_wilson_interval_brackets_the_rate_and_narrows_with_more_episodes():
+    low50, high50 = step_curve.wilson95(40, 50)
+    low500, high500 = step_curve.wilson95(400, 500)
+    assert low50 < 80 < high50 and low500 < 80 < high500
+    assert high500 - low500 < high50 - low50
+    assert step_curve.wilson95(0, 10)[0] == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError):
+        step_curve.wilson95(0, 0)
+
+
+def test_curve_reuses_saved_points_adds_the_final_evaluation_and_reads_each_localiser(tmp_path):
+    run = tmp_path / "run"
+    _write(run / "train_config.json", json.dumps({"env": "MecoStackCubes-v0"}))
+    for step, loc_steps in ((500, 100), (1000, 300)):
+        _write(run / "checkpoints" / f"step_{step:06d}" / "localiser_log.json",
+               json.dumps({"steps": loc_steps, "held_out_mm": {"mean": 9.0 - loc_steps / 100}}))
+        _write(run / "checkpoints" / f"step_{step:06d}" / "manifest.json", "{}")  # a complete checkpoint
+    _write(run / "checkpoints" / "latest", "step_001000")
+    _write(run / "eval" / "MecoStackCubes-v0" / "results.json", _results([1, 1, 1, 0]))
+    out = tmp_path / "curve"
+    _write(out / "step_000500" / "results.json", _results([1, 0, 0, 0]))  # evaluated already: not re-run
+    step_curve.main([str(run), "--steps", "500", "--out", str(out)])
+    rows = json.loads((out / "step_curve.json").read_text())["rows"]
+    assert [(r["step"], r["success_rate"], r["localiser_steps"]) for r in rows] == [(500, 25.0, 100), (1000, 75.0, 300)]
+    assert (out / "step_curve.png").stat().st_size > 0
+    step_curve.main([str(run), "--plot-only", "--out", str(out)])  # redraws from the saved points alone
+    assert json.loads((out / "step_curve.json").read_text())["rows"] == rows
+
+
+def test_a_pruned_checkpoint_is_a_clear_error_naming_what_is_kept(tmp_path):
+    run = tmp_path / "run"
+    _write(run / "train_config.json", json.dumps({"env": "MecoStackCubes-v0"}))
+    _write(run / "checkpoints" / "step_002000" / "config.json", "{}")
+    with pytest.raises(FileNotFoundError, match="step_002000.*--keep-checkpoints"):
+        step_curve.main([str(run), "--steps", "500", "--out", str(tmp_path / "curve")])
