@@ -5,11 +5,11 @@
     python benchmarks/step_curve.py runs/s2-meco-stack --plot-only --out benchmarks/results/step_curve/s2-meco-stack
 
 The run must still hold those checkpoints (train with `--keep-checkpoints 40` to keep every one). Each is
-evaluated as `python -m meco_policy.evaluate` evaluates a run, on the same held-out seeds, with the localiser
-saved beside it (a run trains its localiser during its first 30 minutes, so an early checkpoint carries an
-early localiser). An intermediate checkpoint's learning rate has not annealed, so each point is what stopping
-there gave, not what a run budgeted for that many steps would give. The run's own final evaluation is the
-last point. Writes step_curve.json and step_curve.png into `--out`; a point already evaluated there is reused,
+evaluated as `python -m meco_policy.evaluate` evaluates a run, on the same held-out seeds. A run saves its
+localiser into its checkpoints only once the localiser has finished training, so an earlier checkpoint is
+evaluated with the run's final localiser (the point says which): the curve is the WAM's. An intermediate
+checkpoint's learning rate has not annealed, so each point is what stopping there gave, not what a run
+budgeted for that many steps would give. The run's own final evaluation is the last point. Writes step_curve.json and step_curve.png into `--out`; a point already evaluated there is reused,
 and `--plot-only` redraws the figure from a step_curve.json.
 """
 
@@ -18,15 +18,21 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import shutil
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from meco_policy.model.localiser import WEIGHTS_FILE  # noqa: E402
 from meco_policy.pipeline.atomic import atomic_write_json  # noqa: E402
-from meco_policy.pipeline.checkpoint import CHECKPOINTS_DIR, resolve_checkpoint  # noqa: E402
+from meco_policy.pipeline.checkpoint import CHECKPOINTS_DIR, MANIFEST_FILE, resolve_checkpoint  # noqa: E402
 from meco_policy.pipeline.configuration_policy import EvalConfig  # noqa: E402
 from meco_policy.pipeline.localiser_training import LOG_FILE  # noqa: E402
+
+LOCALISER_FILES = (WEIGHTS_FILE, LOG_FILE)
+"""What a checkpoint holds of its localiser (weights, training log)."""
 
 
 def wilson95(successes: int, n: int) -> tuple[float, float]:
@@ -48,8 +54,24 @@ def checkpoint_step(ckpt: Path) -> int:
     return int(name[5:])
 
 
+def with_final_localiser(ckpt: Path, final: Path, dest: Path) -> Path:
+    """A copy of `ckpt` (hard links) holding `final`'s localiser files, its manifest extended to list them."""
+    manifest = json.loads((ckpt / MANIFEST_FILE).read_text())
+    final_files = json.loads((final / MANIFEST_FILE).read_text())["files"]
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in manifest["files"]:
+        if not (dest / name).exists():
+            os.link(ckpt / name, dest / name)
+    for name in LOCALISER_FILES:
+        if name in final_files:
+            shutil.copyfile(final / name, dest / name)
+            manifest["files"][name] = final_files[name]
+    atomic_write_json(dest / MANIFEST_FILE, manifest)
+    return dest
+
+
 def point(results: dict, step: int, ckpt: Path) -> dict:
-    """One curve point: the step, SR / PR with the SR's interval, and the localiser saved with the checkpoint."""
+    """One curve point: the step, SR / PR with the SR's interval, and the localiser of checkpoint `ckpt`."""
     wins = [bool(s) for s in results["success_rate"]["per_episode"]]
     low, high = wilson95(sum(wins), len(wins))
     row = {"step": step, "episodes": len(wins), "success_rate": results["success_rate"]["mean"],
@@ -72,11 +94,16 @@ def evaluate_step(run: Path, step: int, out: Path, env: str, episodes: int, work
                                 "train with --keep-checkpoints 40 to keep them all")
     target = out / f"step_{step:06d}"
     done = target / "results.json"
+    final = resolve_checkpoint(run)
+    localiser_from = ckpt if (ckpt / LOCALISER_FILES[0]).is_file() else final
     if not done.is_file():
         from meco_policy.pipeline.evaluation import evaluate  # here: imports MuJoCo and torch, not needed to plot
-        evaluate(EvalConfig(ckpt=str(ckpt), env=env, episodes=episodes, workers=workers, seed=seed, videos=0,
+        evaluated = ckpt
+        if localiser_from is not ckpt:
+            evaluated = with_final_localiser(ckpt, final, run / "step_curve_checkpoints" / ckpt.name)
+        evaluate(EvalConfig(ckpt=str(evaluated), env=env, episodes=episodes, workers=workers, seed=seed, videos=0,
                             out=str(target)))
-    return point(json.loads(done.read_text()), step, ckpt)
+    return point(json.loads(done.read_text()), step, localiser_from) | {"localiser_from": localiser_from.name}
 
 
 def final_point(run: Path, env: str) -> dict | None:
@@ -84,7 +111,8 @@ def final_point(run: Path, env: str) -> dict | None:
     res = run / "eval" / env / "results.json"
     if not res.is_file():
         return None
-    return point(json.loads(res.read_text()), checkpoint_step(resolve_checkpoint(run)), resolve_checkpoint(run))
+    final = resolve_checkpoint(run)
+    return point(json.loads(res.read_text()), checkpoint_step(final), final) | {"localiser_from": final.name}
 
 
 def plot(rows: list[dict], title: str, png: Path) -> Path:
@@ -114,11 +142,12 @@ def plot(rows: list[dict], title: str, png: Path) -> Path:
 
 def table(rows: list[dict]) -> str:
     """Markdown table of the curve."""
-    lines = ["| step | SR % | 95 % interval | PR % | localiser steps | localiser mm (held out) |", "|---|---|---|---|---|---|"]
+    lines = ["| WAM step | SR % | 95 % interval | PR % | localiser from | localiser steps | localiser mm (held out) |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         mm = r.get("localiser_mm")
         lines.append(f"| {r['step']} | {r['success_rate']:.0f} | {r['sr_ci95'][0]:.0f}-{r['sr_ci95'][1]:.0f} | "
-                     f"{r['progress_rate']:.0f} | {r.get('localiser_steps', '--')} | "
+                     f"{r['progress_rate']:.0f} | {r.get('localiser_from', '--')} | {r.get('localiser_steps', '--')} | "
                      f"{'--' if mm is None else f'{mm:.1f}'} |")
     return "\n".join(lines)
 

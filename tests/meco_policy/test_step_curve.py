@@ -44,12 +44,31 @@ def test_curve_reuses_saved_points_adds_the_final_evaluation_and_reads_each_loca
     _write(run / "eval" / "MecoStackCubes-v0" / "results.json", _results([1, 1, 1, 0]))
     out = tmp_path / "curve"
     _write(out / "step_000500" / "results.json", _results([1, 0, 0, 0]))  # evaluated already: not re-run
+    _write(run / "checkpoints" / "step_001000" / "localiser.safetensors", "weights")
     step_curve.main([str(run), "--steps", "500", "--out", str(out)])
     rows = json.loads((out / "step_curve.json").read_text())["rows"]
-    assert [(r["step"], r["success_rate"], r["localiser_steps"]) for r in rows] == [(500, 25.0, 100), (1000, 75.0, 300)]
+    # step 500 saved no localiser weights, so its point names the final checkpoint's localiser
+    assert [(r["step"], r["success_rate"], r["localiser_from"], r["localiser_steps"]) for r in rows] == [
+        (500, 25.0, "step_001000", 300), (1000, 75.0, "step_001000", 300)]
     assert (out / "step_curve.png").stat().st_size > 0
     step_curve.main([str(run), "--plot-only", "--out", str(out)])  # redraws from the saved points alone
     assert json.loads((out / "step_curve.json").read_text())["rows"] == rows
+
+
+def test_an_early_checkpoint_is_lent_the_final_localiser_with_its_manifest_entries(tmp_path):
+    early, final = tmp_path / "step_000500", tmp_path / "step_001000"
+    _write(early / "model.safetensors", "early weights")
+    _write(early / "manifest.json", json.dumps({"files": {"model.safetensors": {"bytes": 13, "sha256": "a"}},
+                                                "format_version": 1}))
+    _write(final / "localiser.safetensors", "loc")
+    _write(final / "localiser_log.json", "{}")
+    entries = {"localiser.safetensors": {"bytes": 3, "sha256": "b"}, "localiser_log.json": {"bytes": 2, "sha256": "c"}}
+    _write(final / "manifest.json", json.dumps({"files": entries, "format_version": 1}))
+    got = step_curve.with_final_localiser(early, final, tmp_path / "lent")
+    manifest = json.loads((got / "manifest.json").read_text())
+    assert set(manifest["files"]) == {"model.safetensors", "localiser.safetensors", "localiser_log.json"}
+    assert (got / "model.safetensors").read_text() == "early weights" and (got / "localiser.safetensors").read_text() == "loc"
+    assert "localiser.safetensors" not in json.loads((early / "manifest.json").read_text())["files"]  # source untouched
 
 
 def test_a_pruned_checkpoint_is_a_clear_error_naming_what_is_kept(tmp_path):
