@@ -104,10 +104,13 @@ def verdict(success_rate: float, episodes: int) -> str:
     head = f"measured SR {success_rate:.1f}% over {episodes} episodes on MecoStackCubes-v0"
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
-    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there; "
-            "the closest command is `python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min "
-            "of MECo-WAM training beside a 30-min localiser: recipe row n3 measured 80% SR over 50 held-out "
-            "episodes for one training seed, 51 min from nothing on 2 cores). "
+    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there: "
+            "one run at the defaults, evaluated at its kept checkpoints, solved 0% of 50 held-out layouts at step "
+            "3000, 10% at 5000, 44% at 7500 and 48% at 9500 before its annealed end (benchmarks/results/step_curve/); "
+            "this demo makes about 5000. "
+            "The closest command is `python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min "
+            "of MECo-WAM training beside a 30-min localiser, 51-54 min from nothing on 2 cores): 80, 72 and 80% SR "
+            "over 50 held-out episodes for training seeds 0, 1 and 2. "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 
