@@ -1,6 +1,6 @@
 """`make demo`: the whole pipeline on a short CPU budget, end to end.
 
-    python -m meco_policy.demo [--out outputs/demo] [--episodes 300] [--train-minutes 15] [--eval-episodes 10]
+    python -m meco_policy.demo [--out outputs/demo] [--episodes 1000] [--train-minutes 15] [--eval-episodes 10]
 
 1. collect a small MecoStackCubes-v0 demonstration set (skipped when it exists),
 2. cache the frames (the pixels tokenizer of `CPU_RECIPE` has nothing to train), then train MECo-WAM tiny
@@ -93,6 +93,9 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
     return out / "report.md"
 
 
+DEMO_EPISODES = 1000
+"""Demonstrations the demo collects: the training command's count. With 300 the demo measured 20 % SR over 10
+episodes; with 1000 (2.2 min more of collection and caching) 62 % over 50, at about the same 5000 steps."""
 ENSEMBLE_DECAY = 0.02
 """Temporal ensembling of the evaluation (the recipe table's best setting)."""
 DEMO_TARGET_SR = 50.0
@@ -104,20 +107,19 @@ def verdict(success_rate: float, episodes: int) -> str:
     head = f"measured SR {success_rate:.1f}% over {episodes} episodes on MecoStackCubes-v0"
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
-    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. A demo-length budget does not get there: "
-            "one run at the defaults, evaluated at its kept checkpoints, solved 0% of 50 held-out layouts at step "
-            "3000, 10% at 5000, 44% at 7500 and 48% at 9500 before its annealed end (benchmarks/results/step_curve/); "
-            "this demo makes about 5000. "
-            "The closest command is `python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min "
-            "of MECo-WAM training beside a 30-min localiser, 51-54 min from nothing on 2 cores): 80, 72 and 80% SR "
-            "over 50 held-out episodes for training seeds 0, 1 and 2. "
+    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. The same demo measured 62% over 50 episodes "
+            "in one run on an idle 2-core machine (about 5000 steps); fewer steps (a slower or busier machine) "
+            "or the spread of one short run can leave it short. The closest command is "
+            "`python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min of MECo-WAM training "
+            "beside a 30-min localiser, 51-54 min from nothing on 2 cores): 80, 72 and 80% SR over 50 held-out "
+            "episodes for training seeds 0, 1 and 2. "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
     parser = argparse.ArgumentParser(prog="python -m meco_policy.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="outputs/demo", help="demo folder (data, run, report)")
-    parser.add_argument("--episodes", type=int, default=300, help="demonstrations to collect")
+    parser.add_argument("--episodes", type=int, default=DEMO_EPISODES, help="demonstrations to collect")
     parser.add_argument("--train-minutes", type=float, default=15.0, help="wall-clock training budget")
     parser.add_argument("--steps", type=int, default=TrainConfig.steps,
                         help="step cap; the LR anneals over the training budget when that ends first")
