@@ -9,15 +9,15 @@ evaluated as `python -m meco_policy.evaluate` evaluates a run, on the same held-
 localiser into its checkpoints only once the localiser has finished training, so an earlier checkpoint is
 evaluated with the run's final localiser (the point says which): the curve is the WAM's. An intermediate
 checkpoint's learning rate has not annealed, so each point is what stopping there gave, not what a run
-budgeted for that many steps would give. The run's own final evaluation is the last point. Writes step_curve.json and step_curve.png into `--out`; a point already evaluated there is reused,
-and `--plot-only` redraws the figure from a step_curve.json.
+budgeted for that many steps would give. The run's own final evaluation is the last point. Writes
+step_curve.json and step_curve.png into `--out`; a point already evaluated there is reused, and `--plot-only`
+redraws the figure from a step_curve.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import shutil
 import sys
@@ -28,22 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from meco_policy.model.localiser import WEIGHTS_FILE  # noqa: E402
 from meco_policy.pipeline.atomic import atomic_write_json  # noqa: E402
 from meco_policy.pipeline.checkpoint import CHECKPOINTS_DIR, MANIFEST_FILE, resolve_checkpoint  # noqa: E402
+from meco_policy.pipeline.confidence import wilson_ci95  # noqa: E402
 from meco_policy.pipeline.configuration_policy import EvalConfig  # noqa: E402
 from meco_policy.pipeline.localiser_training import LOG_FILE  # noqa: E402
 
 LOCALISER_FILES = (WEIGHTS_FILE, LOG_FILE)
 """What a checkpoint holds of its localiser (weights, training log)."""
-
-
-def wilson95(successes: int, n: int) -> tuple[float, float]:
-    """The 95 % Wilson score interval of a success rate, in percent."""
-    if n <= 0:
-        raise ValueError(f"n: expected > 0, got {n}")
-    z = 1.959964
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100 * (centre - half), 100 * (centre + half)
 
 
 def checkpoint_step(ckpt: Path) -> int:
@@ -70,14 +60,15 @@ def with_final_localiser(ckpt: Path, final: Path, dest: Path) -> Path:
     return dest
 
 
-def point(results: dict, step: int, ckpt: Path) -> dict:
-    """One curve point: the step, SR / PR with the SR's interval, and the localiser of checkpoint `ckpt`."""
+def point(results: dict, ckpt: Path, localiser_from: Path) -> dict:
+    """One curve point: checkpoint `ckpt`'s step, SR / PR with the SR's interval, and the localiser it ran with
+    (that of checkpoint `localiser_from`)."""
     wins = [bool(s) for s in results["success_rate"]["per_episode"]]
-    low, high = wilson95(sum(wins), len(wins))
-    row = {"step": step, "episodes": len(wins), "success_rate": results["success_rate"]["mean"],
+    low, high = wilson_ci95(sum(wins), len(wins))
+    row = {"step": checkpoint_step(ckpt), "episodes": len(wins), "success_rate": results["success_rate"]["mean"],
            "sr_ci95": [round(low, 1), round(high, 1)], "progress_rate": results["progress_rate"]["mean"],
-           "seed": results["config"]["seed"], "checkpoint": ckpt.name}
-    log = ckpt / LOG_FILE
+           "seed": results["config"]["seed"], "checkpoint": ckpt.name, "localiser_from": localiser_from.name}
+    log = localiser_from / LOG_FILE
     if log.is_file():
         doc = json.loads(log.read_text())
         row["localiser_steps"] = doc.get("steps")
@@ -103,7 +94,7 @@ def evaluate_step(run: Path, step: int, out: Path, env: str, episodes: int, work
             evaluated = with_final_localiser(ckpt, final, run / "step_curve_checkpoints" / ckpt.name)
         evaluate(EvalConfig(ckpt=str(evaluated), env=env, episodes=episodes, workers=workers, seed=seed, videos=0,
                             out=str(target)))
-    return point(json.loads(done.read_text()), step, localiser_from) | {"localiser_from": localiser_from.name}
+    return point(json.loads(done.read_text()), ckpt, localiser_from)
 
 
 def final_point(run: Path, env: str) -> dict | None:
@@ -112,7 +103,7 @@ def final_point(run: Path, env: str) -> dict | None:
     if not res.is_file():
         return None
     final = resolve_checkpoint(run)
-    return point(json.loads(res.read_text()), checkpoint_step(final), final) | {"localiser_from": final.name}
+    return point(json.loads(res.read_text()), final, final)
 
 
 def plot(rows: list[dict], title: str, png: Path) -> Path:

@@ -2,7 +2,7 @@
 
     python -m meco_policy.demo [--out outputs/demo] [--episodes 1000] [--train-minutes 15] [--eval-episodes 10]
 
-1. collect a small MecoStackCubes-v0 demonstration set (skipped when it exists),
+1. collect a MecoStackCubes-v0 demonstration set, 1000 episodes by default (skipped when it exists),
 2. cache the frames (the pixels tokenizer of `CPU_RECIPE` has nothing to train), then train MECo-WAM tiny
    and its cube localiser side by side (one core each) for a short wall-clock budget,
 3. evaluate the policy in closed loop (SR/PR/CR/CT, mp4 rollouts),

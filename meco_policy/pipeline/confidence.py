@@ -1,4 +1,5 @@
-"""Confidence intervals over seeds: mean and 95% half-width by Student t (the ablation table's ± column)."""
+"""Confidence intervals: over seeds, mean and 95% half-width by Student t (the ablation table's ± column); over
+episodes, the 95% Wilson interval of one success rate."""
 from __future__ import annotations
 
 import math
@@ -22,3 +23,14 @@ def mean_ci95(values: Sequence[float]) -> tuple[float, float]:
     df = x.size - 1
     t = _T95[df - 1] if df <= len(_T95) else 1.960
     return float(x.mean()), float(t * x.std(ddof=1) / math.sqrt(x.size))
+
+
+def wilson_ci95(successes: int, n: int) -> tuple[float, float]:
+    """The 95% Wilson score interval of `successes` out of `n` episodes, in percent."""
+    if n <= 0:
+        raise ValueError(f"n: expected > 0, got {n}")
+    z = 1.959964
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * (centre - half), 100 * (centre + half)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from meco_policy.pipeline.confidence import wilson_ci95
+
 _SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "step_curve.py"
 _spec = importlib.util.spec_from_file_location("step_curve", _SCRIPT)
 step_curve = importlib.util.module_from_spec(_spec)
@@ -24,13 +26,13 @@ def _write(path: Path, text: str) -> None:
 
 
 def test_wilson_interval_brackets_the_rate_and_narrows_with_more_episodes():
-    low50, high50 = step_curve.wilson95(40, 50)
-    low500, high500 = step_curve.wilson95(400, 500)
+    low50, high50 = wilson_ci95(40, 50)
+    low500, high500 = wilson_ci95(400, 500)
     assert low50 < 80 < high50 and low500 < 80 < high500
     assert high500 - low500 < high50 - low50
-    assert step_curve.wilson95(0, 10)[0] == pytest.approx(0.0, abs=1e-9)
+    assert wilson_ci95(0, 10)[0] == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(ValueError):
-        step_curve.wilson95(0, 0)
+        wilson_ci95(0, 0)
 
 
 def test_curve_reuses_saved_points_adds_the_final_evaluation_and_reads_each_localiser(tmp_path):
@@ -48,8 +50,8 @@ def test_curve_reuses_saved_points_adds_the_final_evaluation_and_reads_each_loca
     step_curve.main([str(run), "--steps", "500", "--out", str(out)])
     rows = json.loads((out / "step_curve.json").read_text())["rows"]
     # step 500 saved no localiser weights, so its point names the final checkpoint's localiser
-    assert [(r["step"], r["success_rate"], r["localiser_from"], r["localiser_steps"]) for r in rows] == [
-        (500, 25.0, "step_001000", 300), (1000, 75.0, "step_001000", 300)]
+    assert [(r["step"], r["checkpoint"], r["success_rate"], r["localiser_from"], r["localiser_steps"]) for r in rows] == [
+        (500, "step_000500", 25.0, "step_001000", 300), (1000, "step_001000", 75.0, "step_001000", 300)]
     assert (out / "step_curve.png").stat().st_size > 0
     step_curve.main([str(run), "--plot-only", "--out", str(out)])  # redraws from the saved points alone
     assert json.loads((out / "step_curve.json").read_text())["rows"] == rows
