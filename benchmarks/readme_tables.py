@@ -31,7 +31,7 @@ RECIPE_RUNS = (
     "c1-sort-meco", "c2-sort-fastwam", "n1-meco-align", "n2-fastwam-align", "n3-meco-alone", "f3-fastwam-alone",
     "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default",
     "d1-sort-meco-default", "d2-sort-fastwam-default", "r7-rand-fastwam-default", "r8-rand-2000ep",
-    "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack",
+    "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
 )
 """The recipe table: every archived run, in the order the levers were tried."""
 
@@ -43,7 +43,7 @@ LADDER_RUNS = (
     "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default", "d1-sort-meco-default", "d2-sort-fastwam-default",
     "r6-r4-loc-3k", "r7-rand-fastwam-default", "r8-rand-2000ep", "r9-r8-loc-cubekp", "r10-r8-loc-peak2",
     "r11-rand-fastwam-default", "r12-r11-loc-relit", "r13-r11-loc-context",
-    "s2-meco-stack", "s2-fastwam-stack",
+    "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
 )
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
@@ -52,6 +52,7 @@ CLOSED_LOOP_RUNS = (
     "f3-fastwam-alone", "r2-meco-rand-camframe", "c1-sort-meco", "c2-sort-fastwam", "s1-meco-stack",
     "s1-fastwam-stack", "r4-meco-rand-default", "d1-sort-meco-default", "d2-sort-fastwam-default", "r6-r4-loc-3k",
     "r7-rand-fastwam-default", "r8-rand-2000ep", "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack",
+    "s1-sort-meco", "s1-sort-fastwam",
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
