@@ -95,7 +95,8 @@ def run_demo(out: Path, episodes: int, train_minutes: float, eval_episodes: int,
 
 DEMO_EPISODES = 1000
 """Demonstrations the demo collects: the training command's count. With 300 the demo measured 20 % SR over 10
-episodes; with 1000 (2.2 min more of collection and caching) 62 % over 50, at about the same 5000 steps."""
+episodes; with 1000 (2.2 min more of collection and caching) 62 % and 60 % over 50 in two runs, at about the
+same 5000 steps."""
 ENSEMBLE_DECAY = 0.02
 """Temporal ensembling of the evaluation (the recipe table's best setting)."""
 DEMO_TARGET_SR = 50.0
@@ -107,9 +108,9 @@ def verdict(success_rate: float, episodes: int) -> str:
     head = f"measured SR {success_rate:.1f}% over {episodes} episodes on MecoStackCubes-v0"
     if success_rate >= DEMO_TARGET_SR:
         return f"{head}: at or above the demo's {DEMO_TARGET_SR:.0f}% target."
-    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. The same demo measured 62% over 50 episodes "
-            "in one run on an idle 2-core machine (about 5000 steps); fewer steps (a slower or busier machine) "
-            "or the spread of one short run can leave it short. The closest command is "
+    return (f"{head}: below the demo's {DEMO_TARGET_SR:.0f}% target. The same demo measured 62% and 60% over 50 "
+            "episodes in two runs on an idle 2-core machine (about 5000 steps each); fewer steps (a slower or "
+            "busier machine) or the spread of a short run can leave it short. The closest command is "
             "`python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min of MECo-WAM training "
             "beside a 30-min localiser, 51-54 min from nothing on 2 cores): 80, 72 and 80% SR over 50 held-out "
             "episodes for training seeds 0, 1 and 2. "
