@@ -72,3 +72,27 @@ def test_dataset_trains_the_localiser_on_another_dataset(tmp_path):
     with pytest.raises(SystemExit) as stop:  # no such folder: exit 2, nothing written
         swap_localiser.main([str(run), "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "bad")])
     assert stop.value.code == 2 and not (tmp_path / "bad").exists()
+
+
+def test_localiser_from_takes_another_runs_trained_localiser_and_refuses_a_different_config(tmp_path):
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=20)
+    runs = {}
+    for name, seed, overrides in (("a", 0, LOCALISER_ON), ("b", 1, LOCALISER_ON),
+                                  ("wide", 2, {**LOCALISER_ON, "localiser.channels": 6})):
+        cfg = small_train_config(dataset, tmp_path / name, steps=2, seed=seed, model_overrides=json.dumps(overrides))
+        runs[name] = train(cfg, quiet=True).run_dir
+    assert swap_localiser.main([str(runs["a"]), "--localiser-from", str(runs["b"]), "--out", str(tmp_path / "ab")]) == 0
+    a, b = (load_checkpoint(resolve_checkpoint(runs[k])) for k in ("a", "b"))
+    ab = load_checkpoint(resolve_checkpoint(tmp_path / "ab"))
+    assert all(torch.equal(ab.state_dict[k], v) for k, v in a.state_dict.items())  # a's WAM
+    localiser = swap_localiser.WEIGHTS_FILE
+    assert (ab.path / localiser).read_bytes() == (b.path / localiser).read_bytes()  # b's localiser
+    assert (ab.path / localiser).read_bytes() != (a.path / localiser).read_bytes()
+    provenance = json.loads((tmp_path / "ab" / "provenance.json").read_text())
+    assert provenance["localiser_from"] == str(b.path) and provenance["localiser_threads"] is None
+    for bad in ([str(runs["a"]), "--localiser-from", str(runs["wide"])],  # channels differ
+                [str(runs["a"]), "--localiser-from", str(runs["b"]), "--frame", "image"],  # not combinable
+                [str(runs["a"]), "--localiser-from", str(tmp_path / "nothing")]):  # no checkpoint
+        with pytest.raises(SystemExit) as stop:
+            swap_localiser.main([*bad, "--out", str(tmp_path / "bad")])
+        assert stop.value.code == 2 and not (tmp_path / "bad").exists()
