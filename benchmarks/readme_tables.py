@@ -32,6 +32,7 @@ RECIPE_RUNS = (
     "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default",
     "d1-sort-meco-default", "d2-sort-fastwam-default", "r7-rand-fastwam-default", "r8-rand-2000ep",
     "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
+    "s2-sort-meco", "s2-sort-fastwam",
 )
 """The recipe table: every archived run, in the order the levers were tried."""
 
@@ -43,7 +44,8 @@ LADDER_RUNS = (
     "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default", "d1-sort-meco-default", "d2-sort-fastwam-default",
     "r6-r4-loc-3k", "r7-rand-fastwam-default", "r8-rand-2000ep", "r9-r8-loc-cubekp", "r10-r8-loc-peak2",
     "r11-rand-fastwam-default", "r12-r11-loc-relit", "r13-r11-loc-context",
-    "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
+    "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam", "s2-sort-meco", "s2-sort-fastwam",
+    "s2-sort-meco-loc-s1", "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
 )
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
@@ -52,7 +54,8 @@ CLOSED_LOOP_RUNS = (
     "f3-fastwam-alone", "r2-meco-rand-camframe", "c1-sort-meco", "c2-sort-fastwam", "s1-meco-stack",
     "s1-fastwam-stack", "r4-meco-rand-default", "d1-sort-meco-default", "d2-sort-fastwam-default", "r6-r4-loc-3k",
     "r7-rand-fastwam-default", "r8-rand-2000ep", "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack",
-    "s1-sort-meco", "s1-sort-fastwam",
+    "s1-sort-meco", "s1-sort-fastwam", "s2-sort-meco", "s2-sort-fastwam", "s2-sort-meco-loc-s1",
+    "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
