@@ -2,8 +2,9 @@
 
     python benchmarks/archive_run.py runs/a1-meco-aw48 [runs/...] [--into benchmarks/results/recipe]
 
-Copied: train_config.json, metrics.jsonl, loss_curve.png, dataset.json, every eval/*/results.json, every
-can_sim/*.json and the localiser's log from the newest checkpoint. Files already in the destination are
+Copied: train_config.json, metrics.jsonl, loss_curve.png, dataset.json, provenance.json (a run made by
+`swap_localiser.py`), every eval/*/results.json, every can_sim/*.json and the localiser's log from the newest
+checkpoint. Files already in the destination are
 replaced; others stay.
 """
 
@@ -15,7 +16,7 @@ import sys
 from pathlib import Path
 
 REQUIRED = ("train_config.json", "metrics.jsonl")
-OPTIONAL = ("loss_curve.png", "dataset.json")
+OPTIONAL = ("loss_curve.png", "dataset.json", "provenance.json")
 GLOBS = ("eval/*/results.json", "can_sim/*.json")
 
 

@@ -19,7 +19,8 @@ def _touch(path: Path, text: str = "{}") -> None:
 
 def test_archive_copies_results_and_the_newest_localiser_log_but_no_weights(tmp_path):
     run = tmp_path / "runs" / "a1"
-    for name in ("train_config.json", "metrics.jsonl", "loss_curve.png", "eval/MecoStackCubes-v0/results.json",
+    for name in ("train_config.json", "metrics.jsonl", "loss_curve.png", "provenance.json",
+                 "eval/MecoStackCubes-v0/results.json",
                  "eval/MecoStackCubes-v0-priv/results.json", "can_sim/stack.json",
                  "checkpoints/step_000010/localiser_log.json", "checkpoints/step_000010/model.safetensors"):
         _touch(run / name)
@@ -30,7 +31,7 @@ def test_archive_copies_results_and_the_newest_localiser_log_but_no_weights(tmp_
     got = sorted(str(p.relative_to(into / "a1")) for p in (into / "a1").rglob("*") if p.is_file())
     assert got == ["can_sim/stack.json", "eval/MecoStackCubes-v0-priv/results.json",
                    "eval/MecoStackCubes-v0/results.json", "localiser_log.json", "loss_curve.png", "metrics.jsonl",
-                   "train_config.json"]
+                   "provenance.json", "train_config.json"]
     assert (into / "a1" / "localiser_log.json").read_text() == '{"newest": true}'
 
 
