@@ -4,8 +4,7 @@
 
 Copied: train_config.json, metrics.jsonl, loss_curve.png, dataset.json, provenance.json (a run made by
 `swap_localiser.py`), every eval/*/results.json, every can_sim/*.json and the localiser's log from the newest
-checkpoint. Files already in the destination are
-replaced; others stay.
+checkpoint. Files already in the destination are replaced; others stay.
 """
 
 from __future__ import annotations
