@@ -18,7 +18,7 @@ height error (mm), and the position error its pixels would give lifted at the tr
 height would leave).
 
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
-       [--seed 0] [--camera front] [--frame FRAME] [--peak-window W] [--split held-out|train] [--max-episodes N]
+       [--seed 0] [--camera front] [--frame FRAME] [--peak-window W] [--split held-out|train|all] [--max-episodes N]
        [--out benchmarks/results/localiser_errors/NAME.json]
 """
 
@@ -29,6 +29,7 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -100,16 +101,34 @@ def summarise(err: np.ndarray, cls: np.ndarray) -> list[dict]:
     return rows
 
 
+def confusion_summary(per_episode: Sequence[np.ndarray]) -> dict[str, float]:
+    """Shares of frames, of first frames and of episodes with a `confused` cube, from each episode's (T, 3)
+    flags."""
+    any_cube = [w.any(-1) for w in per_episode]
+    return {"frames": float(np.concatenate(any_cube).mean()), "first_frames": float(np.mean([a[0] for a in any_cube])),
+            "episodes": float(np.mean([a.any() for a in any_cube]))}
+
+
 MEMORY_MODES = {"each frame": None, "memory, resting cubes": {}, "memory, grasp followed": {"follow_grasp": True},
                 "memory, grasp anchored": {"anchor_grasp": True}}
 """Reading name -> `CubeMemory` keyword arguments (None: no memory)."""
 
 
+def confused(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
+    """(T, 15) localiser features and (T, 24) environment_state -> (T, 3) bool: the reading of that cube lies
+    nearer another cube's true centre than its own (the policy would reach for the wrong cube)."""
+    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
+    read = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    true = state_head_targets(target_state).numpy().reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    dist = np.linalg.norm(read[:, :, None] - true[:, None], axis=-1)  # (T, read cube, true cube)
+    return dist.argmin(-1) != np.arange(3)
+
+
 def located_errors(net, ep: Path, camera: str, frame: str, fk=None, memory: dict | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(T, 3, 3) error vectors (mm) of the localiser's readings of one episode, through `CubeMemory(**memory)` when
-    `memory` is given (`fk`: the tcp pose of the recorded joints, fed frame by frame as the policy feeds it), and
-    the (T, 3) classes."""
+    `memory` is given (`fk`: the tcp pose of the recorded joints, fed frame by frame as the policy feeds it), the
+    (T, 3) classes and the (T, 3) `confused` flags."""
     calibration = {"world": (), "camera": ("extrinsics",), "image": ("extrinsics", "intrinsics")}[frame]
     a = read_episode(ep, ("pixels", "environment_state", "agent_pos", "action") + calibration, camera)
     located = net.locate(a["pixels"], a.get("extrinsics"), a.get("intrinsics"))
@@ -119,7 +138,8 @@ def located_errors(net, ep: Path, camera: str, frame: str, fk=None, memory: dict
         commands = [None] + [a["action"][t - 1:t, 6] for t in range(1, len(located))]
         located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1], commands[t])
                              for t in range(len(located))])
-    return error_vectors_mm(located.numpy(), a["environment_state"]), cube_classes(a["environment_state"])
+    state = a["environment_state"]
+    return error_vectors_mm(located.numpy(), state), cube_classes(state), confused(located.numpy(), state)
 
 
 def image_reading_errors(net, ep: Path, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -160,9 +180,10 @@ def main(argv: list[str] | None = None) -> int:
                              "before the frame was stored)")
     parser.add_argument("--peak-window", type=int, default=None,
                         help="read with this `LocaliserConfig.peak_window` instead of the file's (0: whole map)")
-    parser.add_argument("--split", choices=("held-out", "train"), default="held-out",
+    parser.add_argument("--split", choices=("held-out", "train", "all"), default="held-out",
                         help="measure on the held-out episodes, or on training episodes (their gap says whether the "
-                             "localiser overfits its episodes' looks or underfits)")
+                             "localiser overfits its episodes' looks or underfits), or on every episode of a "
+                             "dataset no localiser trained on (one set that compares localisers of any seed)")
     parser.add_argument("--max-episodes", type=int, default=None, help="at most this many episodes of the split")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
     args = parser.parse_args(argv)
@@ -188,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     frame = config.frame
     net = load_localiser(path, config)
     train, held = split_paths(episodes, args.seed)
-    held = (held if args.split == "held-out" else train)[:args.max_episodes]
+    held = {"held-out": held, "train": train, "all": episodes}[args.split][:args.max_episodes]
     doc = {"localiser": str(path), "frame": frame, "peak_window": config.peak_window,
            "cube_keypoints": config.cube_keypoints, "dataset": args.dataset, "split": args.split,
            f"{args.split.replace('-', '_')}_episodes": len(held)}
@@ -198,10 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     with torch.no_grad():
         fk = ArmKinematics().fk_tcp
         for reading, memory in MEMORY_MODES.items():
-            errs, classes = zip(*(located_errors(net, ep, args.camera, frame, fk, memory)
-                                  for ep in tqdm(held, desc=reading, unit="ep", mininterval=5)))
+            errs, classes, wrong = zip(*(located_errors(net, ep, args.camera, frame, fk, memory)
+                                         for ep in tqdm(held, desc=reading, unit="ep", mininterval=5)))
             vectors = np.concatenate(errs)
             doc[reading] = summarise(np.linalg.norm(vectors, axis=-1), np.concatenate(classes))
+            doc[reading + " confused"] = confusion_summary(wrong)
             doc[reading + " per axis"] = {"mean_abs_xyz_mm": np.abs(vectors).mean((0, 1)).tolist(),
                                           "mean_xyz_mm": vectors.mean((0, 1)).tolist()}
             for r in doc[reading]:
@@ -224,7 +246,10 @@ def main(argv: list[str] | None = None) -> int:
                           f"{r['p90']:.2f} |")
     for reading in MEMORY_MODES:
         axes = doc[reading + " per axis"]["mean_abs_xyz_mm"]
-        print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm")
+        c = doc[reading + " confused"]
+        print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm; a cube read "
+              f"nearer another cube in {100 * c['frames']:.2f} % of frames, {100 * c['first_frames']:.0f} % of "
+              f"first frames, {100 * c['episodes']:.0f} % of episodes")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(doc, indent=2))

@@ -462,6 +462,11 @@ class LocaliserConfig:
         global_context: The mean of the last conv features over the image gives a per-channel scale and shift
             of those features before the keypoint maps (zero-initialised), so a map can read a cube's colour
             against the whole scene's light and table, which its 23-pixel receptive field does not see.
+        start_share: Share of each batch drawn from the first `localiser_training.START_STEPS` recorded steps of
+            the episodes, where the arm is still at home (about 1 % of the frames otherwise). Sort seed 2's
+            localiser misread the small cube there by 100 mm on average, on training frames too.
+        hard_share: Share of each batch drawn in proportion to each frame's last L1 loss (frames not drawn yet
+            first), so rare frames the localiser gets wrong come back more often.
     """
 
     enabled: bool = True
@@ -479,6 +484,8 @@ class LocaliserConfig:
     cube_keypoints: bool = False
     relit_copies: int = 0
     global_context: bool = False
+    start_share: float = 0.0
+    hard_share: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.frame in LOCALISER_FRAMES, f"localiser.frame: expected one of {LOCALISER_FRAMES}, got {self.frame!r}")
@@ -496,6 +503,11 @@ class LocaliserConfig:
                f"reads from each frame's calibration; got frame {self.frame!r}")
         _check(not self.cube_keypoints or self.keypoints >= 3,
                f"localiser.cube_keypoints: needs keypoints >= 3 (one per cube), got {self.keypoints}")
+        for name in ("start_share", "hard_share"):
+            value = getattr(self, name)
+            _check(math.isfinite(value) and 0 <= value <= 1, f"localiser.{name}: expected in [0, 1], got {value}")
+        _check(self.start_share + self.hard_share <= 1,
+               f"localiser.start_share + hard_share: expected <= 1, got {self.start_share + self.hard_share}")
 
 
 @dataclass

@@ -30,6 +30,8 @@ HELD_OUT_FRACTION = 0.1
 EVAL_EVERY = 500
 PEAK_WINDOW_WARMUP = 1 / 3
 """Fraction of the budget a `LocaliserConfig.peak_window` localiser trains with whole-map soft-argmax first."""
+START_STEPS = 4
+"""Recorded steps at the start of an episode that `LocaliserConfig.start_share` draws from (the arm at home)."""
 
 
 class LocaliserFrames(NamedTuple):
@@ -40,6 +42,7 @@ class LocaliserFrames(NamedTuple):
     targets: np.ndarray  # (N, 15) cube features: the reference camera's frame for ``camera``, else the base frame
     intrinsics: np.ndarray | None = None  # (N, 3, 3), image frame only
     extrinsics: np.ndarray | None = None  # (N, 4, 4), image frame only
+    steps: np.ndarray | None = None  # (N,) each frame's step in its episode
 
 
 def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int, reference: np.ndarray | None = None,
@@ -54,12 +57,13 @@ def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int, refer
     """
     if (frame == "camera") != (reference is not None):
         raise ConfigError(f"localiser: a reference camera pose goes with camera-frame targets only (frame {frame!r})")
-    images, targets, intrinsics, extrinsics = [], [], [], []
+    images, targets, intrinsics, extrinsics, steps = [], [], [], [], []
     fields = ("pixels", "environment_state") + {"world": (), "camera": ("extrinsics",),
                                                 "image": ("extrinsics", "intrinsics")}[frame]
     for path in tqdm(paths, desc="localiser frames", unit="ep", mininterval=5):
         a = read_episode(Path(path), fields, camera, steps=slice(None, None, stride))
         images.append(a["pixels"])
+        steps.append(np.arange(len(a["pixels"])) * stride)
         feats = state_head_targets(a["environment_state"])
         if frame == "camera":
             feats = base_to_reference(feats, torch.from_numpy(a["extrinsics"]).double(), torch.from_numpy(reference))
@@ -68,7 +72,7 @@ def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int, refer
             intrinsics.append(np.broadcast_to(np.asarray(a["intrinsics"], dtype=np.float64), (len(a["pixels"]), 3, 3)))
         targets.append(feats.numpy())
     calibration = (np.concatenate(intrinsics), np.concatenate(extrinsics)) if frame == "image" else (None, None)
-    return LocaliserFrames(np.concatenate(images), np.concatenate(targets), *calibration)
+    return LocaliserFrames(np.concatenate(images), np.concatenate(targets), *calibration, np.concatenate(steps))
 
 
 def relit_localiser_frames(paths: Sequence[Path], camera: str, stride: int, copies: int, seed: int,
@@ -101,12 +105,14 @@ def relit_localiser_frames(paths: Sequence[Path], camera: str, stride: int, copi
             a = read_episode(Path(path), ("agent_pos", "environment_state"), camera, steps=slice(None, None, stride))
             for _ in range(copies):
                 lit = relighter.render(a["agent_pos"], a["environment_state"], rng)
-                parts.append((lit, state_head_targets(a["environment_state"]).numpy()))
+                parts.append((lit, state_head_targets(a["environment_state"]).numpy(),
+                              np.arange(len(a["agent_pos"])) * stride))
     finally:
         relighter.close()
-    frames, targets = [p[0] for p in parts], [p[1] for p in parts]
+    frames, targets, steps = [p[0] for p in parts], [p[1] for p in parts], [p[2] for p in parts]
     return LocaliserFrames(np.concatenate([f.images for f in frames]), np.concatenate(targets),
-                           np.concatenate([f.intrinsics for f in frames]), np.concatenate([f.extrinsics for f in frames]))
+                           np.concatenate([f.intrinsics for f in frames]), np.concatenate([f.extrinsics for f in frames]),
+                           np.concatenate(steps))
 
 
 def joined(a: LocaliserFrames, b: LocaliserFrames) -> LocaliserFrames:
@@ -116,7 +122,8 @@ def joined(a: LocaliserFrames, b: LocaliserFrames) -> LocaliserFrames:
                           "or frames with and without calibration")
     calib = (None, None) if a.intrinsics is None else (np.concatenate([a.intrinsics, b.intrinsics]),
                                                        np.concatenate([a.extrinsics, b.extrinsics]))
-    return LocaliserFrames(np.concatenate([a.images, b.images]), np.concatenate([a.targets, b.targets]), *calib)
+    steps = None if a.steps is None or b.steps is None else np.concatenate([a.steps, b.steps])
+    return LocaliserFrames(np.concatenate([a.images, b.images]), np.concatenate([a.targets, b.targets]), *calib, steps)
 
 
 def reference_pose(paths: Sequence[Path], camera: str) -> np.ndarray:
@@ -180,6 +187,41 @@ def readout(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray,
     return image_to_base(out, *calib, frames.images.shape[1:3])
 
 
+class BatchSampler:
+    """Training-frame indices for each step: uniform draws, plus a `start_share` of each batch from episode
+    starts (`START_STEPS`) and a `hard_share` drawn in proportion to each frame's last L1 loss (frames not yet
+    drawn count as hard), the rest uniform."""
+
+    def __init__(self, frames: LocaliserFrames, cfg: LocaliserConfig, rng: np.random.Generator) -> None:
+        self.rng, self.batch, self.size = rng, cfg.batch_size, len(frames.images)
+        self.n_start = round(cfg.start_share * cfg.batch_size)
+        self.n_hard = round(cfg.hard_share * cfg.batch_size)
+        self.starts = None
+        if self.n_start:
+            if frames.steps is None:
+                raise ConfigError("localiser.start_share: the training frames do not record their episode steps")
+            self.starts = np.flatnonzero(frames.steps < START_STEPS)
+            if not len(self.starts):
+                raise ConfigError(f"localiser.start_share: no training frame within the first {START_STEPS} steps")
+        self.loss = np.full(self.size, np.inf) if self.n_hard else None
+
+    def draw(self) -> np.ndarray:
+        """Indices of one batch."""
+        parts = [self.rng.integers(0, self.size, self.batch - self.n_start - self.n_hard)]
+        if self.n_start:
+            parts.append(self.rng.choice(self.starts, self.n_start))
+        if self.n_hard:
+            unseen = np.isinf(self.loss)
+            weight = np.where(unseen, self.loss[~unseen].max(initial=1.0), self.loss) if unseen.any() else self.loss
+            parts.append(self.rng.choice(self.size, self.n_hard, p=weight / weight.sum()))
+        return np.concatenate(parts)
+
+    def update(self, idx: np.ndarray, per_frame_loss: torch.Tensor) -> None:
+        """Record the batch's per-frame losses (what `hard_share` draws by)."""
+        if self.loss is not None:
+            self.loss[idx] = per_frame_loss.detach().double().numpy()
+
+
 def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
                     cfg: LocaliserConfig, seed: int, quiet: bool = False,
                     reference: np.ndarray | None = None) -> tuple[CubeLocaliser, dict]:
@@ -198,6 +240,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
     rng = np.random.default_rng(seed)
     jitter = torch.Generator().manual_seed(seed) if cfg.augment else None
     net = CubeLocaliser(cfg)
+    sampler = BatchSampler(train, cfg, rng)
     if cfg.frame == "camera":
         if reference is None:
             raise ConfigError("localiser: a camera-frame localiser needs the reference camera pose of its targets")
@@ -210,8 +253,10 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
         net.peak_window_on = elapsed >= PEAK_WINDOW_WARMUP * budget_s
-        idx = rng.integers(0, len(images), cfg.batch_size)
-        loss = (readout(net, train, idx, jitter) - torch.from_numpy(targets[idx])).abs().mean()
+        idx = sampler.draw()
+        per_frame = (readout(net, train, idx, jitter) - torch.from_numpy(targets[idx])).abs().mean(-1)
+        sampler.update(idx, per_frame)
+        loss = per_frame.mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

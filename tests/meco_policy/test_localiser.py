@@ -437,3 +437,56 @@ def test_relit_frames_refuse_a_dataset_of_a_clean_id(tmp_path):
     collect(env_id="MecoStackCubes-v0", episodes=1, out=str(tmp_path / "d"), seed=5, image_size=16)
     with pytest.raises(DatasetError, match="randomized"):
         relit_localiser_frames(list_episodes(tmp_path / "d"), "front", 10, copies=1, seed=0, quiet=True)
+
+
+def _frames(n: int, steps: np.ndarray | None) -> "LocaliserFrames":
+    from meco_policy.pipeline.localiser_training import LocaliserFrames
+
+    return LocaliserFrames(np.zeros((n, 8, 8, 3), np.uint8), np.zeros((n, 15), np.float32), steps=steps)
+
+
+def test_start_share_draws_that_share_of_each_batch_from_episode_starts():
+    from meco_policy.pipeline.localiser_training import START_STEPS, BatchSampler
+
+    steps = np.tile(np.arange(0, 200, 2), 10)  # 10 episodes of 100 frames at stride 2
+    cfg = LocaliserConfig(batch_size=40, start_share=0.25)
+    sampler = BatchSampler(_frames(len(steps), steps), cfg, np.random.default_rng(0))
+    counts = [np.sum(steps[sampler.draw()] < START_STEPS) for _ in range(200)]
+    assert len(sampler.draw()) == 40
+    assert min(counts) >= 10  # the drawn share, plus what the uniform part finds there
+    plain = BatchSampler(_frames(len(steps), steps), LocaliserConfig(batch_size=40), np.random.default_rng(0))
+    assert np.mean([np.sum(steps[plain.draw()] < START_STEPS) for _ in range(200)]) < 2
+    with pytest.raises(ConfigError, match="episode steps"):
+        BatchSampler(_frames(10, None), cfg, np.random.default_rng(0))
+
+
+def test_hard_share_draws_unseen_frames_first_then_by_their_last_loss():
+    from meco_policy.pipeline.localiser_training import BatchSampler
+
+    sampler = BatchSampler(_frames(100, np.arange(100)), LocaliserConfig(batch_size=20, hard_share=0.5),
+                           np.random.default_rng(0))
+    sampler.update(np.arange(90), torch.full((90,), 0.01))
+    first = sampler.draw()[10:]  # the hard half
+    assert np.mean(first >= 90) > 0.5  # 10 unseen frames out of 100 fill most of it
+    sampler.update(np.arange(100), torch.where(torch.arange(100) == 7, 1.0, 0.001))
+    hard = np.concatenate([sampler.draw()[10:] for _ in range(50)])
+    assert np.mean(hard == 7) > 0.5  # one frame holds about 0.9 of the loss
+    assert sampler.loss is not None and sampler.loss[7] == 1.0
+
+
+@pytest.mark.parametrize("changes", [{"start_share": -0.1}, {"hard_share": 1.5}, {"hard_share": float("nan")},
+                                     {"start_share": 0.6, "hard_share": 0.6}])
+def test_batch_shares_out_of_range_are_config_errors(changes):
+    with pytest.raises(ConfigError, match="share"):
+        LocaliserConfig(**changes)
+
+
+def test_the_batch_shares_name_their_own_localiser_folder_and_the_default_keeps_the_old_name(tmp_path):
+    from meco_policy.pipeline.run_assets import localiser_dir
+
+    def named(**changes) -> str:
+        return localiser_dir(tmp_path, MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, **changes}),
+                             0).name
+
+    assert named() == "localiser-f15478c5f248"  # as before the fields existed
+    assert len({named(), named(**{"localiser.start_share": 0.1}), named(**{"localiser.hard_share": 0.1})}) == 3

@@ -148,3 +148,36 @@ def test_the_split_option_measures_training_episodes_or_the_held_out_ones(tmp_pa
         assert doc["split"] == split and doc[key] == count
     with pytest.raises(SystemExit):
         localiser_errors.main(["--localiser", str(tmp_path), "--dataset", str(data), "--max-episodes", "0"])
+
+
+def test_a_reading_nearer_another_cubes_centre_is_confused():
+    state = _state([(0.25, -0.05, 0.022), (0.25, 0.05, 0.022), (0.33, 0.0, 0.022)])
+    from meco_policy.model.state_targets import state_head_targets
+
+    read = state_head_targets(state).numpy().copy()
+    assert not localiser_errors.confused(read, state).any()
+    read[0, 1] = read[0, 6]  # cube 0's y read at cube 1's
+    read[0, 0] = read[0, 5]
+    assert localiser_errors.confused(read, state)[0].tolist() == [True, False, False]
+    flags = [np.array([[False] * 3, [True, False, False]]), np.zeros((3, 3), bool)]
+    summary = localiser_errors.confusion_summary(flags)
+    assert summary == {"frames": 0.2, "first_frames": 0.0, "episodes": 0.5}
+
+
+def test_split_all_measures_every_episode_of_the_dataset(tmp_path):
+    import json
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _policy_fixtures import write_synthetic_dataset
+    from meco_policy.model.configuration_meco import LocaliserConfig
+    from meco_policy.model.localiser import WEIGHTS_FILE, CubeLocaliser, save_localiser
+
+    data = write_synthetic_dataset(tmp_path / "d", episodes=3, length=8)
+    save_localiser(CubeLocaliser(LocaliserConfig(channels=8, keypoints=4)), tmp_path / WEIGHTS_FILE)
+    out = tmp_path / "all.json"
+    assert localiser_errors.main(["--localiser", str(tmp_path), "--dataset", str(data), "--split", "all",
+                                  "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["all_episodes"] == 3 and doc["split"] == "all"
+    assert set(doc["each frame confused"]) == {"frames", "first_frames", "episodes"}
