@@ -17,6 +17,11 @@ reading is also split into its two parts: the pixel error (px, against the true 
 height error (mm), and the position error its pixels would give lifted at the true height (what a perfect
 height would leave).
 
+Each reading also counts its confusions: frames where a cube's reading lies nearer another cube's centre than its
+own (`confused`), over all frames, over each episode's first frame (the arm at home, where the policy plans its
+first move) and per episode, with the first frame's mean error per cube. ``--split all`` measures a dataset no
+localiser trained on, so localisers trained with different seeds meet the same frames.
+
 Usage: python benchmarks/localiser_errors.py --localiser FOLDER_OR_FILE [--dataset data/MecoStackCubes-v0]
        [--seed 0] [--camera front] [--frame FRAME] [--peak-window W] [--split held-out|train|all] [--max-episodes N]
        [--out benchmarks/results/localiser_errors/NAME.json]
@@ -224,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
             vectors = np.concatenate(errs)
             doc[reading] = summarise(np.linalg.norm(vectors, axis=-1), np.concatenate(classes))
             doc[reading + " confused"] = confusion_summary(wrong)
+            doc[reading + " first frame"] = {"mean_mm_per_cube": np.mean([np.linalg.norm(e[0], axis=-1) for e in errs],
+                                                                        axis=0).tolist()}
             doc[reading + " per axis"] = {"mean_abs_xyz_mm": np.abs(vectors).mean((0, 1)).tolist(),
                                           "mean_xyz_mm": vectors.mean((0, 1)).tolist()}
             for r in doc[reading]:
@@ -249,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
         c = doc[reading + " confused"]
         print(f"{reading}: mean |error| per axis x {axes[0]:.2f}, y {axes[1]:.2f}, z {axes[2]:.2f} mm; a cube read "
               f"nearer another cube in {100 * c['frames']:.2f} % of frames, {100 * c['first_frames']:.0f} % of "
-              f"first frames, {100 * c['episodes']:.0f} % of episodes")
+              f"first frames, {100 * c['episodes']:.0f} % of episodes; first-frame error per cube "
+              + ", ".join(f"{e:.1f}" for e in doc[reading + " first frame"]["mean_mm_per_cube"]) + " mm")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(doc, indent=2))

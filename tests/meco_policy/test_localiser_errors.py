@@ -181,3 +181,4 @@ def test_split_all_measures_every_episode_of_the_dataset(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["all_episodes"] == 3 and doc["split"] == "all"
     assert set(doc["each frame confused"]) == {"frames", "first_frames", "episodes"}
+    assert len(doc["each frame first frame"]["mean_mm_per_cube"]) == 3
