@@ -46,6 +46,8 @@ LADDER_RUNS = (
     "r11-rand-fastwam-default", "r12-r11-loc-relit", "r13-r11-loc-context",
     "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam", "s2-sort-meco", "s2-sort-fastwam",
     "s2-sort-meco-loc-s1", "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
+    "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
+    "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
 )
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
@@ -56,6 +58,8 @@ CLOSED_LOOP_RUNS = (
     "r7-rand-fastwam-default", "r8-rand-2000ep", "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack",
     "s1-sort-meco", "s1-sort-fastwam", "s2-sort-meco", "s2-sort-fastwam", "s2-sort-meco-loc-s1",
     "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
+    "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
+    "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 

@@ -91,14 +91,19 @@ class PolicyConfig:
 
 
 CPU_RECIPE: dict[str, Any] = {"slots.patch_size": 6, "slots.horizon": 16, "slots.keyframes": [4, 8, 16],
-                               "tokenizer.kind": "pixels", "tokenizer.latent_channels": 48, "localiser.frame": "auto"}
+                               "tokenizer.kind": "pixels", "tokenizer.latent_channels": 48, "localiser.frame": "auto",
+                               "localiser.start_share": 0.1}
 """Default model overrides of `TrainConfig`: 2x2 tokens a frame and 16-step chunks halve a ``tiny`` step's cost,
 and steps per minute decide SR at this budget (README recipe rows p9 and p13: 24 % -> 44 % SR on exact poses
 in the same 30 minutes). The pixels tokenizer has nothing to train and caches 1000 episodes in about 2 min
 instead of 15 for the conv autoencoder, at the same SR (rows p19 and p16: 50 % and 52 % from pixels), so those
 minutes go to the WAM. The localiser's frame is picked from the data (``auto``): the base frame under a fixed
 camera, the image frame under a moving one (README recipe rows r2 and r3: 10 % -> 48 % SR on the randomized
-stack with the same WAM weights)."""
+stack with the same WAM weights). A tenth of each localiser batch comes from the episodes' first steps, where the
+arm is at home (README, sort seed 2: 4 % -> 78 % SR with the same WAM weights)."""
+
+BEFORE_THE_OVERRIDE: dict[str, Any] = {"localiser.start_share": 0.0}
+"""`CPU_RECIPE` entries added after runs were recorded, with the value a run that does not name them had."""
 
 
 @dataclass

@@ -16,7 +16,7 @@ from typing import Iterable, Sequence
 from meco_envs import ENV_IDS
 from meco_policy.pipeline.confidence import mean_ci95
 from meco_policy.pipeline.configuration_policy import (
-    DATASET_FILE, EPISODES, AblateConfig, PolicyConfig, absent_field_values,
+    BEFORE_THE_OVERRIDE, DATASET_FILE, EPISODES, AblateConfig, PolicyConfig, absent_field_values,
 )
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
@@ -285,14 +285,15 @@ def recipe_changes(base: dict, cfg: dict, ignore: frozenset[str] = frozenset()) 
     """The `key=value` pairs where `cfg` differs from `base`, model overrides unpacked ("baseline" if none).
 
     A `TrainConfig` field missing from a run's config (the run predates it) counts as what the code did before
-    it (`absent_field_values`); `ignore` names more fields to leave out besides the bookkeeping ones."""
+    it (`absent_field_values`), and so does a model override the run does not name (`BEFORE_THE_OVERRIDE`);
+    `ignore` names more fields to leave out besides the bookkeeping ones."""
     later = absent_field_values()
     skip = _NOT_RECIPE | ignore
 
     def flat(c: dict) -> dict:
         full = later | c
         out = {k: v for k, v in full.items() if k not in skip and k != "model_overrides"}
-        out.update(json.loads(full["model_overrides"] or "{}"))
+        out.update(BEFORE_THE_OVERRIDE | json.loads(full["model_overrides"] or "{}"))
         out["localiser.frame"] = recorded_frame(out.get("localiser.frame"), str(full.get("env")))
         return out
     a, b = flat(base), flat(cfg)

@@ -488,5 +488,5 @@ def test_the_batch_shares_name_their_own_localiser_folder_and_the_default_keeps_
         return localiser_dir(tmp_path, MecoConfig.create("tiny", "fastwam", **{"localiser.enabled": True, **changes}),
                              0).name
 
-    assert named() == "localiser-f15478c5f248"  # as before the fields existed
+    assert named() == "localiser-f15478c5f248"  # at 0, as before the fields existed
     assert len({named(), named(**{"localiser.start_share": 0.1}), named(**{"localiser.hard_share": 0.1})}) == 3

@@ -134,6 +134,16 @@ def test_the_localiser_frame_label_is_the_frame_the_run_used():
     assert targets.recipe_label(old) == "localiser.frame=world"
 
 
+def test_a_run_recorded_before_an_override_joined_the_recipe_is_labelled_with_what_it_ran():
+    today = json.loads(TrainConfig.model_overrides)
+    assert today["localiser.start_share"] == 0.1
+    r = _row("meco", 0, 50, model_overrides=json.dumps(today | {"localiser.frame": "world"}))
+    assert targets.recipe_label(r) == "defaults"
+    before = {k: v for k, v in today.items() if k != "localiser.start_share"} | {"localiser.frame": "world"}
+    old = _row("meco", 0, 50, model_overrides=json.dumps(before))
+    assert targets.recipe_label(old) == "localiser.start_share=0.0"
+
+
 def test_the_randomized_ids_default_to_more_demonstrations_and_label_runs_by_them():
     assert TrainConfig().episodes == 1000 and TrainConfig(env="MecoSortCubes-v0").episodes == 1000
     assert TrainConfig(env="MecoStackCubesRandomized-v0").episodes == 2000
