@@ -463,7 +463,7 @@ class LocaliserConfig:
             of those features before the keypoint maps (zero-initialised), so a map can read a cube's colour
             against the whole scene's light and table, which its 23-pixel receptive field does not see.
         start_share: Share of each batch drawn from the first `localiser_training.START_STEPS` recorded steps of
-            the episodes, where the arm is still at home (about 1 % of the frames otherwise). Sort seed 2's
+            the episodes, where the arm is still at home (2 of a sort episode's 84 frames otherwise). Sort seed 2's
             localiser misread the small cube there by 100 mm on average, on training frames too; at 0.1 (the
             training command's default, `CPU_RECIPE`) it read 7 mm and the same WAMs went from 4 to 78 % SR.
         hard_share: Share of each batch drawn in proportion to each frame's last L1 loss (frames not drawn yet
