@@ -47,7 +47,7 @@ from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
 from meco_policy.model.image_frame import image_to_base  # noqa: E402
 from meco_policy.model.localiser import WEIGHTS_FILE, frames_to_input, load_localiser, stored_config  # noqa: E402
 from meco_policy.model.state_targets import CUBE_FIELDS, FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets  # noqa: E402,E501
-from meco_policy.pipeline.localiser_training import position_error_vectors_mm, split_paths  # noqa: E402
+from meco_policy.pipeline.localiser_training import position_error_vectors_mm, positions_mm, split_paths  # noqa: E402,E501
 from meco_policy.pipeline.object_memory import CubeMemory  # noqa: E402
 from robots.arx_r5.kinematics import ArmKinematics  # noqa: E402
 
@@ -122,9 +122,7 @@ MEMORY_MODES = {"each frame": None, "memory, resting cubes": {}, "memory, grasp 
 def confused(pred: np.ndarray, target_state: np.ndarray) -> np.ndarray:
     """(T, 15) localiser features and (T, 24) environment_state -> (T, 3) bool: the reading of that cube lies
     nearer another cube's true centre than its own (the policy would reach for the wrong cube)."""
-    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
-    read = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    true = state_head_targets(target_state).numpy().reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
+    read, true = positions_mm(pred), positions_mm(state_head_targets(target_state).numpy())
     dist = np.linalg.norm(read[:, :, None] - true[:, None], axis=-1)  # (T, read cube, true cube)
     return dist.argmin(-1) != np.arange(3)
 
@@ -143,8 +141,8 @@ def located_errors(net, ep: Path, camera: str, frame: str, fk=None, memory: dict
         commands = [None] + [a["action"][t - 1:t, 6] for t in range(1, len(located))]
         located = torch.cat([mem(located[t:t + 1], a["agent_pos"][t:t + 1], commands[t])
                              for t in range(len(located))])
-    state = a["environment_state"]
-    return error_vectors_mm(located.numpy(), state), cube_classes(state), confused(located.numpy(), state)
+    read, state = located.numpy(), a["environment_state"]
+    return error_vectors_mm(read, state), cube_classes(state), confused(read, state)
 
 
 def image_reading_errors(net, ep: Path, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

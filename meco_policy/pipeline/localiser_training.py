@@ -132,12 +132,14 @@ def reference_pose(paths: Sequence[Path], camera: str) -> np.ndarray:
     return read_episode(Path(paths[0]), ("extrinsics",), camera, steps=slice(0, 1))["extrinsics"][0].astype(np.float64)
 
 
+def positions_mm(features: np.ndarray) -> np.ndarray:
+    """(N, 15) cube features -> (N, 3, 3) cube positions (mm from the workspace centre, x y z per cube)."""
+    return features.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * (np.array(WORKSPACE_SCALE_M) * 1000.0)
+
+
 def position_error_vectors_mm(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(N, 15) predicted and target cube features -> (N, 3, 3) position errors (mm, x y z per cube)."""
-    scale = np.array(WORKSPACE_SCALE_M) * 1000.0
-    p = pred.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    t = target.reshape(-1, 3, FEATURES_PER_CUBE)[..., :3] * scale
-    return p - t
+    return positions_mm(pred) - positions_mm(target)
 
 
 def position_error_mm(pred: np.ndarray, target: np.ndarray) -> dict[str, float]:
