@@ -214,7 +214,7 @@ class BatchSampler:
             parts.append(self.rng.choice(self.starts, self.n_start))
         if self.n_hard:
             unseen = np.isinf(self.loss)
-            weight = np.where(unseen, self.loss[~unseen].max(initial=1.0), self.loss) if unseen.any() else self.loss
+            weight = np.where(unseen, self.loss[~unseen].max(initial=1.0), self.loss)
             parts.append(self.rng.choice(self.size, self.n_hard, p=weight / weight.sum()))
         return np.concatenate(parts)
 
