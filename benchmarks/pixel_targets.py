@@ -9,11 +9,17 @@ reported as it happened.
     python benchmarks/pixel_targets.py [--envs MecoStackCubes-v0 MecoSortCubes-v0] [--variants fastwam meco]
         [--seeds 0 1 2] [--out benchmarks/results/targets] [--extra-args "--time-budget-min 30"]
     python benchmarks/pixel_targets.py --record runs/RUN --wall-min 58.2 [--out benchmarks/results/targets]
+    python benchmarks/pixel_targets.py --record runs/RUN-loc-new [--out benchmarks/results/targets]
     python benchmarks/pixel_targets.py --table benchmarks/results/targets/targets.json [--readme README.md]
         [--ladder benchmarks/results/learnability/*.json]
 
 The table gives SR per seed, mean and 95 % interval over seeds (Student t), and meco - fastwam per env id as
 the mean of the per-seed differences with its interval.
+
+A run made by `benchmarks/swap_localiser.py` (it has a `provenance.json`) is an earlier run's WAM with a
+localiser trained for it again. The WAM reads the localiser only at deployment, so at today's defaults such a row
+is the same recipe, but it was not timed from nothing: its rows are grouped apart, marked in the recipe column,
+and pooled with the timed runs of today's defaults only in a last line that says so.
 """
 
 from __future__ import annotations
@@ -37,6 +43,10 @@ from meco_policy.pipeline.report_tables import (  # noqa: E402
 from meco_policy.report import replace_block  # noqa: E402
 
 MARKS = ("<!-- meco-targets:start -->", "<!-- meco-targets:end -->")
+SWAP_FILE = "provenance.json"
+"""Written by `benchmarks/swap_localiser.py` into a run whose localiser it replaced."""
+SWAP_MARK = " · localiser retrained under an earlier WAM"
+"""Appended to the recipe of a swapped run's row: same recipe, not timed from nothing."""
 # What a row is keyed by already, or what changes the run's speed but not its recipe.
 _NOT_A_RECIPE = frozenset({"env", "variant", "seed", "num_threads", "dataset"})
 
@@ -55,6 +65,11 @@ def recipe_label(row: dict) -> str:
     if trained_on != default_episodes(row["env"]):
         changes.insert(0, f"demos={trained_on}")  # the recipe table's name for it too
     return ", ".join(changes) or "defaults"
+
+
+def group_label(row: dict) -> str:
+    """The recipe column of a row: its recipe, marked when the run is a localiser swap."""
+    return recipe_label(row) + (SWAP_MARK if row.get("localiser_swap") else "")
 
 
 def run_one(env: str, variant: str, seed: int, out: Path, extra: list[str]) -> dict:
@@ -79,6 +94,8 @@ def run_row(env: str, variant: str, seed: int, run_dir: Path, wall_min: float, e
     if cfg_path.is_file():  # the recipe it ran, so a later change of the defaults does not relabel it
         row["train"] = json.loads(cfg_path.read_text()) | {"expert_version": run_expert_version(run_dir)}
         row["dataset_episodes"] = run_dataset_episodes(run_dir)  # what it trained on, not what it would collect
+    if (run_dir / SWAP_FILE).is_file():
+        row["localiser_swap"] = json.loads((run_dir / SWAP_FILE).read_text())["wam_from"]
     if res_path.is_file():
         res = json.loads(res_path.read_text())
         row.update(success_rate=res["success_rate"]["mean"], progress_rate=res["progress_rate"]["mean"],
@@ -113,9 +130,10 @@ def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> s
     groups: dict[tuple[str, str, str], list[dict]] = {}
     for r in rows:
         if "success_rate" in r:
-            groups.setdefault((r["env"], r["variant"], recipe_label(r)), []).append(r)
+            groups.setdefault((r["env"], r["variant"], group_label(r)), []).append(r)
     shown: set[str] = set()
-    order = sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][2] != "defaults", kv[0][2], kv[0][1] != "fastwam"))
+    order = sorted(groups.items(), key=lambda kv: (kv[0][0], not kv[0][2].startswith("defaults"), kv[0][2],
+                                                   kv[0][1] != "fastwam"))
     for (env, variant, recipe), rs in order:
         if env not in shown:
             lines += ladder_rows(learnability or [], env)
@@ -123,21 +141,56 @@ def targets_table(rows: list[dict], learnability: list[dict] | None = None) -> s
         rs = sorted(rs, key=lambda r: r["seed"])
         sr, ci = mean_ci95([r["success_rate"] for r in rs])
         pr, _ = mean_ci95([r["progress_rate"] for r in rs])
-        walls = ", ".join(f"{r['wall_min']:.0f}" for r in rs)
+        walls = ", ".join("--" if r["wall_min"] is None else f"{r['wall_min']:.0f}" for r in rs)
         per_seed = ", ".join(f"{r['success_rate']:.0f}" for r in rs)
         spread = f"{sr:.1f} ± {ci:.1f}" if len(rs) > 1 else f"{sr:.1f} (one seed: no interval)"
         lines.append(f"| {env} | {variant} | {recipe} | {len(rs)} | {per_seed} | {spread} | {pr:.1f} | {walls} |")
     diffs = []
-    for env, recipe in sorted({(e, rc) for e, _, rc in groups}, key=lambda k: (k[0], k[1] != "defaults", k[1])):
+    for env, recipe in sorted({(e, rc) for e, _, rc in groups},
+                              key=lambda k: (k[0], not k[1].startswith("defaults"), k[1])):
         meco = {r["seed"]: r["success_rate"] for r in groups.get((env, "meco", recipe), [])}
         fast = {r["seed"]: r["success_rate"] for r in groups.get((env, "fastwam", recipe), [])}
-        paired = [meco[s] - fast[s] for s in sorted(set(meco) & set(fast))]
-        if paired:
-            d, ci = mean_ci95(paired)
-            spread = f"{d:+.1f} ± {ci:.1f}" if len(paired) > 1 else f"{d:+.1f} (no interval)"
-            diffs.append(f"- {env}, recipe {recipe}: meco - fastwam = {spread} SR points over {len(paired)} "
-                         "paired seeds")
+        difference = paired_difference(meco, fast)
+        if difference:
+            diffs.append(f"- {env}, recipe {recipe}: {difference}")
+    diffs += pooled_defaults(rows)
     return "\n".join(lines + ([""] + diffs if diffs else []))
+
+
+def paired_difference(meco: dict[int, float], fastwam: dict[int, float]) -> str | None:
+    """meco - fastwam over the seeds both have ({seed: SR}), with its t interval; None when they share none."""
+    paired = [meco[s] - fastwam[s] for s in sorted(set(meco) & set(fastwam))]
+    if not paired:
+        return None
+    d, ci = mean_ci95(paired)
+    spread = f"{d:+.1f} ± {ci:.1f}" if len(paired) > 1 else f"{d:+.1f} (no interval)"
+    return f"meco - fastwam = {spread} SR points over {len(paired)} paired seeds"
+
+
+def pooled_defaults(rows: list[dict]) -> list[str]:
+    """Per env id with swapped rows at today's defaults: the timed and the swapped runs of the defaults as one
+    sample of seeds (a timed run wins a seed both have), each variant's mean ± CI and meco - fastwam."""
+    at_defaults = [r for r in rows if "success_rate" in r and recipe_label(r) == "defaults"]
+    lines = []
+    for env in sorted({r["env"] for r in at_defaults if r.get("localiser_swap")}):
+        by_seed: dict[str, dict[int, dict]] = {"fastwam": {}, "meco": {}}
+        for r in sorted(at_defaults, key=lambda r: not r.get("localiser_swap")):  # timed rows come last and win
+            if r["env"] == env and r["variant"] in by_seed:
+                by_seed[r["variant"]][r["seed"]] = r
+        parts = []
+        for variant, seeds in by_seed.items():
+            if seeds:
+                sr, ci = mean_ci95([seeds[s]["success_rate"] for s in sorted(seeds)])
+                per = ", ".join(f"{seeds[s]['success_rate']:.0f}{'*' if seeds[s].get('localiser_swap') else ''}"
+                                for s in sorted(seeds))
+                parts.append(f"{variant} {per}: {sr:.1f}" + (f" ± {ci:.1f}" if len(seeds) > 1 else ""))
+        difference = paired_difference(*({s: r["success_rate"] for s, r in by_seed[v].items()}
+                                         for v in ("meco", "fastwam")))
+        if difference:
+            parts.append(difference)
+        lines.append(f"- {env}, today's defaults, timed runs and localiser swaps (*) pooled by seed: "
+                     + "; ".join(parts))
+    return lines
 
 
 def main() -> None:
@@ -154,11 +207,16 @@ def main() -> None:
     p.add_argument("--record", default=None, metavar="RUN",
                    help="add a run the training command made outside this script (its train_config.json names "
                         "env, variant and seed) to OUT/targets.json, with --wall-min, and exit")
-    p.add_argument("--wall-min", type=float, default=None, help="with --record: the run's measured wall time")
+    p.add_argument("--wall-min", type=float, default=None,
+                   help="with --record: the run's measured wall time (not for a localiser swap, never timed)")
     args = p.parse_args()
     if args.record is not None:
-        if args.wall_min is None:
+        swap = (Path(args.record) / SWAP_FILE).is_file()
+        if args.wall_min is None and not swap:
             p.error("--record needs --wall-min, the run's measured wall time from nothing to results")
+        if args.wall_min is not None and swap:
+            p.error(f"--record {args.record}: a localiser swap ({SWAP_FILE}) was not timed from nothing; "
+                    "drop --wall-min")
         cfg_path = Path(args.record) / "train_config.json"
         if not cfg_path.is_file():
             p.error(f"--record {args.record}: no train_config.json there")
@@ -181,7 +239,7 @@ def main() -> None:
     doc = json.loads(results_path.read_text()) if results_path.is_file() else {"rows": []}
     # Done means a result with today's defaults; a grid with --extra-args runs every configuration.
     done = set() if args.extra_args else {(r["env"], r["variant"], r["seed"]) for r in doc["rows"]
-                                          if "success_rate" in r and recipe_label(r) == "defaults"}
+                                          if "success_rate" in r and group_label(r) == "defaults"}
     for env in args.envs:
         for seed in args.seeds:
             for variant in args.variants:
@@ -192,7 +250,7 @@ def main() -> None:
 
 
 def _row_key(row: dict) -> tuple[str, str, int, str]:
-    return row["env"], row["variant"], row["seed"], recipe_label(row)
+    return row["env"], row["variant"], row["seed"], group_label(row)
 
 
 def _store(out: Path, row: dict) -> dict:

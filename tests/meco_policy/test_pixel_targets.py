@@ -161,3 +161,40 @@ def test_the_randomized_ids_default_to_more_demonstrations_and_label_runs_by_the
     clean = _row("meco", 0, 80)
     assert targets.recipe_label(clean) == "defaults" and targets.recipe_label({**clean, "dataset_episodes": 2000}) \
         == "demos=2000"
+
+
+def test_a_localiser_swap_is_grouped_apart_and_pooled_only_in_its_own_line():
+    swap = {"localiser_swap": "runs/old/checkpoints/step_000100", "wall_min": None}
+    rows = [_row("meco", 0, 80), _row("fastwam", 0, 70),
+            {**_row("meco", 1, 90), **swap}, {**_row("fastwam", 1, 94), **swap},
+            {**_row("meco", 0, 10), **swap}]  # a swap on a seed a timed run has: the timed run wins the pool
+    table = targets.targets_table(rows)
+    assert "| MecoStackCubes-v0 | meco | defaults | 2 |" not in table
+    assert "| MecoStackCubes-v0 | meco | defaults | 1 | 80 |" in table
+    assert f"| MecoStackCubes-v0 | meco | defaults{targets.SWAP_MARK} | 2 | 10, 90 | 50.0 ± 508.2 |" in table
+    assert f"| MecoStackCubes-v0 | fastwam | defaults{targets.SWAP_MARK} | 1 | 94 | 94.0 (one seed: no interval) " \
+           "| 94.0 | -- |" in table
+    assert "recipe defaults: meco - fastwam = +10.0 (no interval)" in table
+    assert ("- MecoStackCubes-v0, today's defaults, timed runs and localiser swaps (*) pooled by seed: "
+            "fastwam 70, 94*: 82.0 ± 152.5; meco 80, 90*: 85.0 ± 63.5; "
+            "meco - fastwam = +3.0 ± 88.9 SR points over 2 paired seeds") in table
+    assert "pooled" not in targets.targets_table(rows[:2])  # no swap: no pooled line
+
+
+def test_record_takes_a_localiser_swap_without_a_wall_time_and_keeps_its_timed_row(tmp_path, monkeypatch, capsys):
+    run, out = tmp_path / "run", tmp_path / "targets"
+    _finished_run(run, "MecoStackCubes-v0", "meco", 0, 60.0)
+    (run / "provenance.json").write_text(json.dumps({"wam_from": "runs/x/checkpoints/step_000010"}))
+    out.mkdir()
+    (out / "targets.json").write_text(json.dumps({"rows": [_row("meco", 0, 10)]}))
+    monkeypatch.setattr(sys, "argv", ["pixel_targets.py", "--record", str(run), "--wall-min", "5",
+                                      "--out", str(out)])
+    with pytest.raises(SystemExit) as exc:
+        targets.main()
+    assert exc.value.code == 2 and "drop --wall-min" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["pixel_targets.py", "--record", str(run), "--out", str(out)])
+    targets.main()
+    rows = json.loads((out / "targets.json").read_text())["rows"]
+    assert [(r["success_rate"], r.get("localiser_swap")) for r in rows] == [
+        (10, None), (60.0, "runs/x/checkpoints/step_000010")]
+    assert rows[1]["wall_min"] is None
