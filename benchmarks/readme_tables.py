@@ -32,7 +32,7 @@ RECIPE_RUNS = (
     "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default",
     "d1-sort-meco-default", "d2-sort-fastwam-default", "r7-rand-fastwam-default", "r8-rand-2000ep",
     "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
-    "s2-sort-meco", "s2-sort-fastwam", "s0-sort-meco", "s0-sort-fastwam",
+    "s2-sort-meco", "s2-sort-fastwam", "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco",
 )
 """The recipe table: every archived run, in the order the levers were tried."""
 
@@ -48,7 +48,7 @@ LADDER_RUNS = (
     "s2-sort-meco-loc-s1", "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-sort-meco", "s0-sort-fastwam",
+    "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco",
 )
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
@@ -61,7 +61,7 @@ CLOSED_LOOP_RUNS = (
     "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-sort-meco", "s0-sort-fastwam",
+    "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco",
 )
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
