@@ -20,6 +20,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path("benchmarks/results")
 RECIPE = RESULTS / "recipe"
 
+TIMED_DEFAULT_RUNS = ("s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco")
+"""Runs of today's training defaults timed from nothing; every table lists them."""
+
 RECIPE_RUNS = (
     "p1-fastwam", "p2-fastwam-state", "p3-fastwam-pixtok", "p4-meco-pixtok", "p5-fastwam-pixtok-state",
     "p6-fastwam-loc", "p7-meco-loc", "p8-fastwam-loc-ema", "p9-fastwam-loc-h16", "p10-fastwam-loc-h16-as4",
@@ -32,8 +35,8 @@ RECIPE_RUNS = (
     "r2-meco-rand-camframe", "s1-meco-stack", "s1-fastwam-stack", "r4-meco-rand-default",
     "d1-sort-meco-default", "d2-sort-fastwam-default", "r7-rand-fastwam-default", "r8-rand-2000ep",
     "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
-    "s2-sort-meco", "s2-sort-fastwam", "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco",
-)
+    "s2-sort-meco", "s2-sort-fastwam",
+) + TIMED_DEFAULT_RUNS
 """The recipe table: every archived run, in the order the levers were tried."""
 
 LADDER_RUNS = (
@@ -48,8 +51,7 @@ LADDER_RUNS = (
     "s2-sort-meco-loc-s1", "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco",
-)
+) + TIMED_DEFAULT_RUNS
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
 CLOSED_LOOP_RUNS = (
@@ -61,8 +63,7 @@ CLOSED_LOOP_RUNS = (
     "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco",
-)
+) + TIMED_DEFAULT_RUNS
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
 CAN_PARITY_RUNS = ("r4-meco-rand-default", "d1-sort-meco-default", "r8-rand-2000ep")
