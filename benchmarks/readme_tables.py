@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path("benchmarks/results")
 RECIPE = RESULTS / "recipe"
 
-TIMED_DEFAULT_RUNS = ("s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam")
+TIMED_DEFAULT_RUNS = ("s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco")
 """Runs of today's training defaults timed from nothing; every table lists them."""
 
 RECIPE_RUNS = (
@@ -51,6 +51,7 @@ LADDER_RUNS = (
     "s2-sort-meco-loc-s1", "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
+    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam",
 ) + TIMED_DEFAULT_RUNS
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
@@ -63,6 +64,7 @@ CLOSED_LOOP_RUNS = (
     "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
+    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam",
 ) + TIMED_DEFAULT_RUNS
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
