@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path("benchmarks/results")
 RECIPE = RESULTS / "recipe"
 
-TIMED_DEFAULT_RUNS = ("s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco")
+TIMED_DEFAULT_RUNS = ("s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam")
 """Runs of today's training defaults timed from nothing; every table lists them."""
 
 RECIPE_RUNS = (
