@@ -20,8 +20,18 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path("benchmarks/results")
 RECIPE = RESULTS / "recipe"
 
-TIMED_DEFAULT_RUNS = ("s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam")
+TIMED_DEFAULT_RUNS = (
+    "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam",
+    "s2-stack-meco", "s2-stack-fastwam",
+)
 """Runs of today's training defaults timed from nothing; every table lists them."""
+
+LENT_LOCALISER_RUNS = (
+    "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
+    "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
+    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam",
+)
+"""Runs that are another run's WAM with a retrained or lent localiser; the ladder and closed-loop lists show them."""
 
 RECIPE_RUNS = (
     "p1-fastwam", "p2-fastwam-state", "p3-fastwam-pixtok", "p4-meco-pixtok", "p5-fastwam-pixtok-state",
@@ -49,10 +59,7 @@ LADDER_RUNS = (
     "r11-rand-fastwam-default", "r12-r11-loc-relit", "r13-r11-loc-context",
     "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam", "s2-sort-meco", "s2-sort-fastwam",
     "s2-sort-meco-loc-s1", "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
-    "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
-    "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam",
-) + TIMED_DEFAULT_RUNS
+) + LENT_LOCALISER_RUNS + TIMED_DEFAULT_RUNS
 """The ladder: runs evaluated from pixels and on exact cube poses."""
 
 CLOSED_LOOP_RUNS = (
@@ -62,10 +69,7 @@ CLOSED_LOOP_RUNS = (
     "r7-rand-fastwam-default", "r8-rand-2000ep", "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack",
     "s1-sort-meco", "s1-sort-fastwam", "s2-sort-meco", "s2-sort-fastwam", "s2-sort-meco-loc-s1",
     "s2-sort-fastwam-loc-s1", "s1-sort-meco-loc-s2",
-    "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
-    "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam",
-) + TIMED_DEFAULT_RUNS
+) + LENT_LOCALISER_RUNS + TIMED_DEFAULT_RUNS
 """The closed-loop block: the paper's metrics per task, and the CAN path."""
 
 CAN_PARITY_RUNS = ("r4-meco-rand-default", "d1-sort-meco-default", "r8-rand-2000ep")

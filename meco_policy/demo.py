@@ -112,8 +112,8 @@ def verdict(success_rate: float, episodes: int) -> str:
             "episodes in two runs on an idle 2-core machine (about 5000 steps each); fewer steps (a slower or "
             "busier machine) or the spread of a short run can leave it short. The closest command is "
             "`python -m meco_policy.train` with its defaults (1000 demonstrations, 45 min of MECo-WAM training "
-            "beside a 30-min localiser, 51-54 min from nothing on 2 cores): 80, 72 and 80% SR over 50 held-out "
-            "episodes for training seeds 0, 1 and 2. "
+            "beside a 30-min localiser, 48-50 min from nothing on 2 cores): 94, 86 and 94% SR over 50 held-out "
+            "episodes for meco training seeds 0, 1 and 2. "
             "What each lever did is in the README's pixel-policy recipe table.")
 
 
