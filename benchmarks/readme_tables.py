@@ -29,7 +29,8 @@ TIMED_DEFAULT_RUNS = (
 LENT_LOCALISER_RUNS = (
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
-    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam",
+    "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam", "s1-stack-meco-loc-fastwam", "s1-stack-fastwam-loc-meco",
+    "s2-stack-meco-loc-fastwam", "s2-stack-fastwam-loc-meco",
 )
 """Runs that are another run's WAM with a retrained or lent localiser; the ladder and closed-loop lists show them."""
 
