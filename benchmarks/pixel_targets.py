@@ -168,8 +168,9 @@ def paired_difference(meco: dict[int, float], fastwam: dict[int, float]) -> str 
 
 
 def pooled_defaults(rows: list[dict]) -> list[str]:
-    """Per env id with swapped rows at today's defaults: the timed and the swapped runs of the defaults as one
-    sample of seeds (a timed run wins a seed both have), each variant's mean ± CI and meco - fastwam."""
+    """Per env id where a swapped row at today's defaults fills a seed no timed run has: the timed and the swapped
+    runs of the defaults as one sample of seeds (a timed run wins a seed both have), each variant's mean ± CI and
+    meco - fastwam."""
     at_defaults = [r for r in rows if "success_rate" in r and recipe_label(r) == "defaults"]
     lines = []
     for env in sorted({r["env"] for r in at_defaults if r.get("localiser_swap")}):
@@ -177,6 +178,8 @@ def pooled_defaults(rows: list[dict]) -> list[str]:
         for r in sorted(at_defaults, key=lambda r: not r.get("localiser_swap")):  # timed rows come last and win
             if r["env"] == env and r["variant"] in by_seed:
                 by_seed[r["variant"]][r["seed"]] = r
+        if not any(r.get("localiser_swap") for seeds in by_seed.values() for r in seeds.values()):
+            continue  # timed runs cover every swapped seed: the table's defaults rows already say it all
         parts = []
         for variant, seeds in by_seed.items():
             if seeds:

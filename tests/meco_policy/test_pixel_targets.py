@@ -179,6 +179,8 @@ def test_a_localiser_swap_is_grouped_apart_and_pooled_only_in_its_own_line():
             "fastwam 70, 94*: 82.0 ± 152.5; meco 80, 90*: 85.0 ± 63.5; "
             "meco - fastwam = +3.0 ± 88.9 SR points over 2 paired seeds") in table
     assert "pooled" not in targets.targets_table(rows[:2])  # no swap: no pooled line
+    covered = rows[:2] + [{**_row("fastwam", 0, 10), **swap}]  # the only swap's seed is timed: nothing to pool
+    assert "pooled" not in targets.targets_table(covered)
 
 
 def test_record_takes_a_localiser_swap_without_a_wall_time_and_keeps_its_timed_row(tmp_path, monkeypatch, capsys):
