@@ -7,15 +7,21 @@ correlation with the gap over all runs, and in how many same-seed meco/fastwam p
 better belongs to the run with the higher SR from pixels.
 
 Usage: python benchmarks/localiser_vs_closed_loop.py RUN=ERRORS.json [RUN=ERRORS.json ...]
-       (RUN: a run folder with train_config.json, eval/ENV/results.json and eval/ENV-priv/results.json)
+       (RUN: a run folder with train_config.json and, under eval/, its training env's evaluations from pixels and
+       on the exact cube poses, told apart by the `object_source` each results.json ran with)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Callable, Sequence
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from meco_policy.pipeline.report_tables import eval_recipe, run_summary  # noqa: E402
 
 READING = "each frame"
 """The reading the policy gets by default (no cube memory)."""
@@ -34,19 +40,28 @@ MEASURES: dict[str, Callable[[dict], float]] = {
 """Held-out localiser measures; lower is better for each."""
 
 
-def _success_rate(path: Path) -> float:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no evaluation results (run meco_policy.evaluate first)")
-    return float(json.loads(path.read_text())["success_rate"]["mean"])
+def success_by_source(run: Path, env: str) -> dict[str, float]:
+    """SR of the run's evaluations on `env` without the cube memory, keyed by their `object_source`."""
+    rates = {}
+    for path in sorted(run.glob("eval/*/results.json")):
+        res = json.loads(path.read_text())
+        recipe = eval_recipe(res)
+        if res["env"] == env and not recipe.get("cube_memory"):
+            rates[recipe["object_source"]] = float(res["success_rate"]["mean"])
+    return rates
 
 
 def load_row(run: Path, errors_file: Path) -> dict:
     """One run's localiser measures and closed-loop success rates."""
-    cfg = json.loads((run / "train_config.json").read_text())
+    summary = run_summary(run)
     errors = json.loads(errors_file.read_text())
-    pixels = _success_rate(run / "eval" / cfg["env"] / "results.json")
-    exact = _success_rate(run / "eval" / f"{cfg['env']}-priv" / "results.json")
-    row = {"run": run.name, "variant": cfg["variant"], "seed": int(cfg["seed"]),
+    rates = success_by_source(run, summary["env"])
+    for source, what in (("pixels", "from pixels"), ("privileged", "on the exact cube poses")):
+        if source not in rates:
+            raise FileNotFoundError(f"{run}: no evaluation {what} on {summary['env']} under eval/ "
+                                    f"(run meco_policy.evaluate --object-source {source})")
+    pixels, exact = rates["pixels"], rates["privileged"]
+    row = {"run": run.name, "variant": summary["variant"], "seed": int(summary["seed"]),
            "sr_pixels": pixels, "sr_exact": exact, "gap": exact - pixels}
     row.update({name: fn(errors) for name, fn in MEASURES.items()})
     return row

@@ -25,9 +25,10 @@ def test_spearman_follows_rank_order_and_averages_ties():
 
 def _run(root: Path, name: str, variant: str, seed: int, sr: float, sr_exact: float, confused: float) -> str:
     run = root / name
-    for folder, rate in (("Env-v0", sr), ("Env-v0-priv", sr_exact)):
+    for folder, source, rate in (("Env-v0", "pixels", sr), ("Env-v0-priv", "privileged", sr_exact)):
         (run / "eval" / folder).mkdir(parents=True)
-        (run / "eval" / folder / "results.json").write_text(json.dumps({"success_rate": {"mean": rate}}))
+        (run / "eval" / folder / "results.json").write_text(json.dumps(
+            {"env": "Env-v0", "config": {"object_source": source}, "success_rate": {"mean": rate}}))
     (run / "train_config.json").write_text(json.dumps({"env": "Env-v0", "variant": variant, "seed": seed}))
     classes = [{"class": c, "mean": 3.0, "p90": 6.0} for c in ("all", "carried")]
     errors = root / f"{name}.json"
@@ -51,7 +52,7 @@ def test_pairs_are_ordered_by_the_measure_and_the_gap_is_exact_minus_pixels(tmp_
 def test_a_run_without_its_exact_pose_evaluation_is_named(tmp_path):
     arg = _run(tmp_path, "m0", "meco", 0, 94, 94, 0.01)
     (tmp_path / "m0" / "eval" / "Env-v0-priv" / "results.json").unlink()
-    with pytest.raises(FileNotFoundError, match="Env-v0-priv"):
+    with pytest.raises(FileNotFoundError, match="on the exact cube poses on Env-v0"):
         lvc.main([arg])
     with pytest.raises(SystemExit):
         lvc.main(["no-equals-sign"])
