@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 from typing import Callable, Sequence
 
+from scipy.stats import spearmanr
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from meco_policy.pipeline.report_tables import eval_recipe, run_summary  # noqa: E402
@@ -67,30 +69,13 @@ def load_row(run: Path, errors_file: Path) -> dict:
     return row
 
 
-def _ranks(values: Sequence[float]) -> list[float]:
-    order = sorted(range(len(values)), key=lambda i: values[i])
-    ranks = [0.0] * len(values)
-    i = 0
-    while i < len(order):
-        j = i
-        while j + 1 < len(order) and values[order[j + 1]] == values[order[i]]:
-            j += 1
-        for k in range(i, j + 1):  # ties share their mean rank
-            ranks[order[k]] = (i + j) / 2 + 1
-        i = j + 1
-    return ranks
-
-
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
-    """Spearman's rank correlation (Pearson on tie-averaged ranks); nan when either side is constant."""
+    """Spearman's rank correlation (ties share their mean rank); nan when either side is constant."""
     if len(x) != len(y) or len(x) < 2:
         raise ValueError(f"spearman needs two equal-length series of at least 2, got {len(x)} and {len(y)}")
-    rx, ry = _ranks(x), _ranks(y)
-    mx, my = sum(rx) / len(rx), sum(ry) / len(ry)
-    sxy = sum((a - mx) * (b - my) for a, b in zip(rx, ry))
-    sxx = sum((a - mx) ** 2 for a in rx)
-    syy = sum((b - my) ** 2 for b in ry)
-    return sxy / (sxx * syy) ** 0.5 if sxx and syy else float("nan")
+    if len(set(x)) < 2 or len(set(y)) < 2:
+        return float("nan")  # scipy returns nan here too, with a warning
+    return float(spearmanr(x, y).statistic)
 
 
 def pair_agreement(rows: list[dict], measure: str) -> tuple[int, int]:

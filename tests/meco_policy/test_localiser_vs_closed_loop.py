@@ -17,7 +17,7 @@ _spec.loader.exec_module(lvc)
 def test_spearman_follows_rank_order_and_averages_ties():
     assert lvc.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
     assert lvc.spearman([1, 2, 3, 4], [9, 7, 5, 1]) == pytest.approx(-1.0)
-    assert lvc._ranks([5.0, 1.0, 5.0]) == [2.5, 1.0, 2.5]
+    assert lvc.spearman([5, 1, 5], [3, 1, 2]) == pytest.approx(3 ** 0.5 / 2)  # x's ties share rank 2.5
     assert math.isnan(lvc.spearman([1, 1, 1], [1, 2, 3]))
     with pytest.raises(ValueError):
         lvc.spearman([1, 2], [1, 2, 3])
