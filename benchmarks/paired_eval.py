@@ -21,6 +21,10 @@ from typing import Sequence
 from scipy.stats import binomtest
 
 
+def _p_text(p: float) -> str:
+    return f"{p:.2f}" if p >= 0.01 else f"{p:.1e}"
+
+
 @dataclass(frozen=True)
 class Paired:
     """Layouts both runs evaluated, and how their successes split."""
@@ -35,7 +39,7 @@ class Paired:
     def line(self, name_a: str, name_b: str) -> str:
         return (f"{name_a} {100.0 * self.success_a / self.layouts:.0f} % vs {name_b} "
                 f"{100.0 * self.success_b / self.layouts:.0f} % over {self.layouts} layouts: "
-                f"only A {self.only_a}, only B {self.only_b}, p = {self.p_value:.2f}")
+                f"only A {self.only_a}, only B {self.only_b}, p = {_p_text(self.p_value)}")
 
 
 def load_successes(path: str | Path) -> dict[int, bool]:
