@@ -3,19 +3,51 @@
 Per (variant, seed) run: video PSNR / SSIM and action MSE (x10) on held-out windows (`offline_metrics`), and
 closed-loop success on the clean env and its randomized twin (`evaluation`). `ablate` writes `<out>/ablation.json`
 (per-run values too) and `<out>/ablation.md` (mean ± 95% CI over seeds, `report_tables.ablation_markdown`).
-The command line is `python -m meco_policy.ablate`.
+Each measured run also keeps its values in `<run>/ablation_metrics.json`: the same command, run again after a
+stop, finishes the interrupted run from its checkpoint and measures each run once. The command line is
+`python -m meco_policy.ablate`.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
+from meco_policy.errors import ConfigError
 from meco_policy.pipeline.atomic import atomic_write_json
 from meco_policy.pipeline.configuration_policy import AblateConfig, EvalConfig, TrainConfig
 from meco_policy.pipeline.evaluation import evaluate
 from meco_policy.pipeline.offline_metrics import offline_metrics
 from meco_policy.pipeline.report_tables import ablation_markdown
 from meco_policy.pipeline.training import train
+
+
+RUN_METRICS_FILE = "ablation_metrics.json"
+"""A measured run's values, beside the sweep settings they were measured under."""
+
+_NOT_MEASURED = ("variants", "seeds", "out", "eval_workers", "num_threads")
+"""AblateConfig fields that do not change what a run's numbers mean."""
+
+
+def _measured_under(cfg: AblateConfig) -> dict:
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_MEASURED}
+
+
+def _saved_metrics(cfg: AblateConfig, run: Path) -> dict | None:
+    """The run's saved values when it was measured under this sweep's settings; None when not measured yet."""
+    path = run / RUN_METRICS_FILE
+    if not path.is_file():
+        return None
+    try:
+        saved = json.loads(path.read_text())
+        measured_under, metrics = saved["measured_under"], saved["metrics"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{path} is unreadable ({exc}); delete it to measure the run again") from exc
+    changed = sorted(k for k, v in _measured_under(cfg).items() if measured_under.get(k) != v)
+    if changed:
+        raise ConfigError(f"{run} was measured with other {', '.join(changed)}; use another --out for these "
+                          f"settings (or delete {path} to measure the run again)")
+    return metrics
 
 
 def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
@@ -29,8 +61,11 @@ def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
 
 
 def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> dict:
-    """Train (or finish) one run, then measure it; returns its metrics."""
+    """Train (or finish) one run, then measure it, unless it was measured already; returns its metrics."""
     tcfg = _train_config(cfg, variant, seed)
+    saved = _saved_metrics(cfg, Path(tcfg.out))
+    if saved is not None:
+        return saved
     result = train(tcfg, quiet=quiet)
     metrics = offline_metrics(result.run_dir, Path(tcfg.dataset_dir()), cfg.windows, seed, tcfg.tokenizer_steps)
     for column, env in (("sr_clean", cfg.env), ("sr_random", cfg.random_env_id())):
@@ -40,12 +75,18 @@ def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> d
         metrics[column] = res["success_rate"]["mean"]
     metrics["sr_avg"] = 0.5 * (metrics["sr_clean"] + metrics["sr_random"])
     metrics.update(variant=variant, seed=seed, steps=result.steps_done, train_minutes=result.elapsed_s / 60)
+    atomic_write_json(result.run_dir / RUN_METRICS_FILE, {"measured_under": _measured_under(cfg), "metrics": metrics})
     return metrics
 
 
 def ablate(cfg: AblateConfig, quiet: bool = True) -> dict:
     """Run the sweep; writes `<out>/ablation.json` and `<out>/ablation.md`; returns the JSON dict."""
-    runs = [run_one(cfg, v, s, quiet) for v in cfg.variant_list() for s in cfg.seed_list()]
+    plan = [(v, s) for v in cfg.variant_list() for s in cfg.seed_list()]
+    runs = []
+    for i, (variant, seed) in enumerate(plan, 1):
+        if not quiet:
+            print(f"ablation run {i}/{len(plan)}: {variant} seed {seed}", flush=True)
+        runs.append(run_one(cfg, variant, seed, quiet))
     out = {"config": dataclasses.asdict(cfg), "runs": runs, "table_markdown": ablation_markdown(cfg, runs)}
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(cfg.out) / "ablation.json", out)

@@ -1,4 +1,5 @@
 """Ablation sweep (smoke budget), its metrics and CI table; the depth probe; the README report."""
+import dataclasses
 import json
 
 import numpy as np
@@ -6,6 +7,7 @@ import pytest
 import torch
 
 from _policy_fixtures import SMALL_MODEL, write_synthetic_dataset
+from meco_policy.errors import ConfigError
 from meco_policy.pipeline.ablation import ablate
 from meco_policy.pipeline.confidence import mean_ci95
 from meco_policy.pipeline.configuration_policy import AblateConfig
@@ -26,7 +28,7 @@ def test_psnr_ssim_and_ci_against_hand_values():
 
 
 @pytest.mark.timeout(240)
-def test_smoke_sweep_and_depth_probe_and_report(tmp_path):
+def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     from meco_policy.depth_probe import main as probe_main
     from meco_policy.report import main as report_main
 
@@ -44,6 +46,19 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path):
     assert "| fastwam | 1 |" in out["table_markdown"] and (tmp_path / "abl" / "ablation.md").is_file()
     fastwam_row = next(line for line in out["table_markdown"].splitlines() if line.startswith("| fastwam |"))
     assert "±" not in fastwam_row and "one seed: no interval" in out["table_markdown"]
+
+    # a second call (a sweep restarted into the same folder) reads each run's saved values: nothing retrains
+    def no_training(*_args, **_kwargs):
+        raise AssertionError("a measured run was trained again")
+    monkeypatch.setattr("meco_policy.pipeline.ablation.train", no_training)
+    assert ablate(dataclasses.replace(cfg, eval_workers=2))["runs"] == out["runs"]  # workers change no value
+    with pytest.raises(ConfigError, match="eval_episodes"):  # values measured otherwise are not mixed in
+        ablate(dataclasses.replace(cfg, eval_episodes=2))
+    saved = tmp_path / "abl" / "meco" / "s0" / "ablation_metrics.json"
+    saved.write_text(saved.read_text()[:20])
+    with pytest.raises(ConfigError, match="unreadable"):
+        ablate(cfg)
+    monkeypatch.undo()
 
     runs = [str(tmp_path / "abl" / "fastwam" / "s0"), str(tmp_path / "abl" / "meco" / "s0")]
     probe = probe_main(["--runs", *runs, "--steps", "20", "--every", "8", "--out", str(tmp_path / "probe.json")])
