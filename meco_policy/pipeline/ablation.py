@@ -3,9 +3,10 @@
 Per (variant, seed) run: video PSNR / SSIM and action MSE (x10) on held-out windows (`offline_metrics`), and
 closed-loop success on the clean env and its randomized twin (`evaluation`). `ablate` writes `<out>/ablation.json`
 (per-run values too) and `<out>/ablation.md` (mean ± 95% CI over seeds, `report_tables.ablation_markdown`).
-Each measured run also keeps its values in `<run>/ablation_metrics.json`: the same command, run again after a
-stop, finishes the interrupted run from its checkpoint and measures each run once. The command line is
-`python -m meco_policy.ablate`.
+Each measured run also keeps its values in `<run>/ablation_metrics.json`, and with `archive` set a copy in
+`<archive>/<variant>-s<seed>.json`: the same command, run again after a stop, finishes the interrupted run from its
+checkpoint and measures each run once, and with the archive it goes on where the run folders are gone. The
+command line is `python -m meco_policy.ablate`.
 """
 from __future__ import annotations
 
@@ -19,13 +20,14 @@ from meco_policy.pipeline.configuration_policy import AblateConfig, EvalConfig, 
 from meco_policy.pipeline.evaluation import evaluate
 from meco_policy.pipeline.offline_metrics import offline_metrics
 from meco_policy.pipeline.report_tables import ablation_markdown
+from meco_policy.pipeline.run_assets import ensure_dataset
 from meco_policy.pipeline.training import train
 
 
 RUN_METRICS_FILE = "ablation_metrics.json"
 """A measured run's values, beside the sweep settings they were measured under."""
 
-_NOT_MEASURED = ("variants", "seeds", "out", "eval_workers", "num_threads")
+_NOT_MEASURED = ("variants", "seeds", "out", "archive", "eval_workers", "num_threads")
 """AblateConfig fields that do not change what a run's numbers mean."""
 
 
@@ -33,10 +35,20 @@ def _measured_under(cfg: AblateConfig) -> dict:
     return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_MEASURED}
 
 
-def _saved_metrics(cfg: AblateConfig, run: Path) -> dict | None:
+def _metrics_files(cfg: AblateConfig, variant: str, seed: int, run: Path) -> list[Path]:
+    """Where a run's values are kept: the archive copy first (when the sweep has one), then the run folder."""
+    own = run / RUN_METRICS_FILE
+    return [Path(cfg.archive) / f"{_folder_name(variant)}-s{seed}.json", own] if cfg.archive else [own]
+
+
+def _folder_name(variant: str) -> str:
+    return variant.replace("+", "plus")
+
+
+def _saved_metrics(cfg: AblateConfig, variant: str, seed: int, run: Path) -> dict | None:
     """The run's saved values when it was measured under this sweep's settings; None when not measured yet."""
-    path = run / RUN_METRICS_FILE
-    if not path.is_file():
+    path = next((p for p in _metrics_files(cfg, variant, seed, run) if p.is_file()), None)
+    if path is None:
         return None
     try:
         saved = json.loads(path.read_text())
@@ -45,14 +57,14 @@ def _saved_metrics(cfg: AblateConfig, run: Path) -> dict | None:
         raise ConfigError(f"{path} is unreadable ({exc}); delete it to measure the run again") from exc
     changed = sorted(k for k, v in _measured_under(cfg).items() if measured_under.get(k) != v)
     if changed:
-        raise ConfigError(f"{run} was measured with other {', '.join(changed)}; use another --out for these "
-                          f"settings (or delete {path} to measure the run again)")
+        raise ConfigError(f"{path} was measured with other {', '.join(changed)}; use another --out (and --archive) "
+                          f"for these settings, or delete {path} to measure the run again")
     return metrics
 
 
 def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
     extra = {k: v for k, v in (("lr", cfg.lr), ("tokenizer_steps", cfg.tokenizer_steps)) if v is not None}
-    run = Path(cfg.out) / variant.replace("+", "plus") / f"s{seed}"
+    run = Path(cfg.out) / _folder_name(variant) / f"s{seed}"
     return TrainConfig(env=cfg.env, dataset=cfg.dataset, variant=variant, seed=seed, steps=cfg.steps,
                        batch_size=cfg.batch_size, action_windows=cfg.action_windows,
                        time_budget_min=cfg.time_budget_min, out=str(run),
@@ -63,7 +75,7 @@ def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
 def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> dict:
     """Train (or finish) one run, then measure it, unless it was measured already; returns its metrics."""
     tcfg = _train_config(cfg, variant, seed)
-    saved = _saved_metrics(cfg, Path(tcfg.out))
+    saved = _saved_metrics(cfg, variant, seed, Path(tcfg.out))
     if saved is not None:
         return saved
     result = train(tcfg, quiet=quiet)
@@ -75,13 +87,20 @@ def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> d
         metrics[column] = res["success_rate"]["mean"]
     metrics["sr_avg"] = 0.5 * (metrics["sr_clean"] + metrics["sr_random"])
     metrics.update(variant=variant, seed=seed, steps=result.steps_done, train_minutes=result.elapsed_s / 60)
-    atomic_write_json(result.run_dir / RUN_METRICS_FILE, {"measured_under": _measured_under(cfg), "metrics": metrics})
+    record = {"measured_under": _measured_under(cfg), "metrics": metrics}
+    for path in _metrics_files(cfg, variant, seed, result.run_dir):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, record)
     return metrics
 
 
 def ablate(cfg: AblateConfig, quiet: bool = True) -> dict:
     """Run the sweep; writes `<out>/ablation.json` and `<out>/ablation.md`; returns the JSON dict."""
-    plan = [(v, s) for v in cfg.variant_list() for s in cfg.seed_list()]
+    # every variant gets a seed before any gets two
+    plan = [(v, s) for s in cfg.seed_list() for v in cfg.variant_list()]
+    if plan:  # before any run, which would collect with its own training seed
+        first = _train_config(cfg, *plan[0])
+        ensure_dataset(Path(first.dataset_dir()), cfg.env, first.episodes, cfg.data_seed, quiet=quiet)
     runs = []
     for i, (variant, seed) in enumerate(plan, 1):
         if not quiet:

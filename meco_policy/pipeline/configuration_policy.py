@@ -276,7 +276,8 @@ class EvalConfig:
         workers: parallel envs (gymnasium async vector env when > 1).
         max_steps: per-episode step cap; None uses the env's registered limit.
         videos: how many rollouts to save as mp4.
-        out: output folder; default `<ckpt>/eval/<env>`.
+        out: output folder; default `<ckpt>/eval/<env>`, or `<ckpt>/eval/<env>-priv` on the exact poses, so that
+            the two evaluations of a run never overwrite each other.
         n_action_steps: override the checkpoint's re-planning interval.
         ensemble_decay: temporal ensembling of the executed actions (see `PolicyConfig.ensemble_decay`);
             None keeps the checkpoint's setting.
@@ -335,6 +336,8 @@ class AblateConfig:
         env: clean env id (training data and the "Clean" column).
         random_env: randomized env id for the "Random" column; "" derives `<env minus -v0>Randomized-v0`.
         dataset: dataset folder (collected when missing); default `data/<env>`.
+        data_seed: collection seed of a missing dataset, fixed so that every run, on any machine, trains on the
+            same demonstrations whichever seed comes first.
         steps, batch_size, action_windows, time_budget_min, lr, model_overrides, tokenizer_steps: training
             budget, identical for every run (see TrainConfig).
         eval_episodes: closed-loop episodes per env per run.
@@ -343,6 +346,8 @@ class AblateConfig:
         windows: held-out windows for the video/action metrics.
         num_threads: torch CPU threads of the training runs; 0 means all cores.
         out: sweep folder; runs go to `<out>/<variant>/s<seed>`.
+        archive: folder that keeps a copy of each measured run's values as `<variant>-s<seed>.json`, read
+            before the run folder, so a sweep can go on elsewhere after `out` is lost; "" keeps none.
     """
 
     variants: str = "fastwam,+4d,+read,+geo,+tem,full-uniform,meco"
@@ -350,6 +355,7 @@ class AblateConfig:
     env: str = "MecoStackCubes-v0"
     random_env: str = ""
     dataset: str | None = None
+    data_seed: int = 0
     steps: int = TrainConfig.steps
     batch_size: int = TrainConfig.batch_size
     action_windows: int = TrainConfig.action_windows
@@ -363,6 +369,7 @@ class AblateConfig:
     windows: int = 64
     num_threads: int = 0
     out: str = "runs/ablation"
+    archive: str = ""
 
     def variant_list(self) -> list[str]:
         return [v.strip() for v in self.variants.split(",") if v.strip()]

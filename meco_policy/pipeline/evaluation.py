@@ -173,6 +173,11 @@ def registered_max_steps(env_id: str) -> int:
     return int(spec.max_episode_steps or 300)
 
 
+def default_out(cfg: EvalConfig) -> Path:
+    """`<ckpt>/eval/<env>`, with `-priv` for the exact cube poses: the folder the report reads each setting from."""
+    return Path(cfg.ckpt) / "eval" / (cfg.env + ("-priv" if cfg.object_source == "privileged" else ""))
+
+
 def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     """Evaluate a checkpoint (or a given policy) and write results.json plus a few mp4 rollouts.
 
@@ -186,7 +191,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
                              num_inference_steps=cfg.num_inference_steps, cube_memory=cfg.cube_memory,
                              follow_grasp=cfg.follow_grasp, anchor_grasp=cfg.anchor_grasp)
     camera = policy.config.camera
-    out = Path(cfg.out or Path(cfg.ckpt) / "eval" / cfg.env)
+    out = Path(cfg.out or default_out(cfg))
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)

@@ -27,6 +27,26 @@ def test_psnr_ssim_and_ci_against_hand_values():
     assert mean_ci95([5.0]) == (5.0, 0.0)
 
 
+def test_sweep_collects_its_data_with_the_data_seed_not_the_first_runs_seed(tmp_path, monkeypatch):
+    collected = []
+
+    class Collected(Exception):
+        pass
+
+    def fake_collect(dataset_dir, env_id, episodes, seed, quiet=False):
+        collected.append((str(dataset_dir), env_id, episodes, seed))
+        raise Collected
+
+    monkeypatch.setattr("meco_policy.pipeline.ablation.ensure_dataset", fake_collect)
+    cfg = AblateConfig(variants="meco", seeds="2,1", dataset=str(tmp_path / "ds"), out=str(tmp_path / "abl"))
+    with pytest.raises(Collected):
+        ablate(cfg)
+    with pytest.raises(Collected):
+        ablate(dataclasses.replace(cfg, data_seed=7))
+    assert collected == [(str(tmp_path / "ds"), "MecoStackCubes-v0", 1000, 0),
+                         (str(tmp_path / "ds"), "MecoStackCubes-v0", 1000, 7)]
+
+
 @pytest.mark.timeout(240)
 def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     from meco_policy.depth_probe import main as probe_main
@@ -35,7 +55,8 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     dataset = write_synthetic_dataset(tmp_path / "ds", episodes=4, length=40)
     cfg = AblateConfig(variants="fastwam,meco", seeds="0", dataset=str(dataset), steps=3, batch_size=4,
                        action_windows=2, model_overrides=json.dumps(SMALL_MODEL), tokenizer_steps=4, eval_episodes=1,
-                       eval_workers=1, eval_max_steps=4, windows=6, out=str(tmp_path / "abl"))
+                       eval_workers=1, eval_max_steps=4, windows=6, out=str(tmp_path / "abl"),
+                       archive=str(tmp_path / "archive"))
     out = ablate(cfg)
     assert [r["variant"] for r in out["runs"]] == ["fastwam", "meco"]
     saved = json.loads((tmp_path / "abl" / "meco" / "s0" / "train_config.json").read_text())
@@ -52,12 +73,17 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
         raise AssertionError("a measured run was trained again")
     monkeypatch.setattr("meco_policy.pipeline.ablation.train", no_training)
     assert ablate(dataclasses.replace(cfg, eval_workers=2))["runs"] == out["runs"]  # workers change no value
+    assert sorted(p.name for p in (tmp_path / "archive").iterdir()) == ["fastwam-s0.json", "meco-s0.json"]
+    # the archive alone carries the sweep on when the run folders are gone (another machine)
+    assert ablate(dataclasses.replace(cfg, out=str(tmp_path / "elsewhere")))["runs"] == out["runs"]
     with pytest.raises(ConfigError, match="eval_episodes"):  # values measured otherwise are not mixed in
         ablate(dataclasses.replace(cfg, eval_episodes=2))
-    saved = tmp_path / "abl" / "meco" / "s0" / "ablation_metrics.json"
-    saved.write_text(saved.read_text()[:20])
-    with pytest.raises(ConfigError, match="unreadable"):
-        ablate(cfg)
+    run_copy = tmp_path / "abl" / "meco" / "s0" / "ablation_metrics.json"
+    archive_copy = tmp_path / "archive" / "meco-s0.json"
+    for saved, sweep in ((run_copy, dataclasses.replace(cfg, archive="")), (archive_copy, cfg)):
+        saved.write_text(saved.read_text()[:20])
+        with pytest.raises(ConfigError, match="unreadable"):
+            ablate(sweep)
     monkeypatch.undo()
 
     runs = [str(tmp_path / "abl" / "fastwam" / "s0"), str(tmp_path / "abl" / "meco" / "s0")]

@@ -1,15 +1,13 @@
 """benchmarks/archive_run.py copies what the report tables read and leaves the weights behind."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "archive_run.py"
-_spec = importlib.util.spec_from_file_location("archive_run", _SCRIPT)
-archive_run = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(archive_run)
+from _benchmark_script import load_benchmark
+
+archive_run = load_benchmark("archive_run")
 
 
 def _touch(path: Path, text: str = "{}") -> None:

@@ -15,6 +15,8 @@ from meco_policy.model.configuration_meco import LocaliserConfig, MecoConfig
 from meco_policy.model.localiser import WEIGHTS_FILE, CubeLocaliser, load_localiser, save_localiser
 from meco_policy.model.state_targets import state_head_targets
 from meco_policy.pipeline.checkpoint import CheckpointCorrupt, resolve_checkpoint
+from meco_policy.pipeline.configuration_policy import EvalConfig
+from meco_policy.pipeline.evaluation import evaluate
 from meco_policy.pipeline.object_inputs import (
     TrainingObjects, instruction_role_order, position_noise_std, role_ordered, training_features,
 )
@@ -135,6 +137,14 @@ def test_privileged_source_reads_the_simulator_state(run_dir):
         policy.prepare_inputs({k: v for k, v in obs.items() if k != "environment_state"})
     with pytest.raises(ConfigError):
         load_policy(run_dir, object_source="oracle")
+
+
+def test_pixel_and_exact_pose_evaluations_default_to_their_own_folders(run_dir):
+    for source in ("pixels", "privileged"):
+        evaluate(EvalConfig(ckpt=str(run_dir), episodes=1, max_steps=2, videos=0, object_source=source), quiet=True)
+    for folder, source in (("MecoStackCubes-v0", "pixels"), ("MecoStackCubes-v0-priv", "privileged")):
+        saved = json.loads((run_dir / "eval" / folder / "results.json").read_text())
+        assert saved["config"]["object_source"] == source  # the second evaluation did not overwrite the first
 
 
 def test_missing_or_corrupt_localiser_is_a_typed_error(run_dir, tmp_path):

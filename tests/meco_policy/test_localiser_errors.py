@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 import torch
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "localiser_errors.py"
-_spec = importlib.util.spec_from_file_location("localiser_errors", _SCRIPT)
-localiser_errors = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(localiser_errors)
+from _benchmark_script import load_benchmark
+
+localiser_errors = load_benchmark("localiser_errors")
 
 EDGE = 0.044
 

@@ -1,17 +1,15 @@
 """benchmarks/localiser_vs_closed_loop.py: rank correlation, same-seed pair agreement, and what it reads."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "localiser_vs_closed_loop.py"
-_spec = importlib.util.spec_from_file_location("localiser_vs_closed_loop", _SCRIPT)
-lvc = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(lvc)
+from _benchmark_script import load_benchmark
+
+lvc = load_benchmark("localiser_vs_closed_loop")
 
 
 def test_spearman_follows_rank_order_and_averages_ties():

@@ -1,19 +1,15 @@
 """benchmarks/paired_eval.py: layouts matched by seed, discordant counts, the exact McNemar p-value."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "paired_eval.py"
-_spec = importlib.util.spec_from_file_location("paired_eval", _SCRIPT)
-pe = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = pe  # dataclasses look their module up here
-_spec.loader.exec_module(pe)
+from _benchmark_script import load_benchmark
+
+pe = load_benchmark("paired_eval")
 
 
 def _results(path: Path, successes: dict[int, bool]) -> Path:

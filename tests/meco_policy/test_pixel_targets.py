@@ -2,20 +2,17 @@
 --record adds a finished run."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
 
+from _benchmark_script import load_benchmark
 from meco_envs.expert import EXPERT_VERSION
 from meco_policy.pipeline.configuration_policy import TrainConfig, default_episodes
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pixel_targets.py"
-_spec = importlib.util.spec_from_file_location("pixel_targets", _SCRIPT)
-targets = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(targets)
+targets = load_benchmark("pixel_targets")
 
 
 def _row(variant: str, seed: int, sr: float | None, **train) -> dict:

@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
 
+from _benchmark_script import load_benchmark
 from meco_envs.dataset import LowDimEpisode
 from meco_policy.model.localiser import CubeLocaliser
 from meco_policy.pipeline.localiser_training import position_error_mm
 from meco_policy.model.state_targets import cube_features, state_head_targets
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "pose_from_pixels.py"
-_spec = importlib.util.spec_from_file_location("pose_from_pixels", _SCRIPT)
-pose = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(pose)
+pose = load_benchmark("pose_from_pixels")
 
 
 def _environment_state(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -1,15 +1,12 @@
 """benchmarks/privileged_budget.py: budgets parse with clear errors, the table sorts rows and lands in the README."""
 import argparse
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "privileged_budget.py"
-_spec = importlib.util.spec_from_file_location("privileged_budget", _SCRIPT)
-budget = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(budget)
+from _benchmark_script import load_benchmark
+
+budget = load_benchmark("privileged_budget")
 
 
 def test_budgets_parse_and_bad_ones_say_what_is_expected():

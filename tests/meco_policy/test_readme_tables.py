@@ -1,13 +1,9 @@
 """benchmarks/readme_tables.py: its run lists name archived runs, and its commands write every README block."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+from _benchmark_script import load_benchmark
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "readme_tables.py"
-_spec = importlib.util.spec_from_file_location("readme_tables", _SCRIPT)
-tables = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(tables)
+tables = load_benchmark("readme_tables")
 
 
 def test_every_listed_run_is_archived():

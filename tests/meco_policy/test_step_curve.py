@@ -1,18 +1,15 @@
 """benchmarks/step_curve.py: one point per kept checkpoint, the run's own evaluation last, honest intervals."""
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 
+from _benchmark_script import load_benchmark
 from meco_policy.pipeline.confidence import wilson_ci95
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "step_curve.py"
-_spec = importlib.util.spec_from_file_location("step_curve", _SCRIPT)
-step_curve = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(step_curve)
+step_curve = load_benchmark("step_curve")
 
 
 def _results(wins: list[int], seed: int = 100000) -> str:

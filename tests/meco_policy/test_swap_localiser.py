@@ -2,22 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
 import torch
 
+from _benchmark_script import load_benchmark
 from _policy_fixtures import SMALL_MODEL, looking_down_pose, small_train_config, write_synthetic_dataset
 from meco_policy import load_policy
 from meco_policy.pipeline.checkpoint import load_checkpoint, resolve_checkpoint
 from meco_policy.pipeline.training import train
 
-_SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "swap_localiser.py"
-_spec = importlib.util.spec_from_file_location("swap_localiser", _SCRIPT)
-swap_localiser = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(swap_localiser)
+swap_localiser = load_benchmark("swap_localiser")
 
 LOCALISER_ON = {**SMALL_MODEL, "localiser.enabled": True, "localiser.train_minutes": 0.02, "localiser.channels": 8,
                 "localiser.keypoints": 4, "localiser.frame_stride": 2}
