@@ -1,8 +1,9 @@
 """Closed-loop evaluation in (vector) gymnasium envs: rollouts, results.json and a few mp4 videos.
 
 Episode i runs with env seed `seed + i`, so two checkpoints evaluated with the same arguments face
-the same initial scenes. The metrics are those of `episode_metrics`; the command line is
-`python -m meco_policy.evaluate`.
+the same initial scenes. The policy's sampling noise is seeded from `seed` too, so the same checkpoint evaluated
+twice with the same arguments gives the same results. The metrics are those of `episode_metrics`; the command
+line is `python -m meco_policy.evaluate`.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from typing import Any, Callable, Sequence
 import cv2
 import gymnasium as gym
 import numpy as np
+import torch
 from tqdm import tqdm
 
 import meco_envs  # noqa: F401  (registers the env ids with gymnasium)
@@ -194,6 +196,8 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     out = Path(cfg.out or default_out(cfg))
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
+    # without this the flow's initial noise differs per call: one checkpoint gave 38 % and 48 % on the same seeds
+    torch.manual_seed(cfg.seed)
     bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)
     t0 = time.monotonic()
     episodes, videos = run_rollouts(

@@ -3,6 +3,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from meco_policy.pipeline.configuration_policy import EvalConfig, PolicyConfig
 from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate, format_table
@@ -83,6 +84,26 @@ def test_a_policy_that_reads_camera_poses_gets_them_from_the_vector_env(tmp_path
     policy = _CameraPosePolicy()
     evaluate(cfg, policy=policy, quiet=True)
     assert policy.poses.shape == (2, 4, 4) and not np.allclose(policy.poses[0], policy.poses[1])  # jittered
+
+
+class _NoisyPolicy(_HoldPolicy):
+    """Records the first number it draws from torch's global generator, as the action flow's noise does."""
+
+    def select_action(self, obs):
+        if not hasattr(self, "draw"):
+            self.draw = float(torch.rand(()))
+        return super().select_action(obs)
+
+
+def test_the_policy_noise_is_seeded_by_the_evaluation_seed(tmp_path):
+    draws = []
+    for seed in (100000, 100000, 100050):
+        torch.rand(7)  # whatever ran before must not matter
+        policy = _NoisyPolicy()
+        evaluate(EvalConfig(ckpt=str(tmp_path), episodes=1, max_steps=2, videos=0, seed=seed,
+                            out=str(tmp_path / "eval")), policy=policy, quiet=True)
+        draws.append(policy.draw)
+    assert draws[0] == draws[1] and draws[0] != draws[2]
 
 
 def test_write_video_rejects_empty(tmp_path):
