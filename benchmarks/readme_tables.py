@@ -23,7 +23,7 @@ RECIPE = RESULTS / "recipe"
 TIMED_DEFAULT_RUNS = (
     "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam",
     "s2-stack-meco", "s2-stack-fastwam", "t1-sort-meco", "t1-sort-fastwam",
-    "t2-sort-meco", "t2-sort-fastwam",
+    "t2-sort-meco", "t2-sort-fastwam", "t3-rand-meco", "t3-rand-fastwam",
 )
 """Runs of today's training defaults timed from nothing; every table lists them."""
 
