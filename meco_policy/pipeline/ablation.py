@@ -16,7 +16,7 @@ from pathlib import Path
 
 from meco_policy.errors import ConfigError
 from meco_policy.pipeline.atomic import atomic_write_json
-from meco_policy.pipeline.configuration_policy import AblateConfig, EvalConfig, TrainConfig
+from meco_policy.pipeline.configuration_policy import AblateConfig, EvalConfig, TrainConfig, variant_slug
 from meco_policy.pipeline.evaluation import evaluate
 from meco_policy.pipeline.offline_metrics import offline_metrics
 from meco_policy.pipeline.report_tables import ablation_markdown
@@ -38,11 +38,7 @@ def _measured_under(cfg: AblateConfig) -> dict:
 def _metrics_files(cfg: AblateConfig, variant: str, seed: int, run: Path) -> list[Path]:
     """Where a run's values are kept: the archive copy first (when the sweep has one), then the run folder."""
     own = run / RUN_METRICS_FILE
-    return [Path(cfg.archive) / f"{_folder_name(variant)}-s{seed}.json", own] if cfg.archive else [own]
-
-
-def _folder_name(variant: str) -> str:
-    return variant.replace("+", "plus")
+    return [Path(cfg.archive) / f"{variant_slug(variant)}-s{seed}.json", own] if cfg.archive else [own]
 
 
 def _saved_metrics(cfg: AblateConfig, variant: str, seed: int, run: Path) -> dict | None:
@@ -64,7 +60,7 @@ def _saved_metrics(cfg: AblateConfig, variant: str, seed: int, run: Path) -> dic
 
 def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
     extra = {k: v for k, v in (("lr", cfg.lr), ("tokenizer_steps", cfg.tokenizer_steps)) if v is not None}
-    run = Path(cfg.out) / _folder_name(variant) / f"s{seed}"
+    run = Path(cfg.out) / variant_slug(variant) / f"s{seed}"
     return TrainConfig(env=cfg.env, dataset=cfg.dataset, variant=variant, seed=seed, steps=cfg.steps,
                        batch_size=cfg.batch_size, action_windows=cfg.action_windows,
                        time_budget_min=cfg.time_budget_min, out=str(run),

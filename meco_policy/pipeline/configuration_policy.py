@@ -234,7 +234,7 @@ class TrainConfig:
         return f"data/{self.env}-place{self.place_noise_m * 1000:g}mm" if self.place_noise_m else f"data/{self.env}"
 
     def out_dir(self) -> str:
-        slug = self.variant.replace("+", "plus")
+        slug = variant_slug(self.variant)
         return self.out or f"runs/{self.env}-{slug}-{self.preset}-s{self.seed}"
 
 
@@ -244,6 +244,11 @@ _BEFORE_THE_FIELD: dict[str, Any] = {"action_windows": 0}
 
 EPISODES = 1000
 RANDOMIZED_EPISODES = 2000
+
+
+def variant_slug(variant: str) -> str:
+    """The variant's name as it goes into folder names (`+4d` -> `plus4d`)."""
+    return variant.replace("+", "plus")
 
 
 def default_episodes(env: str) -> int:
