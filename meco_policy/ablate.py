@@ -1,7 +1,8 @@
 """The paper's ablation: train every variant on the same data and budget over seeds, then measure.
 
     python -m meco_policy.ablate --variants fastwam,+4d,+read,+geo,+tem,full-uniform,meco --seeds 0,1,2 \
-        --steps 3000 --time-budget-min 20 --eval-episodes 20 --out runs/ablation --archive results/ablation
+        --steps 3000 --time-budget-min 20 --eval-episodes 20 --out runs/ablation \
+        --archive benchmarks/results/ablation
 
 Per (variant, seed) run, on the same dataset and training budget:
     video PSNR / SSIM  of the predicted future keyframes f1, f2, fh, decoded by the frozen tokenizer,

@@ -176,7 +176,7 @@ def registered_max_steps(env_id: str) -> int:
 
 
 def default_out(cfg: EvalConfig) -> Path:
-    """`<ckpt>/eval/<env>`, with `-priv` for the exact cube poses: the folder the report reads each setting from."""
+    """`<ckpt>/eval/<env>`, with `-priv` for the exact cube poses (the report tells them apart by their config)."""
     return Path(cfg.ckpt) / "eval" / (cfg.env + ("-priv" if cfg.object_source == "privileged" else ""))
 
 
