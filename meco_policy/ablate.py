@@ -1,8 +1,7 @@
 """The paper's ablation: train every variant on the same data and budget over seeds, then measure.
 
     python -m meco_policy.ablate --variants fastwam,+4d,+read,+geo,+tem,full-uniform,meco --seeds 0,1,2 \
-        --steps 3000 --time-budget-min 20 --eval-episodes 20 --out runs/ablation \
-        --archive benchmarks/results/ablation
+        --out runs/ablation --archive benchmarks/results/ablation
 
 Per (variant, seed) run, on the same dataset and training budget:
     video PSNR / SSIM  of the predicted future keyframes f1, f2, fh, decoded by the frozen tokenizer,
@@ -13,7 +12,8 @@ Per (variant, seed) run, on the same dataset and training budget:
 The table reports mean ± 95% confidence half-width (Student t over seeds). Everything is written to
 `<out>/ablation.json` (per-run values too) and `<out>/ablation.md`. Runs go seed by seed (every variant at
 seed 0 first); rerun the command after a stop and it does only what is missing, from `--archive` too when the
-run folders are gone.
+run folders are gone. Every run at a seed reads one localiser, trained once per seed, and `--jobs` (default 2)
+runs go side by side on one thread each, their output in `<out>/logs/`; `--jobs 1` runs one at a time on all cores.
 """
 from __future__ import annotations
 

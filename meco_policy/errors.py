@@ -27,6 +27,10 @@ class TrainingDiverged(MecoPolicyError):
     """The loss or the gradient norm became NaN or infinite; the run stops without checkpointing."""
 
 
+class SweepRunFailed(MecoPolicyError):
+    """A run of a sweep, trained in its own process, failed; its log says why."""
+
+
 class TeacherUnavailableError(MecoPolicyError):
     """An optional geometry teacher (its package or its weights) is not installed."""
 

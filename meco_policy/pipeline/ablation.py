@@ -12,27 +12,40 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import multiprocessing
+import os
+import signal
+import sys
+import time
 from pathlib import Path
 
-from meco_policy.errors import ConfigError
+from meco_policy.errors import ConfigError, SweepRunFailed
 from meco_policy.pipeline.atomic import atomic_write_json
 from meco_policy.pipeline.configuration_policy import AblateConfig, EvalConfig, TrainConfig, variant_slug
+from meco_policy.pipeline.distributed import setup_distributed
 from meco_policy.pipeline.evaluation import evaluate
+from meco_policy.pipeline.frame_cache import CacheError
 from meco_policy.pipeline.offline_metrics import offline_metrics
 from meco_policy.pipeline.report_tables import ablation_markdown
-from meco_policy.pipeline.run_assets import ensure_dataset
-from meco_policy.pipeline.training import train
+from meco_policy.pipeline.run_assets import LocaliserJob, ensure_dataset
+from meco_policy.pipeline.side_by_side import Task, run_side_by_side
+from meco_policy.pipeline.training import prepare_assets, train
 
 
 RUN_METRICS_FILE = "ablation_metrics.json"
 """A measured run's values, beside the sweep settings they were measured under."""
 
-_NOT_MEASURED = ("variants", "seeds", "out", "archive", "eval_workers", "num_threads")
-"""AblateConfig fields that do not change what a run's numbers mean."""
+LOG_DIR = "logs"
+"""Where, under the sweep folder, each run trained in its own process writes its output."""
+
+_NOT_MEASURED = ("variants", "seeds", "out", "archive", "eval_workers", "num_threads", "jobs")
+"""AblateConfig fields that do not change what a run's numbers mean (the threads each run trains on do)."""
 
 
 def _measured_under(cfg: AblateConfig) -> dict:
-    return {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_MEASURED}
+    measured = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_MEASURED}
+    measured["threads_per_run"] = cfg.threads_per_run()
+    return measured
 
 
 def _metrics_files(cfg: AblateConfig, variant: str, seed: int, run: Path) -> list[Path]:
@@ -65,7 +78,7 @@ def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
                        batch_size=cfg.batch_size, action_windows=cfg.action_windows,
                        time_budget_min=cfg.time_budget_min, out=str(run),
                        model_overrides=cfg.model_overrides, ckpt_every=max(1, cfg.steps // 4),
-                       resume=(run / "checkpoints" / "latest").is_file(), num_threads=cfg.num_threads, **extra)
+                       resume=(run / "checkpoints" / "latest").is_file(), num_threads=cfg.threads_per_run(), **extra)
 
 
 def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> dict:
@@ -78,7 +91,7 @@ def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> d
     metrics = offline_metrics(result.run_dir, Path(tcfg.dataset_dir()), cfg.windows, seed, tcfg.tokenizer_steps)
     for column, env in (("sr_clean", cfg.env), ("sr_random", cfg.random_env_id())):
         res = evaluate(EvalConfig(ckpt=str(result.run_dir), env=env, episodes=cfg.eval_episodes,
-                                  workers=cfg.eval_workers, max_steps=cfg.eval_max_steps, videos=1,
+                                  workers=cfg.eval_workers_per_run(), max_steps=cfg.eval_max_steps, videos=1,
                                   label=variant), quiet=quiet)
         metrics[column] = res["success_rate"]["mean"]
     metrics["sr_avg"] = 0.5 * (metrics["sr_clean"] + metrics["sr_random"])
@@ -90,6 +103,100 @@ def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> d
     return metrics
 
 
+def _start_localiser(cfg: AblateConfig, variant: str, seed: int, quiet: bool) -> LocaliserJob | None:
+    """Seed `seed`'s localiser, started as a run starts it (its own one-thread process) unless it is there; the
+    first call also builds the tokenizer and frame cache that every run reads."""
+    tcfg = _train_config(cfg, variant, seed)
+    return prepare_assets(tcfg, setup_distributed(tcfg.device), quiet=quiet).localiser_job
+
+
+def _run_in_own_process(cfg_dict: dict, variant: str, seed: int, log: str) -> None:
+    """A side-by-side job: one run, with everything it prints (C libraries' output too) appended to `log`."""
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    sys.stdout.reconfigure(line_buffering=True)
+    run_one(AblateConfig(**cfg_dict), variant, seed, quiet=False)
+
+
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "LP_NUM_THREADS")
+"""OpenMP's and Mesa's llvmpipe renderer's thread counts, which a process reads when it starts."""
+
+
+class _LocaliserTask:
+    def __init__(self, job: LocaliserJob | None) -> None:
+        self.job = job
+
+    @property
+    def busy(self) -> bool:
+        return self.job is not None and self.job.busy
+
+    def finish(self) -> bool:
+        try:
+            if self.job is not None:
+                self.job.wait()
+        except CacheError as exc:
+            print(f"localiser failed: {exc}", flush=True)
+            return False
+        return True
+
+    def stop(self) -> None:
+        if self.job is not None:
+            self.job.stop()
+
+
+class _RunTask:
+    def __init__(self, cfg: AblateConfig, variant: str, seed: int, log: Path) -> None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        saved = {k: os.environ.get(k) for k in _THREAD_VARIABLES}
+        try:  # read when the child starts: keep each job to its own cores
+            if cfg.threads_per_run():
+                os.environ.update(dict.fromkeys(_THREAD_VARIABLES, str(cfg.threads_per_run())))
+            self.process = multiprocessing.get_context("spawn").Process(
+                target=_run_in_own_process, args=(dataclasses.asdict(cfg), variant, seed, str(log)),
+                name=f"meco-ablate-{variant_slug(variant)}-s{seed}")
+            self.process.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+    @property
+    def busy(self) -> bool:
+        return self.process.is_alive()
+
+    def finish(self) -> bool:
+        self.process.join()
+        return self.process.exitcode == 0
+
+    def stop(self) -> None:
+        if self.process.is_alive():
+            os.kill(self.process.pid, signal.SIGINT)  # training checkpoints at its next step, then exits
+            self.process.join(timeout=300)
+        if self.process.is_alive():
+            self.process.terminate()
+            self.process.join()
+
+
+def _sweep_side_by_side(cfg: AblateConfig, pending: list[tuple[str, int]], quiet: bool) -> None:
+    """Train and measure `pending` runs `cfg.jobs` at a time, each seed's localiser first; the values go to the
+    runs' files. Raises SweepRunFailed naming the runs that failed, after the others are done."""
+    tasks = []
+    for seed in dict.fromkeys(s for _, s in pending):
+        variants = [v for v, s in pending if s == seed]
+        tasks.append(Task(f"localiser seed {seed}", lambda v=variants[0], s=seed: _LocaliserTask(
+            _start_localiser(cfg, v, s, quiet))))
+        for v in variants:
+            log = Path(cfg.out) / LOG_DIR / f"{variant_slug(v)}-s{seed}.log"
+            tasks.append(Task(f"{v} seed {seed} (log {log})", lambda v=v, s=seed, log=log: _RunTask(cfg, v, s, log)))
+    failed = run_side_by_side(tasks, cfg.jobs)
+    if failed:
+        raise SweepRunFailed(f"{len(failed)} of the sweep's jobs failed: {'; '.join(failed)}; the others are "
+                             "measured and saved, and the same command retries the failed ones")
+
+
 def ablate(cfg: AblateConfig, quiet: bool = True) -> dict:
     """Run the sweep; writes `<out>/ablation.json` and `<out>/ablation.md`; returns the JSON dict."""
     # every variant gets a seed before any gets two
@@ -97,10 +204,20 @@ def ablate(cfg: AblateConfig, quiet: bool = True) -> dict:
     if plan:  # before any run, which would collect with its own training seed
         first = _train_config(cfg, *plan[0])
         ensure_dataset(Path(first.dataset_dir()), cfg.env, first.episodes, cfg.data_seed, quiet=quiet)
+    pending = [(v, s) for v, s in plan if _saved_metrics(cfg, v, s, Path(_train_config(cfg, v, s).out)) is None]
+    if cfg.jobs > 1 and pending:
+        _sweep_side_by_side(cfg, pending, quiet)
+        pending = []  # each run's values are saved now, and read below
+    localised = set()
     runs = []
     for i, (variant, seed) in enumerate(plan, 1):
         if not quiet:
             print(f"ablation run {i}/{len(plan)}: {variant} seed {seed}", flush=True)
+        if (variant, seed) in pending and seed not in localised:  # before the seed's first run, which would
+            job = _start_localiser(cfg, variant, seed, quiet)  # train it beside its WAM on half the cores
+            if job is not None:
+                job.wait()
+            localised.add(seed)
         runs.append(run_one(cfg, variant, seed, quiet))
     out = {"config": dataclasses.asdict(cfg), "runs": runs, "table_markdown": ablation_markdown(cfg, runs)}
     Path(cfg.out).mkdir(parents=True, exist_ok=True)

@@ -331,9 +331,10 @@ class EvalConfig:
 
 @dataclass
 class AblateConfig:
-    """One ablation sweep. Each run trains at `TrainConfig`'s budget (45 min on 2 CPU cores beside its localiser,
-    about 55 min with the evaluation), so the default 7 variants x 3 seeds take about 19 hours; the paper's
-    budget is far larger.
+    """One ablation sweep. Each run trains at `TrainConfig`'s budget (45 min of optimisation); the paper's budget is
+    far larger. Every run at a seed reads one localiser, trained once per seed before or beside the runs, so the
+    variants differ in the WAM alone and each gets the same cores. With the default 2 jobs on 2 cores, two runs
+    (or a run and a localiser) go side by side on one thread each: 7 variants x 3 seeds take about 11 hours.
 
     Attributes:
         variants: comma-separated variant names.
@@ -349,7 +350,9 @@ class AblateConfig:
         eval_workers: parallel envs during evaluation.
         eval_max_steps: per-episode step cap; None = the env's limit.
         windows: held-out windows for the video/action metrics.
-        num_threads: torch CPU threads of the training runs; 0 means all cores.
+        num_threads: torch CPU threads of each training run; 0 means all cores with one job, one thread with more.
+        jobs: runs (and localisers) trained side by side, each in its own process with its log in `<out>/logs/`;
+            1 runs them in this process, one after another.
         out: sweep folder; runs go to `<out>/<variant>/s<seed>`.
         archive: folder that keeps a copy of each measured run's values as `<variant>-s<seed>.json`, read
             before the run folder, so a sweep can go on elsewhere after `out` is lost; "" keeps none.
@@ -373,8 +376,24 @@ class AblateConfig:
     eval_max_steps: int | None = None
     windows: int = 64
     num_threads: int = 0
+    jobs: int = 2
     out: str = "runs/ablation"
     archive: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("jobs", "eval_workers", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.num_threads < 0:
+            raise ConfigError(f"num_threads: expected >= 0, got {self.num_threads}")
+
+    def threads_per_run(self) -> int:
+        """torch threads of each training run (0: all cores)."""
+        return self.num_threads or (1 if self.jobs > 1 else 0)
+
+    def eval_workers_per_run(self) -> int:
+        """Evaluation envs of each run, so that side-by-side jobs do not take each other's cores."""
+        return max(1, self.eval_workers // self.jobs)
 
     def variant_list(self) -> list[str]:
         return [v.strip() for v in self.variants.split(",") if v.strip()]

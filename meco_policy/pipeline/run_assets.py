@@ -189,6 +189,14 @@ class LocaliserJob:
         """Whether this job's own training process is alive (another run's is not counted)."""
         return self._process is not None and self._process.is_alive()
 
+    @property
+    def busy(self) -> bool:
+        """Whether the localiser is still in training, by this job's process or by another run's."""
+        if self.running:
+            return True
+        return (self.trained_by is not None and not (self.folder / LOCALISER_FILE).is_file()
+                and _pid_alive(self.trained_by))
+
     def wait(self, poll_s: float = 5.0) -> Path:
         """Join the training process (or wait for the run that trains it); the localiser's folder.
 

@@ -56,7 +56,7 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     cfg = AblateConfig(variants="fastwam,meco", seeds="0", dataset=str(dataset), steps=3, batch_size=4,
                        action_windows=2, model_overrides=json.dumps(SMALL_MODEL), tokenizer_steps=4, eval_episodes=1,
                        eval_workers=1, eval_max_steps=4, windows=6, out=str(tmp_path / "abl"),
-                       archive=str(tmp_path / "archive"))
+                       archive=str(tmp_path / "archive"), jobs=1)
     out = ablate(cfg)
     assert [r["variant"] for r in out["runs"]] == ["fastwam", "meco"]
     saved = json.loads((tmp_path / "abl" / "meco" / "s0" / "train_config.json").read_text())
@@ -98,3 +98,50 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     text = readme.read_text()
     assert "old" not in text and text.endswith("Tail\n") and "| MecoStackCubes-v0 | meco" in text
     assert "Depth probe" in text and "### Ablation" in text
+
+
+def test_one_job_trains_each_seeds_localiser_before_its_first_run(tmp_path, monkeypatch):
+    calls = []
+
+    class Done(Exception):
+        pass
+
+    def fake_localiser(cfg, variant, seed, quiet):
+        calls.append(("localiser", seed))
+
+    def fake_run(cfg, variant, seed, quiet=True):
+        calls.append((variant, seed))
+        if len(calls) == 6:
+            raise Done
+
+    monkeypatch.setattr("meco_policy.pipeline.ablation.ensure_dataset", lambda *a, **k: None)
+    monkeypatch.setattr("meco_policy.pipeline.ablation._start_localiser", fake_localiser)
+    monkeypatch.setattr("meco_policy.pipeline.ablation.run_one", fake_run)
+    with pytest.raises(Done):
+        ablate(AblateConfig(variants="fastwam,meco", seeds="0,1", out=str(tmp_path / "abl"), jobs=1))
+    # otherwise the first run of a seed trains its WAM beside the localiser, on half the cores the others get
+    assert calls == [("localiser", 0), ("fastwam", 0), ("meco", 0), ("localiser", 1), ("fastwam", 1), ("meco", 1)]
+
+
+@pytest.mark.timeout(300)
+def test_two_jobs_train_side_by_side_on_one_thread_each_and_a_failed_run_is_retried(tmp_path):
+    from meco_policy.errors import SweepRunFailed
+
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=4, length=40)
+    cfg = AblateConfig(variants="fastwam,meco", seeds="0", dataset=str(dataset), steps=3, batch_size=4,
+                       action_windows=2, model_overrides=json.dumps(SMALL_MODEL), tokenizer_steps=4, eval_episodes=1,
+                       eval_workers=2, eval_max_steps=4, windows=6, out=str(tmp_path / "abl"), jobs=2,
+                       random_env="NoSuchEnv-v0")
+    with pytest.raises(SweepRunFailed, match="fastwam seed 0.*meco seed 0|meco seed 0.*fastwam seed 0"):
+        ablate(cfg)  # both train, then fail to make the randomized env, each in its own process
+    logs = tmp_path / "abl" / "logs"
+    assert "NoSuchEnv-v0" in (logs / "meco-s0.log").read_text()
+    out = ablate(dataclasses.replace(cfg, random_env=""))  # the retry resumes both from their checkpoints
+    assert sorted(r["variant"] for r in out["runs"]) == ["fastwam", "meco"]
+    for variant in ("fastwam", "meco"):
+        run = tmp_path / "abl" / variant / "s0"
+        assert json.loads((run / "train_config.json").read_text())["num_threads"] == 1
+        saved = json.loads((run / "ablation_metrics.json").read_text())
+        assert saved["measured_under"]["threads_per_run"] == 1 and saved["metrics"]["steps"] == 3
+    with pytest.raises(ConfigError, match="threads_per_run"):  # all cores per run would be another budget
+        ablate(dataclasses.replace(cfg, random_env="", jobs=1))

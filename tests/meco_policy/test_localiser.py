@@ -220,8 +220,10 @@ def test_a_second_run_waits_for_the_localiser_another_run_trains(tmp_path):
         lock.write_text(str(owner.pid))
         job = LocaliserJob(empty, cfg, "front", seed=0)
         assert job.trained_by == owner.pid and not job.running  # no second training process
+        assert job.busy  # but a localiser is in training: a sweep counts it as using a core
         folder.mkdir()
         (folder / LOCALISER_FILE).write_bytes(b"weights")  # the other run finishes
+        assert not job.busy
         assert job.wait(poll_s=0.01) == folder
         assert lock.read_text() == str(owner.pid)  # the owner's lock is the owner's to release
     finally:
@@ -262,6 +264,7 @@ def test_when_the_other_runs_localiser_dies_the_waiter_trains_it(tmp_path):
     job = LocaliserJob(empty, cfg, "front", seed=0)
     assert job.trained_by == owner.pid
     owner.wait()
+    assert not job.busy  # its trainer died: nothing is training it now
     with pytest.raises(CacheError, match="no episodes"):  # trained here, in the foreground
         job.wait(poll_s=0.01)
 
