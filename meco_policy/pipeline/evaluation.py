@@ -196,13 +196,14 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     out = Path(cfg.out or default_out(cfg))
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    # without this the flow's initial noise differs per call: one checkpoint gave 38 % and 48 % on the same seeds
-    torch.manual_seed(cfg.seed)
     bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)
     t0 = time.monotonic()
-    episodes, videos = run_rollouts(
-        make_vec_factory(cfg.env, cfg.max_steps, camera, **_obs_kwargs(policy)), policy, seeds, cfg.workers, max_steps,
-        video_episodes=cfg.videos, camera=camera, progress=lambda n: bar.update(n - bar.n))
+    with torch.random.fork_rng(devices=[]):  # the caller's stream goes on as if no evaluation had drawn from it
+        # without this the flow's initial noise differs per call: one checkpoint gave 38 % and 48 % on the same seeds
+        torch.manual_seed(cfg.seed)
+        episodes, videos = run_rollouts(
+            make_vec_factory(cfg.env, cfg.max_steps, camera, **_obs_kwargs(policy)), policy, seeds, cfg.workers,
+            max_steps, video_episodes=cfg.videos, camera=camera, progress=lambda n: bar.update(n - bar.n))
     bar.close()
     results = aggregate(episodes)
     results.update({

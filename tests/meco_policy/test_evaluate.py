@@ -100,8 +100,10 @@ def test_the_policy_noise_is_seeded_by_the_evaluation_seed(tmp_path):
     for seed in (100000, 100000, 100050):
         torch.rand(7)  # whatever ran before must not matter
         policy = _NoisyPolicy()
+        before = torch.get_rng_state()
         evaluate(EvalConfig(ckpt=str(tmp_path), episodes=1, max_steps=2, videos=0, seed=seed,
                             out=str(tmp_path / "eval")), policy=policy, quiet=True)
+        assert torch.equal(torch.get_rng_state(), before)  # the caller's stream is left where it was
         draws.append(policy.draw)
     assert draws[0] == draws[1] and draws[0] != draws[2]
 
