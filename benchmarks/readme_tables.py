@@ -4,8 +4,9 @@
 
 The run lists below say which archived runs (`benchmarks/results/recipe/`, written by `archive_run.py`) each
 table shows; add a run's name here once it is archived. The tables are written by `python -m meco_policy.report`
-(closed loop, learnability, ladder, recipe) and `benchmarks/pixel_targets.py --table` (the timed defaults),
-which this script runs and prints. The same report on `CAN_PARITY_RUNS` writes the CAN-path parity page.
+(closed loop with the ablation sweep's archived runs, learnability, ladder, recipe) and
+`benchmarks/pixel_targets.py --table` (the timed defaults), which this script runs and prints. The same report on
+`CAN_PARITY_RUNS` writes the CAN-path parity page.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path("benchmarks/results")
 RECIPE = RESULTS / "recipe"
+ABLATION = RESULTS / "ablation"  # `meco_policy.ablate --archive`: the sweep's runs done so far
 
 TIMED_DEFAULT_RUNS = (
     "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam",
@@ -96,9 +98,10 @@ def commands(readme: str, parity: str = "docs/can_path_parity.md") -> list[list[
     py = [sys.executable]
     learn = [str(p.relative_to(ROOT)) for d in LEARNABILITY for p in sorted((ROOT / RESULTS / d).glob("*.json"))]
     replays = [str(RESULTS / "can_replay/stack.json"), str(RESULTS / "can_replay/sort.json")]
+    ablation = ["--ablation", str(ABLATION)] if any((ROOT / ABLATION).glob("*.json")) else []
     return [
         py + ["-m", "meco_policy.report", "--runs", *_runs(CLOSED_LOOP_RUNS),
-              "--can-replay", *replays,
+              "--can-replay", *replays, *ablation,
               "--depth-probe", str(RESULTS / "depth_probe_stack.json"),
               "--learnability", *learn, "--ladder", *_runs(LADDER_RUNS), "--recipe", *_runs(RECIPE_RUNS),
               "--readme", readme],

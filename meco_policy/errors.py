@@ -28,7 +28,7 @@ class TrainingDiverged(MecoPolicyError):
 
 
 class SweepRunFailed(MecoPolicyError):
-    """A run of a sweep, trained in its own process, failed; its log says why."""
+    """A run of a sweep failed, or was stopped before the end of its budget; the same command retries it."""
 
 
 class TeacherUnavailableError(MecoPolicyError):

@@ -45,7 +45,7 @@ def main(argv: Sequence[str] | None = None) -> str:
     parser.add_argument("--runs", nargs="*", default=(), help="run folders with eval/<env>/results.json")
     parser.add_argument("--learnability", nargs="*", default=(),
                         help="JSON files of benchmarks/learnability.py (their table goes in its own README block)")
-    parser.add_argument("--ablation", default=None, help="ablation results.json from meco_policy.ablate")
+    parser.add_argument("--ablation", default=None, help="ablation.json from meco_policy.ablate, or its --archive folder")
     parser.add_argument("--depth-probe", default=None, help="results.json from meco_policy.depth_probe")
     parser.add_argument("--can-replay", nargs="*", default=(), help="JSON files from benchmarks/can_replay_parity.py")
     parser.add_argument("--recipe", nargs="*", default=(),

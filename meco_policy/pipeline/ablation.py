@@ -88,6 +88,9 @@ def run_one(cfg: AblateConfig, variant: str, seed: int, quiet: bool = True) -> d
     if saved is not None:
         return saved
     result = train(tcfg, quiet=quiet)
+    if result.interrupted:  # measured only once it has had its whole budget
+        raise SweepRunFailed(f"{variant} seed {seed} was stopped at step {result.steps_done}, before the end of its "
+                             f"budget; the same command resumes it from {result.checkpoint}")
     metrics = offline_metrics(result.run_dir, Path(tcfg.dataset_dir()), cfg.windows, seed, tcfg.tokenizer_steps)
     for column, env in (("sr_clean", cfg.env), ("sr_random", cfg.random_env_id())):
         res = evaluate(EvalConfig(ckpt=str(result.run_dir), env=env, episodes=cfg.eval_episodes,

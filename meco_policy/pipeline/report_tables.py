@@ -8,12 +8,14 @@ and writes it into the README.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 from pathlib import Path
 from typing import Iterable, Sequence
 
 from meco_envs import ENV_IDS
+from meco_policy.errors import ConfigError
 from meco_policy.pipeline.confidence import mean_ci95
 from meco_policy.pipeline.configuration_policy import (
     BEFORE_THE_OVERRIDE, DATASET_FILE, EPISODES, AblateConfig, PolicyConfig, absent_field_values,
@@ -177,7 +179,7 @@ def can_replay_table(docs: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-ABLATION_COLUMNS = (("video_psnr", "PSNR ↑", 2), ("video_ssim", "SSIM ↑", 3),
+ABLATION_COLUMNS = (("steps", "Steps", 0), ("video_psnr", "PSNR ↑", 2), ("video_ssim", "SSIM ↑", 3),
                     ("action_mse_x10", "MSE (x10) ↓", 3),
                     ("sr_clean", "SR clean (%) ↑", 1), ("sr_random", "SR random (%) ↑", 1), ("sr_avg", "SR avg (%) ↑", 1))
 
@@ -203,10 +205,35 @@ def ablation_markdown(cfg: AblateConfig, runs: Sequence[dict]) -> str:
     """The ablation section: the budget behind the runs, then the table."""
     budget = (f"Budget per run: {cfg.steps} steps x batch {cfg.batch_size}"
               + (f", at most {cfg.time_budget_min} min" if cfg.time_budget_min else "")
+              + f" on {cfg.threads_per_run() or 'all'} torch thread(s), one localiser per seed"
               + f"; SR over {cfg.eval_episodes} episodes on {cfg.env} / {cfg.random_env_id()}; "
               f"video/action metrics on {cfg.windows} held-out windows; ± is the 95% CI over seeds"
               + (" (one seed: no interval)." if len(cfg.seed_list()) == 1 else "."))
     return "### Ablation\n\n" + budget + "\n\n" + ablation_table(runs, cfg.variant_list())
+
+
+def read_sweep(path: Path) -> tuple[AblateConfig, list[dict]]:
+    """An ablation sweep's settings and runs: from `ablate`'s ablation.json, or from its `--archive` folder (the
+    runs done so far, one file each)."""
+    path = Path(path)
+    if not path.is_dir():
+        sweep = json.loads(path.read_text())
+        return AblateConfig(**sweep["config"]), sweep["runs"]
+    records = [json.loads(p.read_text()) for p in sorted(path.glob("*.json"))]
+    if not records:
+        raise ConfigError(f"{path}: no archived ablation runs (*.json)")
+    settings = [r["measured_under"] for r in records]
+    if any(s != settings[0] for s in settings):
+        raise ConfigError(f"{path}: the archived runs were measured under different settings")
+    runs = [r["metrics"] for r in records]
+    fields = {f.name for f in dataclasses.fields(AblateConfig)}
+    order = AblateConfig().variant_list()
+    variants = sorted({r["variant"] for r in runs}, key=lambda v: (order.index(v) if v in order else len(order), v))
+    threads = settings[0].get("threads_per_run", 0)
+    cfg = AblateConfig(**{k: v for k, v in settings[0].items() if k in fields},
+                       variants=",".join(variants), seeds=",".join(str(s) for s in sorted({r["seed"] for r in runs})),
+                       num_threads=threads, jobs=1 if threads == 0 else 2)
+    return cfg, sorted(runs, key=lambda r: (r["seed"], variants.index(r["variant"])))
 
 
 def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_probe: Path | None = None,
@@ -229,8 +256,7 @@ def build_report(run_dirs: Sequence[Path], ablation: Path | None = None, depth_p
                   "poses (`benchmarks/can_replay_parity.py`):", "",
                   can_replay_table([json.loads(Path(p).read_text()) for p in can_replay]), ""]
     if ablation is not None:
-        sweep = json.loads(Path(ablation).read_text())
-        parts += [ablation_markdown(AblateConfig(**sweep["config"]), sweep["runs"]), ""]
+        parts += [ablation_markdown(*read_sweep(Path(ablation))), ""]
     if depth_probe is not None:
         parts += [json.loads(Path(depth_probe).read_text())["table_markdown"], ""]
     return "\n".join(parts)

@@ -81,9 +81,11 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     run_copy = tmp_path / "abl" / "meco" / "s0" / "ablation_metrics.json"
     archive_copy = tmp_path / "archive" / "meco-s0.json"
     for saved, sweep in ((run_copy, dataclasses.replace(cfg, archive="")), (archive_copy, cfg)):
-        saved.write_text(saved.read_text()[:20])
+        intact = saved.read_text()
+        saved.write_text(intact[:20])
         with pytest.raises(ConfigError, match="unreadable"):
             ablate(sweep)
+        saved.write_text(intact)
     monkeypatch.undo()
 
     runs = [str(tmp_path / "abl" / "fastwam" / "s0"), str(tmp_path / "abl" / "meco" / "s0")]
@@ -98,6 +100,10 @@ def test_smoke_sweep_and_depth_probe_and_report(tmp_path, monkeypatch):
     text = readme.read_text()
     assert "old" not in text and text.endswith("Tail\n") and "| MecoStackCubes-v0 | meco" in text
     assert "Depth probe" in text and "### Ablation" in text
+    # the archive folder gives the same table as the sweep's own file
+    from meco_policy.pipeline.report_tables import ablation_markdown, read_sweep
+    assert ablation_markdown(*read_sweep(tmp_path / "archive")) == ablation_markdown(
+        *read_sweep(tmp_path / "abl" / "ablation.json"))
 
 
 def test_one_job_trains_each_seeds_localiser_before_its_first_run(tmp_path, monkeypatch):
@@ -145,3 +151,24 @@ def test_two_jobs_train_side_by_side_on_one_thread_each_and_a_failed_run_is_retr
         assert saved["measured_under"]["threads_per_run"] == 1 and saved["metrics"]["steps"] == 3
     with pytest.raises(ConfigError, match="threads_per_run"):  # all cores per run would be another budget
         ablate(dataclasses.replace(cfg, random_env="", jobs=1))
+
+
+def test_a_run_stopped_by_a_signal_is_not_measured(tmp_path, monkeypatch):
+    from meco_policy.errors import SweepRunFailed
+    from meco_policy.pipeline.training import TrainResult
+
+    def stopped(cfg, quiet=True):
+        return TrainResult(tmp_path / "run", tmp_path / "run" / "ckpt", 120, 0.5, True, 60.0, interrupted=True)
+
+    def no_measuring(*_args, **_kwargs):
+        raise AssertionError("a stopped run was measured")
+
+    monkeypatch.setattr("meco_policy.pipeline.ablation.ensure_dataset", lambda *a, **k: None)
+    monkeypatch.setattr("meco_policy.pipeline.ablation._start_localiser", lambda *a, **k: None)
+    monkeypatch.setattr("meco_policy.pipeline.ablation.train", stopped)
+    monkeypatch.setattr("meco_policy.pipeline.ablation.offline_metrics", no_measuring)
+    cfg = AblateConfig(variants="meco", seeds="0", out=str(tmp_path / "abl"), archive=str(tmp_path / "archive"),
+                       jobs=1)
+    with pytest.raises(SweepRunFailed, match="stopped at step 120"):
+        ablate(cfg)
+    assert not (tmp_path / "archive").exists()
