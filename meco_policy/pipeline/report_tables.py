@@ -232,7 +232,7 @@ def read_sweep(path: Path) -> tuple[AblateConfig, list[dict]]:
     threads = settings[0].get("threads_per_run", 0)
     cfg = AblateConfig(**{k: v for k, v in settings[0].items() if k in fields},
                        variants=",".join(variants), seeds=",".join(str(s) for s in sorted({r["seed"] for r in runs})),
-                       num_threads=threads, jobs=1 if threads == 0 else 2)
+                       num_threads=threads, jobs=1)  # one job: threads_per_run() is num_threads as recorded
     return cfg, sorted(runs, key=lambda r: (r["seed"], variants.index(r["variant"])))
 
 
