@@ -76,7 +76,7 @@ def _train_config(cfg: AblateConfig, variant: str, seed: int) -> TrainConfig:
     run = Path(cfg.out) / variant_slug(variant) / f"s{seed}"
     return TrainConfig(env=cfg.env, dataset=cfg.dataset, variant=variant, seed=seed, steps=cfg.steps,
                        batch_size=cfg.batch_size, action_windows=cfg.action_windows,
-                       time_budget_min=cfg.time_budget_min, out=str(run),
+                       time_budget_min=cfg.time_budget_min, deadline_min=None, out=str(run),  # the same budget each
                        model_overrides=cfg.model_overrides, ckpt_every=max(1, cfg.steps // 4),
                        resume=(run / "checkpoints" / "latest").is_file(), num_threads=cfg.threads_per_run(), **extra)
 

@@ -154,6 +154,13 @@ class TrainConfig:
             over resumes; collection, tokenizer training and caching are not counted) and
             checkpoint; None means no budget. The cosine decays over the budget too (the larger progress of
             steps and minutes wins), so a budget-stopped run ends at LR 0.
+        deadline_min: wall-clock minutes for the whole command, from the start of `train` through the
+            closing evaluation (collection, tokenizer and caches included). When what came before the loop and an
+            evaluation reserve (`EVAL_RESERVE_S` per `eval_episodes`) leave less than `time_budget_min`, the
+            loop's budget shrinks to fit, fixed as the loop starts so the cosine still ends at LR 0; None: no
+            deadline. A run resumed counts from its own start. The default holds the issue's 60 minutes on a
+            machine that collects slowly; on one that does not, 45 minutes of optimisation fit and it changes
+            nothing.
         log_every: steps between metrics lines.
         ckpt_every: steps between checkpoints (one is always written at the end).
         keep_checkpoints: how many step checkpoints to keep on disk.
@@ -187,6 +194,7 @@ class TrainConfig:
     out: str | None = None
     resume: bool = False
     time_budget_min: float | None = 45.0
+    deadline_min: float | None = 60.0
     log_every: int = 10
     ckpt_every: int = 500
     keep_checkpoints: int = 2
@@ -217,6 +225,9 @@ class TrainConfig:
         _require("time_budget_min", self.time_budget_min is None
                  or (math.isfinite(self.time_budget_min) and self.time_budget_min > 0),
                  "finite and > 0, or None", self.time_budget_min)
+        _require("deadline_min", self.deadline_min is None
+                 or (math.isfinite(self.deadline_min) and self.deadline_min > 0),
+                 "finite and > 0, or None", self.deadline_min)
         _require("device", self.device in ("auto", "cpu", "cuda"), "auto, cpu or cuda", self.device)
         try:
             overrides = json.loads(self.model_overrides)
@@ -227,6 +238,17 @@ class TrainConfig:
     @property
     def overrides(self) -> dict[str, Any]:
         return json.loads(self.model_overrides)
+
+    def loop_budget_s(self, setup_s: float, elapsed_before_s: float = 0.0) -> float | None:
+        """The optimisation loop's time budget (s, summed over resumes like `time_budget_min`) once `setup_s`
+        seconds of this command have gone before it and `elapsed_before_s` of optimisation before this start;
+        None: no budget."""
+        budget = None if self.time_budget_min is None else 60.0 * self.time_budget_min
+        if self.deadline_min is None:
+            return budget
+        room = elapsed_before_s + 60.0 * self.deadline_min - setup_s - EVAL_RESERVE_S * self.eval_episodes
+        room = max(room, elapsed_before_s + 1.0)  # past the deadline already: one step, then the checkpoint
+        return room if budget is None else min(budget, room)
 
     def dataset_dir(self) -> str:
         if self.dataset:
@@ -239,7 +261,11 @@ class TrainConfig:
 
 
 # What a field meant in a run made before it existed, where that differs from today's default.
-_BEFORE_THE_FIELD: dict[str, Any] = {"action_windows": 0}
+_BEFORE_THE_FIELD: dict[str, Any] = {"action_windows": 0, "deadline_min": None}
+
+EVAL_RESERVE_S = 6.0
+"""Seconds per closing-evaluation episode that `TrainConfig.deadline_min` keeps free: 50 episodes on 2 workers
+took 4.7 min on the slowest machine measured (t3-rand-meco) and 2.0 on the fastest (r11)."""
 
 
 EPISODES = 1000

@@ -25,8 +25,9 @@ from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
 
 # Train-config fields that name a run rather than change its recipe.
 # "episodes" only sizes a collection; every recipe row reads the same existing dataset.
+# deadline_min caps the wall clock; where it cut a run, the wall-minutes and steps columns show it
 _NOT_RECIPE = frozenset({"out", "resume", "log_every", "ckpt_every", "keep_checkpoints", "eval_episodes", "device",
-                         "episodes"})
+                         "episodes", "deadline_min"})
 # Eval-config fields that change how a checkpoint is run in closed loop.
 _EVAL_RECIPE = ("n_action_steps", "ensemble_decay", "object_source", "noise_scale", "num_inference_steps", "cube_memory",
                 "follow_grasp", "anchor_grasp", "env")

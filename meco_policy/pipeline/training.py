@@ -31,7 +31,8 @@ from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.pipeline import checkpoint as ckpt_io
 from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
-from meco_policy.pipeline.configuration_policy import DATASET_FILE, PolicyConfig, TrainConfig, absent_field_values
+from meco_policy.pipeline.configuration_policy import (DATASET_FILE, EVAL_RESERVE_S, PolicyConfig, TrainConfig,
+                                                       absent_field_values)
 from meco_policy.pipeline.distributed import (
     DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state,
     set_threads, setup_distributed, unpack_rng,
@@ -108,6 +109,8 @@ class TrainResult:
     model: torch.nn.Module = dataclasses.field(repr=False, compare=False, default=None)
     interrupted: bool = False
     """Stopped by SIGINT/SIGTERM (not by the step count or the time budget)."""
+    budget_s: float | None = None
+    """The loop's time budget, summed over resumes (`TrainConfig.loop_budget_s`); None: none."""
 
 
 class _StopFlag:
@@ -161,6 +164,7 @@ class _Session:
     elapsed_s: float
     ema: torch.nn.Module | None = None
     threads_after_localiser: int | None = None  # the WAM's threads once the localiser's process is done
+    started_at: float = dataclasses.field(default_factory=time.monotonic)  # when `train` began (monotonic s)
 
 
 def _deployable_weights(s: "_Session") -> dict[str, torch.Tensor]:
@@ -214,7 +218,9 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True)
     t_start, window_t, window_logs = time.monotonic(), time.monotonic(), []
     step, loss_value, stopped, path, interrupted = s.start_step, float("nan"), False, None, False
-    budget_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
+    budget_s = _loop_budget(s, quiet)
+    if budget_s is not None:
+        s.clock.fraction = s.elapsed_s / budget_s
     with _StopFlag() as flag, bar:  # the bar closes (ends its line) before an error message is printed
         while step < cfg.steps:
             rows = s.sampler.next_rows()
@@ -264,7 +270,21 @@ def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     if info.is_main:
         plot_loss_curve(s.run_dir / METRICS_FILE, s.run_dir / CURVE_FILE)
     return TrainResult(s.run_dir, path, step, loss_value, stopped, elapsed,
-                       s.ema.module if s.ema is not None else s.model, interrupted)
+                       s.ema.module if s.ema is not None else s.model, interrupted, budget_s)
+
+
+def _loop_budget(s: _Session, quiet: bool) -> float | None:
+    """The loop's budget (s), the same on every rank (the slowest rank's setup counts); says when the deadline
+    cuts it below `time_budget_min`."""
+    cfg = s.cfg
+    setup_s = most_over_ranks([time.monotonic() - s.started_at], s.info)[0]
+    budget_s = cfg.loop_budget_s(setup_s, s.elapsed_s)
+    full_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
+    if budget_s is not None and budget_s != full_s and s.info.is_main and not quiet:
+        print(f"deadline {cfg.deadline_min:g} min: {setup_s / 60:.1f} min of setup and a "
+              f"{EVAL_RESERVE_S * cfg.eval_episodes / 60:.1f} min evaluation reserve leave the optimisation "
+              f"{(budget_s - s.elapsed_s) / 60:.1f} min" + (f" (time budget {cfg.time_budget_min:g})" if full_s else ""))
+    return budget_s
 
 
 def reclaim_localiser_core(s: _Session) -> bool:
@@ -460,8 +480,6 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
         atomic_write_json(run_dir / TRAIN_CONFIG_FILE, train_record(cfg, assets.model_config))
         episodes = run_assets.episode_dir(Path(cfg.dataset_dir()))
         atomic_write_json(run_dir / DATASET_FILE, run_assets.dataset_record(episodes))
-    if cfg.time_budget_min is not None:
-        clock.fraction = elapsed / (60.0 * cfg.time_budget_min)
     return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, clock, sampler, train_index,
                     start_step, elapsed, ema)
 
@@ -479,9 +497,11 @@ def train_record(cfg: TrainConfig, model_cfg: MecoConfig) -> dict:
 
 def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
     """Run (or resume) training as configured; returns where the final checkpoint is."""
+    started_at = time.monotonic()  # `deadline_min` counts from here
     info = setup_distributed(cfg.device)
     set_threads(cfg.num_threads, int(os.environ.get("LOCAL_WORLD_SIZE", info.world_size)))
     session = _setup(cfg, info, quiet)
+    session.started_at = started_at
     job = session.assets.localiser_job
     if job is not None and job.running and cfg.num_threads == 0 and torch.get_num_threads() > 1:
         session.threads_after_localiser = torch.get_num_threads()

@@ -90,6 +90,7 @@ def small_train_config(dataset: Path, out: Path, **kw):
 
     base = dict(dataset=str(dataset), out=str(out), steps=8, batch_size=4, action_windows=0, log_every=2, ckpt_every=4,
                 keep_checkpoints=5, tokenizer_steps=4, num_threads=1, warmup_steps=2, time_budget_min=None,
-                model_overrides=json.dumps(SMALL_MODEL), holdout_episodes=0.3)  # no budget: the LR is clock-free
+                deadline_min=None, model_overrides=json.dumps(SMALL_MODEL),
+                holdout_episodes=0.3)  # no budget and no deadline: the LR is clock-free
     base.update(kw)
     return TrainConfig(**base)

@@ -47,6 +47,7 @@ def test_collect_config_rejects_an_unknown_env():
     (["--weight-decay", "-5"], "weight_decay: expected finite and >= 0, got -5.0"),
     (["--warmup-steps", "-3"], "warmup_steps: expected >= 0, got -3"),
     (["--time-budget-min", "nan"], "time_budget_min: expected finite and > 0, or None, got nan"),
+    (["--deadline-min", "0"], "deadline_min: expected finite and > 0, or None, got 0.0"),
     (["--device", "tpu"], "device: expected auto, cpu or cuda, got 'tpu'"),
     (["--model-overrides", "{bad"], "model_overrides: expected a JSON object, got '{bad'"),
     (["--model-overrides", "[1]"], "model_overrides: expected a JSON object, got '[1]'"),

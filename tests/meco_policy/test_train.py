@@ -51,6 +51,33 @@ def test_budget_stopped_run_anneals_the_lr_and_the_read_edge_over_the_budget(dat
     assert records[0]["read_prob"] > p_end + 0.5  # it started near p_start
 
 
+def test_the_deadline_cuts_the_loop_budget_by_what_came_before_and_the_evaluation_reserve():
+    from meco_policy.pipeline.configuration_policy import EVAL_RESERVE_S, TrainConfig
+
+    cfg = TrainConfig(time_budget_min=45.0, deadline_min=60.0, eval_episodes=50)
+    reserve = 50 * EVAL_RESERVE_S
+    assert cfg.loop_budget_s(setup_s=720.0) == pytest.approx(3600 - 720 - reserve)  # a slow machine: cut
+    assert cfg.loop_budget_s(setup_s=60.0) == pytest.approx(45 * 60)  # a fast one: the time budget
+    assert cfg.loop_budget_s(setup_s=720.0, elapsed_before_s=1200.0) == pytest.approx(45 * 60)  # resumed
+    assert cfg.loop_budget_s(setup_s=4000.0, elapsed_before_s=100.0) == pytest.approx(101.0)  # past it: one step
+    assert TrainConfig(deadline_min=None).loop_budget_s(setup_s=3000.0) == pytest.approx(45 * 60)
+    assert TrainConfig(time_budget_min=None, deadline_min=None).loop_budget_s(setup_s=1.0) is None
+    no_eval = TrainConfig(time_budget_min=None, deadline_min=10.0, eval_episodes=0)
+    assert no_eval.loop_budget_s(setup_s=30.0) == pytest.approx(570.0)
+
+
+def test_a_deadline_run_stops_in_time_with_the_lr_annealed(dataset, tmp_path):
+    deadline_s = 6.0
+    cfg = small_train_config(dataset, tmp_path / "run", steps=100000, log_every=1, warmup_steps=1,
+                             deadline_min=deadline_s / 60, eval_episodes=0)
+    result = train(cfg, quiet=True)
+    assert result.stopped_early and 1 < result.steps_done < 100000
+    assert result.budget_s < deadline_s  # the tokenizer and the caches came out of it
+    assert result.budget_s <= result.elapsed_s < result.budget_s + 2.0
+    lrs = [json.loads(line)["lr"] for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert lrs[-1] == pytest.approx(0.0, abs=1e-12) and lrs[0] > 0
+
+
 def test_short_run_writes_loadable_checkpoint_and_logs(dataset, tmp_path):
     result = main(["--dataset", str(dataset), "--out", str(tmp_path / "run"), "--steps", "12", "--batch-size", "4",
                    "--log-every", "3", "--ckpt-every", "6", "--eval-episodes", "0", "--tokenizer-steps", "4",
