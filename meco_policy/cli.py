@@ -1,6 +1,6 @@
 """Command-line plumbing shared by the commands.
 
-`run_cli` turns typed errors into one `prog: error: ...` line and exit code 2, not a traceback;
+`run_cli` turns typed errors into one `prog: error: ...` line and exit code 2, not a traceback (Ctrl-C: one line, 130);
 `add_dataclass_args` / `parse_config` build argparse options from a config dataclass (help text and defaults
 read from the class), so a default is never repeated on the command line side.
 """
@@ -19,6 +19,8 @@ from meco_envs.errors import MecoEnvError
 from meco_policy.errors import ConfigError, MecoPolicyError
 
 EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130
+"""The shell's code for a command ended by Ctrl-C (128 + SIGINT)."""
 USER_ERRORS: tuple[type[BaseException], ...] = (MecoPolicyError, MecoEnvError, gymnasium.error.Error, FileNotFoundError)
 """Exceptions that describe bad input or a missing resource (bugs keep their traceback)."""
 
@@ -26,12 +28,15 @@ T = TypeVar("T")
 
 
 def run_cli(prog: str, main: Callable[[Sequence[str] | None], object], argv: Sequence[str] | None = None) -> NoReturn:
-    """Run `main(argv)` and exit 0, or print a one-line error and exit 2 on a user error."""
+    """Run `main(argv)` and exit 0, or print a one-line error and exit 2 on a user error (130 on Ctrl-C)."""
     try:
         main(argv)
     except USER_ERRORS as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         sys.exit(EXIT_ERROR)
+    except KeyboardInterrupt:  # whatever the command saved before it is kept; a traceback would only bury that
+        print(f"{prog}: interrupted", file=sys.stderr)
+        sys.exit(EXIT_INTERRUPTED)
     sys.exit(0)
 
 

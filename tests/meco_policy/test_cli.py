@@ -129,3 +129,15 @@ def test_an_optional_bool_flag_parses_true_false_none_and_rejects_the_rest(capsy
     with pytest.raises(SystemExit) as info:
         parse_config(parser, EvalConfig, ["--cube-memory", "maybe"])
     assert info.value.code == 2 and "expected true, false or none" in capsys.readouterr().err
+
+
+def test_ctrl_c_is_one_line_and_exit_130_not_a_traceback(capsys):
+    from meco_policy.cli import run_cli
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    with pytest.raises(SystemExit) as info:
+        run_cli("python -m meco_policy.ablate", interrupted, [])
+    assert info.value.code == 130
+    assert capsys.readouterr().err == "python -m meco_policy.ablate: interrupted\n"
