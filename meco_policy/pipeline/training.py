@@ -15,6 +15,7 @@ import json
 import math
 import os
 import signal
+import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -215,7 +216,9 @@ def _check_finite(s: _Session, step: int, loss: torch.Tensor, grad_norm: torch.T
 def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     cfg, info = s.cfg, s.info
     metrics = MetricsLog(s.run_dir / METRICS_FILE, s.start_step if cfg.resume else None) if info.is_main else None
-    bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True)
+    # into a log file (no terminal), a bar every 0.1 s is megabytes of one line: refresh it every 30 s there
+    bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True,
+               mininterval=0.1 if sys.stderr.isatty() else 30.0)
     t_start, window_t, window_logs = time.monotonic(), time.monotonic(), []
     step, loss_value, stopped, path, interrupted = s.start_step, float("nan"), False, None, False
     budget_s = _loop_budget(s, quiet)
