@@ -165,7 +165,7 @@ class _Session:
     elapsed_s: float
     ema: torch.nn.Module | None = None
     threads_after_localiser: int | None = None  # the WAM's threads once the localiser's process is done
-    started_at: float = dataclasses.field(default_factory=time.monotonic)  # when `train` began (monotonic s)
+    started_at: float = 0.0  # when `train` began (time.monotonic s): `deadline_min` counts from it
 
 
 def _deployable_weights(s: "_Session") -> dict[str, torch.Tensor]:
@@ -426,7 +426,7 @@ def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
         raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))
 
 
-def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
+def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool, started_at: float) -> _Session:
     run_dir = Path(cfg.out_dir())
     if info.is_main:  # what a kill during a checkpoint write leaves behind
         for stale in ckpt_io.remove_stale_temporaries(run_dir):
@@ -484,7 +484,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool) -> _Session:
         episodes = run_assets.episode_dir(Path(cfg.dataset_dir()))
         atomic_write_json(run_dir / DATASET_FILE, run_assets.dataset_record(episodes))
     return _Session(cfg, info, run_dir, assets, model, wrapped, optimizer, scheduler, clock, sampler, train_index,
-                    start_step, elapsed, ema)
+                    start_step, elapsed, ema, started_at=started_at)
 
 
 def train_record(cfg: TrainConfig, model_cfg: MecoConfig) -> dict:
@@ -500,11 +500,10 @@ def train_record(cfg: TrainConfig, model_cfg: MecoConfig) -> dict:
 
 def train(cfg: TrainConfig, quiet: bool = False) -> TrainResult:
     """Run (or resume) training as configured; returns where the final checkpoint is."""
-    started_at = time.monotonic()  # `deadline_min` counts from here
+    started_at = time.monotonic()
     info = setup_distributed(cfg.device)
     set_threads(cfg.num_threads, int(os.environ.get("LOCAL_WORLD_SIZE", info.world_size)))
-    session = _setup(cfg, info, quiet)
-    session.started_at = started_at
+    session = _setup(cfg, info, quiet, started_at)
     job = session.assets.localiser_job
     if job is not None and job.running and cfg.num_threads == 0 and torch.get_num_threads() > 1:
         session.threads_after_localiser = torch.get_num_threads()
