@@ -372,7 +372,8 @@ def _collect_into(cfg: CollectConfig, out: Path, existing: _Existing) -> dict:
     missing = cfg.episodes - saved
     if missing > 0:
         pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 else None
-        bar = tqdm(total=cfg.episodes, initial=saved, desc=f"collect {cfg.env_id}", unit="ep")
+        bar = tqdm(total=cfg.episodes, initial=saved, desc=f"collect {cfg.env_id}", unit="ep",
+                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line per 30 s
         first_seed = max([cfg.seed, *(s + 1 for s in existing.seeds + existing.failed_seeds)])
         try:
             rounds = _attempt_rounds(cfg, first_seed, missing)
@@ -386,7 +387,7 @@ def _collect_into(cfg: CollectConfig, out: Path, existing: _Existing) -> dict:
                         _save_episode(attempt.image, out, saved)
                         saved += 1
                         bar.update(1)
-                    bar.set_postfix(success=f"{np.mean([a.success for a in attempts]):.0%}")
+                    bar.set_postfix(success=f"{np.mean([a.success for a in attempts]):.0%}", refresh=False)
                 if saved >= cfg.episodes:
                     break
                 try:

@@ -8,6 +8,7 @@ line is `python -m meco_policy.evaluate`.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
@@ -196,7 +197,8 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     out = Path(cfg.out or default_out(cfg))
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
-    bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet)
+    bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet,
+               mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line per 30 s
     t0 = time.monotonic()
     with torch.random.fork_rng(devices=[]):  # the caller's stream goes on as if no evaluation had drawn from it
         # without this the flow's initial noise differs per call: one checkpoint gave 38 % and 48 % on the same seeds
