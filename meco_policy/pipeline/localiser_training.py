@@ -226,11 +226,12 @@ class BatchSampler:
 
 def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
                     cfg: LocaliserConfig, seed: int, quiet: bool = False,
-                    reference: np.ndarray | None = None) -> tuple[CubeLocaliser, dict]:
+                    reference: np.ndarray | None = None, end_by: float | None = None) -> tuple[CubeLocaliser, dict]:
     """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss; jittered frames
     with `cfg.augment`).
 
-    `reference` is the (4, 4) camera pose of a ``camera``-frame localiser's targets (`reference_pose`).
+    `reference` is the (4, 4) camera pose of a ``camera``-frame localiser's targets (`reference_pose`). `end_by`
+    (a `time.time()` instant) shortens the budget, fixed as training starts, so that it ends by then.
 
     Returns:
         The localiser (eval mode) and a log: steps, seconds, the held-out error curve and final error (mm).
@@ -249,6 +250,8 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
         net.reference_extrinsics.copy_(torch.from_numpy(np.asarray(reference, dtype=np.float64)))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
     budget_s = 60.0 * cfg.train_minutes
+    if end_by is not None:
+        budget_s = max(1.0, min(budget_s, end_by - time.time()))  # past it already: a second, then the weights
     t0, step, curve = time.perf_counter(), 0, []
     bar = tqdm(desc="localiser", unit="step", mininterval=5, disable=quiet)
     while (elapsed := time.perf_counter() - t0) < budget_s:
@@ -271,7 +274,8 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
     net.peak_window_on = True
     final = evaluate_localiser(net, held) if len(held.images) else {}
     return net.eval(), {"steps": step, "train_s": time.perf_counter() - t0, "frames": len(images),
-                        "curve": curve, "held_out_mm": final}
+                        "curve": curve, "held_out_mm": final, "budget_s": budget_s,
+                        "budget_cut": budget_s < 60.0 * cfg.train_minutes}
 
 
 def split_paths(paths: Sequence[Path], seed: int) -> tuple[list[Path], list[Path]]:
@@ -283,7 +287,8 @@ def split_paths(paths: Sequence[Path], seed: int) -> tuple[list[Path], list[Path
 def summary_line(log: dict) -> str:
     """One line for people: steps, minutes and held-out error of a `train_localiser` log."""
     err = log["held_out_mm"]
-    return (f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min, held-out cube position error "
+    cut = ", its budget cut to fit the command's deadline" if log.get("budget_cut") else ""
+    return (f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min{cut}, held-out cube position error "
             f"{err['mean']:.1f} mm (p90 {err['p90']:.1f})")
 
 

@@ -165,12 +165,13 @@ class LocaliserJob:
     beside the folder, and the others wait for its weights instead of training a copy on the same cores.
 
     Args:
-        dataset_dir, model_cfg, camera, seed: as for `ensure_localiser`.
+        dataset_dir, model_cfg, camera, seed, end_by: as for `ensure_localiser`.
     """
 
-    def __init__(self, dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int) -> None:
+    def __init__(self, dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int,
+                 end_by: float | None = None) -> None:
         self.folder = localiser_dir(dataset_dir, model_cfg, seed)
-        self._args = (str(dataset_dir), model_cfg.to_dict(), camera, seed)
+        self._args = (str(dataset_dir), model_cfg.to_dict(), camera, seed, end_by)
         self._process = None
         self._lock = self.folder.with_name(self.folder.name + ".lock")
         self.trained_by: int | None = None  # pid of another run's localiser process this job waits for
@@ -270,11 +271,11 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _localiser_worker(dataset_dir: str, model_dict: dict, camera: str, seed: int) -> None:
+def _localiser_worker(dataset_dir: str, model_dict: dict, camera: str, seed: int, end_by: float | None) -> None:
     import torch  # in the child: one thread, so the WAM keeps the other cores
 
     torch.set_num_threads(1)
-    ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed, quiet=True)
+    ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed, quiet=True, end_by=end_by)
 
 
 CAMERA_MOVED_M = 1e-3
@@ -319,8 +320,10 @@ def localiser_dir(dataset_dir: Path, model_cfg: MecoConfig, seed: int) -> Path:
     return Path(dataset_dir) / CACHE_DIR / f"localiser-{hashlib.sha256(ident.encode()).hexdigest()[:12]}"
 
 
-def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int, quiet: bool = False) -> Path:
-    """Train and save the dataset's cube localiser unless it exists; returns its folder.
+def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed: int, quiet: bool = False,
+                     end_by: float | None = None) -> Path:
+    """Train and save the dataset's cube localiser unless it exists; returns its folder. `end_by`: as for
+    `train_localiser` (the folder's name does not depend on it; its log records the budget).
 
     Raises:
         CacheError: some episode has no ``obs/environment_state`` (the localiser's targets).
@@ -345,7 +348,8 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
         raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state (and "
                          f"the camera calibration in the camera and image frames): {exc}; re-collect with `python -m "
                          "meco_envs.collect` or set localiser.enabled to false") from exc
-    net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet, reference=reference)
+    net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet, reference=reference,
+                               end_by=end_by)
     if not quiet and log["held_out_mm"]:
         print(summary_line(log))
     tmp = folder.with_name(folder.name + ".tmp")

@@ -358,8 +358,10 @@ def model_config_for(cfg: TrainConfig) -> MecoConfig:
     return MecoConfig.create(cfg.preset, cfg.variant, **overrides)
 
 
-def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> TrainingAssets:
-    """Dataset, tokenizer and frame cache, built on rank 0 when missing and loaded on every rank."""
+def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False,
+                   localiser_end_by: float | None = None) -> TrainingAssets:
+    """Dataset, tokenizer and frame cache, built on rank 0 when missing and loaded on every rank; a localiser
+    trained beside the WAM ends by `localiser_end_by` (a `time.time()` instant; None: its own budget)."""
     model_cfg = model_config_for(cfg)
     source = Path(cfg.dataset_dir())
     dataset = run_assets.episode_dir(source)  # a LeRobot v3 dataset trains from its converted copy
@@ -390,7 +392,7 @@ def prepare_assets(cfg: TrainConfig, info: DistInfo, quiet: bool = False) -> Tra
     if model_cfg.localiser.enabled:
         loc_dir = run_assets.localiser_dir(dataset, model_cfg, cfg.seed)
         if info.is_main:  # trained beside the WAM when missing; already there otherwise
-            job = run_assets.LocaliserJob(dataset, model_cfg, camera, cfg.seed)
+            job = run_assets.LocaliserJob(dataset, model_cfg, camera, cfg.seed, end_by=localiser_end_by)
     return TrainingAssets(model_cfg, cache, normalizer, train_eps, held_eps, tok_dir,
                           file_hash(tok_dir / TOKENIZER_FILE), camera, loc_dir, training_objects(model_cfg, cache.tasks),
                           job)
@@ -426,6 +428,15 @@ def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
         raise ckpt_io.CheckpointMismatch("cannot resume with a different setup: " + "; ".join(changed))
 
 
+def _localiser_end_by(cfg: TrainConfig, started_at: float) -> float | None:
+    """The `time.time()` instant by which a localiser trained beside the WAM must end so the closing evaluation
+    still fits `deadline_min`: the WAM waits for it before its final checkpoint."""
+    if cfg.deadline_min is None:
+        return None
+    left_s = started_at + 60.0 * cfg.deadline_min - EVAL_RESERVE_S * cfg.eval_episodes - time.monotonic()
+    return time.time() + left_s
+
+
 def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool, started_at: float) -> _Session:
     run_dir = Path(cfg.out_dir())
     if info.is_main:  # what a kill during a checkpoint write leaves behind
@@ -441,7 +452,7 @@ def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool, started_at: float) -> 
         raise ckpt_io.CheckpointMismatch(f"{run_dir} already holds checkpoints; pass --resume or another --out")
     if resume is not None:
         _check_resume_compatible(resume.config["train"], cfg)
-    assets = prepare_assets(cfg, info, quiet)
+    assets = prepare_assets(cfg, info, quiet, _localiser_end_by(cfg, started_at))
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank
     model = MecoWAM(assets.model_config).to(info.device)
     clock = BudgetClock()

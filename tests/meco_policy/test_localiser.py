@@ -503,3 +503,37 @@ def test_the_batch_shares_name_their_own_localiser_folder_and_the_default_keeps_
 
     assert named() == "localiser-f15478c5f248"  # at 0, as before the fields existed
     assert len({named(), named(**{"localiser.start_share": 0.1}), named(**{"localiser.hard_share": 0.1})}) == 3
+
+
+def test_the_deadline_cuts_the_budget_of_a_localiser_trained_beside_the_wam(tmp_path):
+    import time
+
+    from meco_policy.pipeline.localiser_training import summary_line
+
+    dataset = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=30)
+    long_localiser = {**LOCALISER_ON, "localiser.train_minutes": 30.0}  # alone it would train 30 minutes
+    deadline_s = 15.0
+    cfg = small_train_config(dataset, tmp_path / "run", steps=100000, model_overrides=json.dumps(long_localiser),
+                             deadline_min=deadline_s / 60, eval_episodes=0)
+    started = time.monotonic()
+    result = train(cfg, quiet=True)
+    assert time.monotonic() - started < deadline_s + 10.0  # process start and the final checkpoint
+    log = json.loads((result.checkpoint / "localiser_log.json").read_text())
+    assert log["budget_cut"] and log["budget_s"] < deadline_s and log["train_s"] < deadline_s
+    assert "cut to fit the command's deadline" in summary_line(log)
+
+
+def test_a_localiser_without_an_end_keeps_its_own_budget_and_one_past_its_end_trains_a_second():
+    import time
+
+    from meco_policy.pipeline.localiser_training import LocaliserFrames, summary_line, train_localiser
+
+    rng = np.random.default_rng(0)
+    frames = LocaliserFrames(rng.integers(0, 255, (16, 24, 24, 3), dtype=np.uint8),
+                             rng.normal(size=(16, 15)).astype(np.float32))
+    cfg = LocaliserConfig(channels=8, keypoints=4, train_minutes=0.02, batch_size=4)
+    _, own = train_localiser(frames, frames, cfg, seed=0, quiet=True, end_by=time.time() + 3600)
+    assert own["budget_s"] == pytest.approx(1.2) and not own["budget_cut"] and own["train_s"] >= 1.2
+    assert "cut" not in summary_line(own)
+    _, late = train_localiser(frames, frames, cfg, seed=0, quiet=True, end_by=time.time() - 60)
+    assert late["budget_cut"] and late["budget_s"] == 1.0 and late["steps"] > 0
