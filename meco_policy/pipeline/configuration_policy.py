@@ -102,8 +102,17 @@ camera, the image frame under a moving one (README recipe rows r2 and r3: 10 % -
 stack with the same WAM weights). A tenth of each localiser batch comes from the episodes' first steps, where the
 arm is at home (README, sort seed 2: 4 % -> 78 % SR with the same WAM weights)."""
 
-BEFORE_THE_OVERRIDE: dict[str, Any] = {"localiser.start_share": 0.0}
-"""`CPU_RECIPE` entries added after runs were recorded, with the value a run that does not name them had."""
+RANDOMIZED_LOCALISER: dict[str, Any] = {"localiser.train_minutes": 40, "localiser.relit_copies": 1}
+"""Localiser overrides added to `CPU_RECIPE` on the randomized ids (`default_overrides`): 40 minutes instead of 30,
+and one more copy of every training frame re-rendered under a fresh scene draw. Swapped under t3-rand-meco's WAM
+they gave 65.3 % SR over 150 held-out layouts against its own localiser's 50.0 % (exact McNemar p 4e-4), and
+under t3-rand-fastwam's 66 % against 52 % over 100 (README, runs s48-t3m-loc40-relit and s48-t3f-loc40-relit);
+timed from nothing: README, runs s49-t4-rand-meco and s49-t4-rand-fastwam."""
+
+BEFORE_THE_OVERRIDE: dict[str, Any] = {"localiser.start_share": 0.0, "localiser.train_minutes": 30.0,
+                                       "localiser.relit_copies": 0}
+"""Default overrides (`CPU_RECIPE`, `RANDOMIZED_LOCALISER`) added after runs were recorded, with the value a run
+that does not name them had."""
 
 
 @dataclass
@@ -113,7 +122,8 @@ class TrainConfig:
     The defaults are the issue's 60-minute budget on 2 CPU cores: 1000 demonstrations (about 2 min to
     collect; 2000 on the randomized ids, about 7), the frame cache (about 2 min with the pixels tokenizer of
     `CPU_RECIPE`; 3 for 2000), then 45 min of optimisation with the localiser training beside the WAM for its
-    first 30, then the 50-episode evaluation (about 4 min on 2 workers).
+    first 30 (on the randomized ids 40 after relighting its frames, `RANDOMIZED_LOCALISER`, cut to end by the
+    deadline), then the 50-episode evaluation (about 4 min on 2 workers).
 
     Attributes:
         env: env id; demonstrations are collected from it when the dataset is missing.
@@ -126,8 +136,9 @@ class TrainConfig:
         preset: model preset (tiny / base / paper).
         variant: model variant (fastwam, +4d, +read, +geo, +tem, full-uniform, meco).
         model_overrides: JSON object of config overrides applied on top of the preset (tests shrink
-            the model with it), e.g. '{"transformer.num_layers": 2}'. The default, `CPU_RECIPE`, is the
-            recipe's best on 2 CPU cores; a value given replaces it (merge it in to keep it).
+            the model with it), e.g. '{"transformer.num_layers": 2}'. None: `default_overrides(env)`, the
+            recipe's best on 2 CPU cores (`CPU_RECIPE`, plus `RANDOMIZED_LOCALISER` on the randomized ids); a
+            value given replaces it (merge it in to keep it).
         steps: optimisation steps at most; the cosine schedule spans this many, or the time budget if that
             ends first. On 2 CPU cores the default budget ends first (recipe row p19: 13000 steps at batch
             16 took 26 min on one core), so the 45 minutes, not this cap, set the run's length there.
@@ -158,9 +169,10 @@ class TrainConfig:
             closing evaluation (collection, tokenizer and caches included). When what came before the loop and an
             evaluation reserve (`EVAL_RESERVE_S` per `eval_episodes`) leave less than `time_budget_min`, the
             loop's budget shrinks to fit, fixed as the loop starts so the cosine still ends at LR 0; None: no
-            deadline. A run resumed counts from its own start. The default holds the issue's 60 minutes on a
-            machine that collects slowly; on one that does not, 45 minutes of optimisation fit and it changes
-            nothing.
+            deadline. A localiser trained beside the WAM, which the WAM waits for, gets the same end: its budget is
+            cut, as its training starts, to end by the deadline less the reserve. A run resumed counts from its own
+            start. The default holds the issue's 60 minutes on a machine that collects slowly; on one that does
+            not, 45 minutes of optimisation fit and it changes nothing.
         log_every: steps between metrics lines.
         ckpt_every: steps between checkpoints (one is always written at the end).
         keep_checkpoints: how many step checkpoints to keep on disk.
@@ -181,7 +193,7 @@ class TrainConfig:
     place_noise_m: float = 0.0
     preset: str = "tiny"
     variant: str = "meco"
-    model_overrides: str = json.dumps(CPU_RECIPE)
+    model_overrides: str | None = None
     steps: int = 40000
     batch_size: int = 16
     action_windows: int = 48
@@ -208,6 +220,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.episodes is None:
             self.episodes = default_episodes(self.env)
+        if self.model_overrides is None:
+            self.model_overrides = json.dumps(default_overrides(self.env))
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "episodes",
                      "tokenizer_batch_size"):
             _require(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
@@ -283,10 +297,17 @@ def default_episodes(env: str) -> int:
     return RANDOMIZED_EPISODES if "Randomized" in env else EPISODES
 
 
+def default_overrides(env: str) -> dict[str, Any]:
+    """The model overrides a run of `env` trains with by default: `CPU_RECIPE`, and on a randomized id also
+    `RANDOMIZED_LOCALISER`, whose localiser reads the layouts under changing light and camera."""
+    return CPU_RECIPE | RANDOMIZED_LOCALISER if "Randomized" in env else dict(CPU_RECIPE)
+
+
 def default_values(env: str | None = None) -> dict[str, Any]:
     """Today's default of every `TrainConfig` field, for a run of `env` (None: the default env)."""
     values = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
-    return values | {"episodes": default_episodes(env or values["env"])}
+    env = env or values["env"]
+    return values | {"episodes": default_episodes(env), "model_overrides": json.dumps(default_overrides(env))}
 
 
 def absent_field_values() -> dict[str, Any]:
@@ -395,7 +416,7 @@ class AblateConfig:
     action_windows: int = TrainConfig.action_windows
     time_budget_min: float | None = TrainConfig.time_budget_min
     lr: float | None = None
-    model_overrides: str = TrainConfig.model_overrides
+    model_overrides: str | None = TrainConfig.model_overrides
     tokenizer_steps: int | None = None
     eval_episodes: int = TrainConfig.eval_episodes
     eval_workers: int = 2

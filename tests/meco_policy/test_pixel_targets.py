@@ -120,19 +120,20 @@ def test_the_localiser_frame_label_is_the_frame_the_run_used():
     rand = "MecoStackCubesRandomized-v0"
 
     def row(env: str, **overrides) -> dict:
-        r = _row("meco", 0, 50, model_overrides=json.dumps({**json.loads(TrainConfig.model_overrides), **overrides}))
+        r = _row("meco", 0, 50, model_overrides=json.dumps({**json.loads(TrainConfig(env=env).model_overrides),
+                                                             **overrides}))
         return {**r, "env": env, "train": {**r["train"], "env": env}, "dataset_episodes": default_episodes(env)}
     assert targets.recipe_label(row(rand, **{"localiser.frame": "image"})) == "defaults"  # a run records auto resolved
     assert targets.recipe_label(row("MecoStackCubes-v0", **{"localiser.frame": "world"})) == "defaults"
     assert targets.recipe_label(row(rand, **{"localiser.frame": "auto"})) == "localiser.frame=camera"  # auto before
-    no_frame = {k: v for k, v in json.loads(TrainConfig.model_overrides).items() if k != "localiser.frame"}
+    no_frame = {k: v for k, v in json.loads(TrainConfig(env=rand).model_overrides).items() if k != "localiser.frame"}
     old = row(rand)
     old["train"]["model_overrides"] = json.dumps(no_frame)  # from before the frame field: the base frame
     assert targets.recipe_label(old) == "localiser.frame=world"
 
 
 def test_a_run_recorded_before_an_override_joined_the_recipe_is_labelled_with_what_it_ran():
-    today = json.loads(TrainConfig.model_overrides)
+    today = json.loads(TrainConfig().model_overrides)
     assert today["localiser.start_share"] == 0.1
     r = _row("meco", 0, 50, model_overrides=json.dumps(today | {"localiser.frame": "world"}))
     assert targets.recipe_label(r) == "defaults"
@@ -147,7 +148,7 @@ def test_the_randomized_ids_default_to_more_demonstrations_and_label_runs_by_the
     assert TrainConfig(env="MecoStackCubesRandomized-v0", episodes=300).episodes == 300
     rand = "MecoStackCubesRandomized-v0"
     at = {**_row("meco", 0, 50), "env": rand}
-    recorded = json.loads(TrainConfig().model_overrides) | {"localiser.frame": "image"}  # what a run records
+    recorded = json.loads(TrainConfig(env=rand).model_overrides) | {"localiser.frame": "image"}  # as a run records
     at["train"] = {**at["train"], "env": rand, "episodes": 2000, "model_overrides": json.dumps(recorded)}
     at["dataset_episodes"] = 2000
     before = {**at, "dataset_episodes": 1000, "train": {**at["train"], "episodes": 1000}}
@@ -197,3 +198,17 @@ def test_record_takes_a_localiser_swap_without_a_wall_time_and_keeps_its_timed_r
     assert [(r["success_rate"], r.get("localiser_swap")) for r in rows] == [
         (10, None), (60.0, "runs/x/checkpoints/step_000010")]
     assert rows[1]["wall_min"] is None
+
+
+def test_the_randomized_ids_default_to_the_longer_relit_localiser_and_label_runs_without_it():
+    rand = "MecoStackCubesRandomized-v0"
+    clean, randomized = json.loads(TrainConfig().model_overrides), json.loads(TrainConfig(env=rand).model_overrides)
+    assert "localiser.relit_copies" not in clean and "localiser.train_minutes" not in clean
+    assert randomized == clean | {"localiser.relit_copies": 1, "localiser.train_minutes": 40}
+    assert json.loads(TrainConfig(env=rand, model_overrides="{}").model_overrides) == {}  # a value given replaces it
+
+    def row(overrides: dict) -> dict:
+        r = _row("meco", 0, 50, model_overrides=json.dumps(overrides | {"localiser.frame": "image"}))
+        return {**r, "env": rand, "train": {**r["train"], "env": rand}, "dataset_episodes": 2000}
+    assert targets.recipe_label(row(randomized)) == "defaults"
+    assert targets.recipe_label(row(clean)) == "localiser.relit_copies=0, localiser.train_minutes=30.0"
