@@ -25,9 +25,9 @@ ABLATION = RESULTS / "ablation"  # `meco_policy.ablate --archive`: the sweep's r
 TIMED_DEFAULT_RUNS = (
     "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam",
     "s2-stack-meco", "s2-stack-fastwam", "t1-sort-meco", "t1-sort-fastwam",
-    "t2-sort-meco", "t2-sort-fastwam", "t3-rand-meco", "t3-rand-fastwam",
+    "t2-sort-meco", "t2-sort-fastwam", "t3-rand-meco", "t3-rand-fastwam", "s49-t4-rand-meco", "s49-t4-rand-fastwam",
 )
-"""Runs of today's training defaults timed from nothing; every table lists them."""
+"""Runs of the training defaults timed from nothing (t3: the randomized defaults before s49); every table lists them."""
 
 LENT_LOCALISER_RUNS = (
     "s2-sort-meco-loc-start", "s2-sort-meco-loc-hard", "s2-sort-fastwam-loc-start", "s1-sort-meco-loc-start",
