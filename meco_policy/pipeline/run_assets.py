@@ -219,8 +219,8 @@ class LocaliserJob:
             if not (self.folder / LOCALISER_FILE).is_file():
                 print(f"localiser: the process training it (pid {self.trained_by}) ended without weights; "
                       "training it here")
-                dataset_dir, model_dict, camera, seed = self._args
-                ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed)
+                dataset_dir, model_dict, camera, seed, end_by = self._args
+                ensure_localiser(Path(dataset_dir), MecoConfig.from_dict(model_dict), camera, seed, end_by=end_by)
             self.trained_by = None
         if not (self.folder / LOCALISER_FILE).is_file():
             raise CacheError(f"{self.folder}: localiser training ended without writing {LOCALISER_FILE}")
