@@ -54,6 +54,7 @@ from meco_envs.dataset import (
 )
 from meco_envs.errors import CollectError, MecoEnvError
 from meco_envs.expert import EXPERT_VERSION
+from meco_envs.progress import refresh_interval
 from meco_envs.rollout import rollout_expert
 from meco_envs.scene import CONTROL_HZ, build_scene_spec
 
@@ -373,7 +374,7 @@ def _collect_into(cfg: CollectConfig, out: Path, existing: _Existing) -> dict:
     if missing > 0:
         pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 1 else None
         bar = tqdm(total=cfg.episodes, initial=saved, desc=f"collect {cfg.env_id}", unit="ep",
-                   mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line per 30 s
+                   mininterval=refresh_interval())
         first_seed = max([cfg.seed, *(s + 1 for s in existing.seeds + existing.failed_seeds)])
         try:
             rounds = _attempt_rounds(cfg, first_seed, missing)

@@ -8,7 +8,6 @@ line is `python -m meco_policy.evaluate`.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 import meco_envs  # noqa: F401  (registers the env ids with gymnasium)
+from meco_envs.progress import refresh_interval
 from meco_policy.pipeline.atomic import atomic_write_json
 from meco_policy.pipeline.configuration_policy import EvalConfig
 from meco_policy.pipeline.episode_metrics import EpisodeResult, aggregate, format_table
@@ -198,7 +198,7 @@ def evaluate(cfg: EvalConfig, policy=None, quiet: bool = False) -> dict:
     max_steps = cfg.max_steps or registered_max_steps(cfg.env)
     seeds = [cfg.seed + i for i in range(cfg.episodes)]
     bar = tqdm(total=cfg.episodes, desc=f"eval {cfg.env}", disable=quiet,
-               mininterval=0.1 if sys.stderr.isatty() else 30.0)  # a log file gets a line per 30 s
+               mininterval=refresh_interval())
     t0 = time.monotonic()
     with torch.random.fork_rng(devices=[]):  # the caller's stream goes on as if no evaluation had drawn from it
         # without this the flow's initial noise differs per call: one checkpoint gave 38 % and 48 % on the same seeds

@@ -15,7 +15,6 @@ import json
 import math
 import os
 import signal
-import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from meco_envs.progress import refresh_interval
 from meco_policy.errors import TrainingDiverged
 from meco_policy.model.configuration_meco import MecoConfig
 from meco_policy.model.localiser import WEIGHTS_FILE as LOCALISER_FILE
@@ -216,9 +216,8 @@ def _check_finite(s: _Session, step: int, loss: torch.Tensor, grad_norm: torch.T
 def _run_loop(s: _Session, quiet: bool) -> TrainResult:
     cfg, info = s.cfg, s.info
     metrics = MetricsLog(s.run_dir / METRICS_FILE, s.start_step if cfg.resume else None) if info.is_main else None
-    # into a log file (no terminal), a bar every 0.1 s is megabytes of one line: refresh it every 30 s there
     bar = tqdm(total=cfg.steps, initial=s.start_step, disable=quiet or not info.is_main, dynamic_ncols=True,
-               mininterval=0.1 if sys.stderr.isatty() else 30.0)
+               mininterval=refresh_interval())
     t_start, window_t, window_logs = time.monotonic(), time.monotonic(), []
     step, loss_value, stopped, path, interrupted = s.start_step, float("nan"), False, None, False
     budget_s = _loop_budget(s, quiet)
