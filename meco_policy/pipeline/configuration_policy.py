@@ -258,11 +258,19 @@ class TrainConfig:
         seconds of this command have gone before it and `elapsed_before_s` of optimisation before this start;
         None: no budget."""
         budget = None if self.time_budget_min is None else 60.0 * self.time_budget_min
-        if self.deadline_min is None:
+        end_s = self.training_end_s()
+        if end_s is None:
             return budget
-        room = elapsed_before_s + 60.0 * self.deadline_min - setup_s - EVAL_RESERVE_S * self.eval_episodes
+        room = elapsed_before_s + end_s - setup_s
         room = max(room, elapsed_before_s + 1.0)  # past the deadline already: one step, then the checkpoint
         return room if budget is None else min(budget, room)
+
+    def training_end_s(self) -> float | None:
+        """Seconds from the command's start by which training, the loop and a localiser beside it, must end:
+        `deadline_min` less the closing evaluation's reserve; None: no deadline."""
+        if self.deadline_min is None:
+            return None
+        return 60.0 * self.deadline_min - EVAL_RESERVE_S * self.eval_episodes
 
     def dataset_dir(self) -> str:
         if self.dataset:

@@ -430,10 +430,8 @@ def _check_resume_compatible(saved: dict, cfg: TrainConfig) -> None:
 def _localiser_end_by(cfg: TrainConfig, started_at: float) -> float | None:
     """The `time.time()` instant by which a localiser trained beside the WAM must end so the closing evaluation
     still fits `deadline_min`: the WAM waits for it before its final checkpoint."""
-    if cfg.deadline_min is None:
-        return None
-    left_s = started_at + 60.0 * cfg.deadline_min - EVAL_RESERVE_S * cfg.eval_episodes - time.monotonic()
-    return time.time() + left_s
+    end_s = cfg.training_end_s()
+    return None if end_s is None else time.time() + started_at + end_s - time.monotonic()
 
 
 def _setup(cfg: TrainConfig, info: DistInfo, quiet: bool, started_at: float) -> _Session:
