@@ -234,6 +234,9 @@ def _read_dataset(f: h5py.File, path: str | os.PathLike, key: str, index: slice 
     if key not in f:
         raise DatasetError(f"episode file {path} has no dataset {key!r}")
     try:
+        if isinstance(index, slice) and index.step not in (None, 1):
+            # h5py's strided selection of chunked data runs ~10x slower than a contiguous read
+            return f[key][index.start:index.stop][::index.step]
         return f[key][index]
     except OSError as e:
         raise DatasetError(f"episode file {path}: dataset {key!r} is corrupt ({e}); delete it or re-collect") from e

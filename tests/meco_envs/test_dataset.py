@@ -196,6 +196,15 @@ def test_read_episode_reads_named_fields_at_the_given_steps(tmp_path: Path) -> N
     assert arrays["intrinsics"].shape == (3, 3)  # no time axis: not sliced
 
 
+def test_strided_reads_match_numpy_slicing(tmp_path: Path) -> None:
+    path = _write(tmp_path, 0, 13)
+    full = read_episode(path, ("pixels", "agent_pos"))
+    for steps in (slice(None, None, 2), slice(3, None, 4), slice(2, 11, 3), slice(None, -2, 5), slice(20, None, 2)):
+        part = read_episode(path, ("pixels", "agent_pos"), steps=steps)
+        for name in ("pixels", "agent_pos"):
+            np.testing.assert_array_equal(part[name], full[name][steps])
+
+
 def test_read_episode_optional_fields_and_errors(tmp_path: Path) -> None:
     path = _write(tmp_path, 0, 4)
     arrays = read_episode(path, ("agent_pos",), optional=("environment_state",))
