@@ -270,7 +270,11 @@ class TrainConfig:
         `deadline_min` less the closing evaluation's reserve; None: no deadline."""
         if self.deadline_min is None:
             return None
-        return 60.0 * self.deadline_min - EVAL_RESERVE_S * self.eval_episodes
+        return 60.0 * self.deadline_min - self.eval_reserve_s()
+
+    def eval_reserve_s(self) -> float:
+        """Seconds kept back before the deadline for the closing evaluation."""
+        return EVAL_RESERVE_S * self.eval_episodes
 
     def dataset_dir(self) -> str:
         if self.dataset:

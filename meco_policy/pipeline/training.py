@@ -32,8 +32,7 @@ from meco_policy.model.modeling_meco import MecoWAM, TrainBatch
 from meco_policy.pipeline import checkpoint as ckpt_io
 from meco_policy.pipeline import run_assets
 from meco_policy.pipeline.atomic import atomic_write_json
-from meco_policy.pipeline.configuration_policy import (DATASET_FILE, EVAL_RESERVE_S, PolicyConfig, TrainConfig,
-                                                       absent_field_values)
+from meco_policy.pipeline.configuration_policy import DATASET_FILE, PolicyConfig, TrainConfig, absent_field_values
 from meco_policy.pipeline.distributed import (
     DistInfo, agree, barrier, gather_rng_states, mean_logs, most_over_ranks, pack_rng, seed_process, set_rng_state,
     set_threads, setup_distributed, unpack_rng,
@@ -284,7 +283,7 @@ def _loop_budget(s: _Session, quiet: bool) -> float | None:
     full_s = None if cfg.time_budget_min is None else 60.0 * cfg.time_budget_min
     if budget_s is not None and budget_s != full_s and s.info.is_main and not quiet:
         print(f"deadline {cfg.deadline_min:g} min: {setup_s / 60:.1f} min of setup and a "
-              f"{EVAL_RESERVE_S * cfg.eval_episodes / 60:.1f} min evaluation reserve leave the optimisation "
+              f"{cfg.eval_reserve_s() / 60:.1f} min evaluation reserve leave the optimisation "
               f"{(budget_s - s.elapsed_s) / 60:.1f} min" + (f" (time budget {cfg.time_budget_min:g})" if full_s else ""))
     return budget_s
 

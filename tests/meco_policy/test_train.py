@@ -56,6 +56,7 @@ def test_the_deadline_cuts_the_loop_budget_by_what_came_before_and_the_evaluatio
 
     cfg = TrainConfig(time_budget_min=45.0, deadline_min=60.0, eval_episodes=50)
     reserve = 50 * EVAL_RESERVE_S
+    assert cfg.eval_reserve_s() == pytest.approx(reserve)
     assert cfg.loop_budget_s(setup_s=720.0) == pytest.approx(3600 - 720 - reserve)  # a slow machine: cut
     assert cfg.loop_budget_s(setup_s=60.0) == pytest.approx(45 * 60)  # a fast one: the time budget
     assert cfg.loop_budget_s(setup_s=720.0, elapsed_before_s=1200.0) == pytest.approx(45 * 60)  # resumed
