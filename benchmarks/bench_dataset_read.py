@@ -10,6 +10,7 @@ page cache. Target: `read_episode` at least 3x faster than h5py's strided select
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -67,6 +68,7 @@ def main() -> None:
         ours = ms_per_episode(paths, lambda p: read_episode(p, ("pixels",), steps=every))
         theirs = ms_per_episode(paths, h5py_strided)
     ratio = theirs / ours
+    print(f"load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     print(f"stride {args.stride} over {args.steps} frames, {args.episodes} episodes: read_episode {ours:.1f} ms, "
           f"h5py strided selection {theirs:.1f} ms per episode: {ratio:.1f}x (target >= {TARGET_RATIO:g}x: "
           f"{'met' if ratio >= TARGET_RATIO else 'NOT met'})")
