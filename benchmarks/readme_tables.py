@@ -26,6 +26,7 @@ TIMED_DEFAULT_RUNS = (
     "s0-sort-meco", "s0-sort-fastwam", "s0-stack-meco", "s0-stack-fastwam", "s1-stack-meco", "s1-stack-fastwam",
     "s2-stack-meco", "s2-stack-fastwam", "t1-sort-meco", "t1-sort-fastwam",
     "t2-sort-meco", "t2-sort-fastwam", "t3-rand-meco", "t3-rand-fastwam", "s49-t4-rand-meco", "s49-t4-rand-fastwam",
+    "s50-t5-rand-meco",
 )
 """Runs of the training defaults timed from nothing (t3: the randomized defaults before s49); every table lists them."""
 
@@ -50,7 +51,7 @@ RECIPE_RUNS = (
     "d1-sort-meco-default", "d2-sort-fastwam-default", "r7-rand-fastwam-default", "r8-rand-2000ep",
     "r11-rand-fastwam-default", "s2-meco-stack", "s2-fastwam-stack", "s1-sort-meco", "s1-sort-fastwam",
     "s2-sort-meco", "s2-sort-fastwam",
-) + TIMED_DEFAULT_RUNS
+) + TIMED_DEFAULT_RUNS + ("s50-t5m-noise8mm",)
 """The recipe table: every archived run, in the order the levers were tried."""
 
 LADDER_RUNS = (
