@@ -234,7 +234,7 @@ def _read_dataset(f: h5py.File, path: str | os.PathLike, key: str, index: slice 
     if key not in f:
         raise DatasetError(f"episode file {path} has no dataset {key!r}")
     try:
-        if isinstance(index, slice) and index.step not in (None, 1):
+        if isinstance(index, slice) and index.step is not None and index.step > 1:
             # h5py's strided selection of chunked data runs ~10x slower than a contiguous read
             return f[key][index.start:index.stop][::index.step]
         return f[key][index]
