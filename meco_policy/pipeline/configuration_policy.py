@@ -303,16 +303,21 @@ def variant_slug(variant: str) -> str:
     return variant.replace("+", "plus")
 
 
+def is_randomized_id(env: str) -> bool:
+    """Whether `env` is one of the randomized task ids (visual randomization and camera jitter)."""
+    return "Randomized" in env
+
+
 def default_episodes(env: str) -> int:
     """Demonstrations a run of `env` collects by default: `RANDOMIZED_EPISODES` on a randomized id, whose
     localiser learns from the layouts' variety, else `EPISODES`."""
-    return RANDOMIZED_EPISODES if "Randomized" in env else EPISODES
+    return RANDOMIZED_EPISODES if is_randomized_id(env) else EPISODES
 
 
 def default_overrides(env: str) -> dict[str, Any]:
     """The model overrides a run of `env` trains with by default: `CPU_RECIPE`, and on a randomized id also
     `RANDOMIZED_LOCALISER`, whose localiser reads the layouts under changing light and camera."""
-    return CPU_RECIPE | RANDOMIZED_LOCALISER if "Randomized" in env else dict(CPU_RECIPE)
+    return CPU_RECIPE | RANDOMIZED_LOCALISER if is_randomized_id(env) else dict(CPU_RECIPE)
 
 
 def default_values(env: str | None = None) -> dict[str, Any]:

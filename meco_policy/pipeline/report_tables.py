@@ -18,7 +18,7 @@ from meco_envs import ENV_IDS
 from meco_policy.errors import ConfigError
 from meco_policy.pipeline.confidence import mean_ci95
 from meco_policy.pipeline.configuration_policy import (
-    BEFORE_THE_OVERRIDE, DATASET_FILE, EPISODES, AblateConfig, PolicyConfig, absent_field_values,
+    BEFORE_THE_OVERRIDE, DATASET_FILE, EPISODES, AblateConfig, PolicyConfig, absent_field_values, is_randomized_id,
 )
 from meco_policy.pipeline.episode_metrics import format_table
 from meco_policy.pipeline.metrics_log import METRICS_FILE, read_metrics
@@ -291,7 +291,7 @@ def learnability_table(docs: Sequence[dict]) -> str:
 
 def camera_moves_in(env_id: str) -> bool:
     """Whether an env id's front camera pose differs between episodes (the randomized ids jitter it)."""
-    return "Randomized" in env_id
+    return is_randomized_id(env_id)
 
 
 def recorded_frame(frame: str | None, env_id: str) -> str:
