@@ -469,6 +469,8 @@ class LocaliserConfig:
         hard_share: Share of each batch drawn in proportion to each frame's last L1 loss (frames not drawn yet
             first), so rare frames the localiser gets wrong come back more often. At 0.5 on sort seed 2 it left
             the first frame at 42 mm and 16 % SR (README).
+        ema_decay: Decay of an exponential moving average of its weights (`torch.optim.swa_utils.AveragedModel`),
+            which the held-out error and the saved weights use; 0 keeps the raw weights.
     """
 
     enabled: bool = True
@@ -488,6 +490,7 @@ class LocaliserConfig:
     global_context: bool = False
     start_share: float = 0.0
     hard_share: float = 0.0
+    ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.frame in LOCALISER_FRAMES, f"localiser.frame: expected one of {LOCALISER_FRAMES}, got {self.frame!r}")
@@ -510,6 +513,8 @@ class LocaliserConfig:
             _check(math.isfinite(value) and 0 <= value <= 1, f"localiser.{name}: expected in [0, 1], got {value}")
         _check(self.start_share + self.hard_share <= 1,
                f"localiser.start_share + hard_share: expected <= 1, got {self.start_share + self.hard_share}")
+        _check(math.isfinite(self.ema_decay) and 0 <= self.ema_decay < 1,
+               f"localiser.ema_decay: expected in [0, 1), got {self.ema_decay}")
 
 
 @dataclass

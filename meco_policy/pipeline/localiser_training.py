@@ -228,7 +228,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
                     cfg: LocaliserConfig, seed: int, quiet: bool = False,
                     reference: np.ndarray | None = None, end_by: float | None = None) -> tuple[CubeLocaliser, dict]:
     """Fit a localiser for `cfg.train_minutes` of wall time (cosine LR over the budget, L1 loss; jittered frames
-    with `cfg.augment`).
+    with `cfg.augment`; the weights' moving average with `cfg.ema_decay`).
 
     `reference` is the (4, 4) camera pose of a ``camera``-frame localiser's targets (`reference_pose`). `end_by`
     (a `time.time()` instant) shortens the budget, fixed as training starts, so that it ends by then.
@@ -249,6 +249,11 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
             raise ConfigError("localiser: a camera-frame localiser needs the reference camera pose of its targets")
         net.reference_extrinsics.copy_(torch.from_numpy(np.asarray(reference, dtype=np.float64)))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=1e-4)
+    ema = None
+    if cfg.ema_decay > 0:
+        ema = torch.optim.swa_utils.AveragedModel(
+            net, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
+    kept = net if ema is None else ema.module  # what the held-out error measures and the run keeps
     budget_s = 60.0 * cfg.train_minutes
     if end_by is not None:
         budget_s = max(1.0, min(budget_s, end_by - time.time()))  # past it already: a second, then the weights
@@ -257,7 +262,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
     while (elapsed := time.perf_counter() - t0) < budget_s:
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
-        net.peak_window_on = elapsed >= PEAK_WINDOW_WARMUP * budget_s
+        net.peak_window_on = kept.peak_window_on = elapsed >= PEAK_WINDOW_WARMUP * budget_s
         idx = sampler.draw()
         per_frame = (readout(net, train, idx, jitter) - torch.from_numpy(targets[idx])).abs().mean(-1)
         sampler.update(idx, per_frame)
@@ -265,15 +270,17 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if ema is not None:
+            ema.update_parameters(net)
         step += 1
         bar.update()
         if step % EVAL_EVERY == 0 and len(held.images):
-            curve.append({"step": step, "s": elapsed, "held_out_mm": evaluate_localiser(net, held)["mean"]})
+            curve.append({"step": step, "s": elapsed, "held_out_mm": evaluate_localiser(kept, held)["mean"]})
             bar.set_postfix(loss=f"{loss.item():.4f}", held_mm=f"{curve[-1]['held_out_mm']:.1f}")
     bar.close()
-    net.peak_window_on = True
-    final = evaluate_localiser(net, held) if len(held.images) else {}
-    return net.eval(), {"steps": step, "train_s": time.perf_counter() - t0, "frames": len(images),
+    kept.peak_window_on = True
+    final = evaluate_localiser(kept, held) if len(held.images) else {}
+    return kept.eval(), {"steps": step, "train_s": time.perf_counter() - t0, "frames": len(images),
                         "curve": curve, "held_out_mm": final, "budget_s": budget_s,
                         "budget_cut": budget_s < 60.0 * cfg.train_minutes}
 

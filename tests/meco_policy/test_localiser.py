@@ -1,6 +1,7 @@
 """The cube localiser and the cube features on a0: role order, training noise, the policy's object sources."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -502,7 +503,8 @@ def test_the_batch_shares_name_their_own_localiser_folder_and_the_default_keeps_
                              0).name
 
     assert named() == "localiser-f15478c5f248"  # at 0, as before the fields existed
-    assert len({named(), named(**{"localiser.start_share": 0.1}), named(**{"localiser.hard_share": 0.1})}) == 3
+    assert len({named(), named(**{"localiser.start_share": 0.1}), named(**{"localiser.hard_share": 0.1}),
+                named(**{"localiser.ema_decay": 0.999})}) == 4
 
 
 def test_the_deadline_cuts_the_budget_of_a_localiser_trained_beside_the_wam(tmp_path):
@@ -537,3 +539,30 @@ def test_a_localiser_without_an_end_keeps_its_own_budget_and_one_past_its_end_tr
     assert "cut" not in summary_line(own)
     _, late = train_localiser(frames, frames, cfg, seed=0, quiet=True, end_by=time.time() - 60)
     assert late["budget_cut"] and late["budget_s"] == 1.0 and late["steps"] > 0
+
+
+def test_a_localiser_with_ema_keeps_the_average_of_its_weights_not_the_last_ones():
+    from meco_policy.pipeline.localiser_training import LocaliserFrames, train_localiser
+
+    rng = np.random.default_rng(0)
+    frames = LocaliserFrames(rng.integers(0, 255, (16, 24, 24, 3), dtype=np.uint8),
+                             rng.normal(size=(16, 15)).astype(np.float32))
+    cfg = LocaliserConfig(channels=8, keypoints=4, train_minutes=0.01, batch_size=4, lr=1e-2)
+    torch.manual_seed(0)
+    start = torch.nn.utils.parameters_to_vector(CubeLocaliser(cfg).parameters())
+
+    def moved(config: LocaliserConfig) -> tuple[float, int]:
+        net, log = train_localiser(frames, frames, config, seed=0, quiet=True)
+        return (torch.nn.utils.parameters_to_vector(net.parameters()) - start).norm().item(), log["steps"]
+
+    raw, steps = moved(cfg)
+    # an average that barely forgets: about the weights after the first step, which start it
+    averaged, ema_steps = moved(dataclasses.replace(cfg, ema_decay=0.999999))
+    assert steps > 5 and ema_steps > 5
+    assert 0 < averaged < 0.3 * raw
+
+
+@pytest.mark.parametrize("decay", [1.0, -0.1, float("nan")])
+def test_an_ema_decay_outside_zero_to_one_is_a_config_error(decay):
+    with pytest.raises(ConfigError, match="ema_decay"):
+        LocaliserConfig(ema_decay=decay)
