@@ -147,8 +147,10 @@ def build_cache(
         raise CacheError("episode_files: expected at least one episode file")
     from tqdm import tqdm
 
+    from meco_envs.progress import refresh_interval
+
     eps = [_encode_episode(Path(p), camera, encode, teacher)
-           for p in tqdm(episode_files, desc="encode frames", unit="ep", mininterval=5)]
+           for p in tqdm(episode_files, desc="encode frames", unit="ep", mininterval=refresh_interval())]
     lengths = np.array([e["latents"].shape[0] for e in eps], dtype=np.int64)
     ids = [torch.as_tensor(tokenize(e["task"]), dtype=torch.long).reshape(-1) for e in eps]
     width = max(len(i) for i in ids)

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from meco_envs.dataset import episode_info, read_episode
 from meco_envs.errors import DatasetError
+from meco_envs.progress import refresh_interval
 from meco_policy.errors import ConfigError
 from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.model.configuration_meco import LocaliserConfig
@@ -60,7 +61,7 @@ def load_localiser_frames(paths: Sequence[Path], camera: str, stride: int, refer
     images, targets, intrinsics, extrinsics, steps = [], [], [], [], []
     fields = ("pixels", "environment_state") + {"world": (), "camera": ("extrinsics",),
                                                 "image": ("extrinsics", "intrinsics")}[frame]
-    for path in tqdm(paths, desc="localiser frames", unit="ep", mininterval=5):
+    for path in tqdm(paths, desc="localiser frames", unit="ep", mininterval=refresh_interval()):
         a = read_episode(Path(path), fields, camera, steps=slice(None, None, stride))
         images.append(a["pixels"])
         steps.append(np.arange(len(a["pixels"])) * stride)
@@ -101,7 +102,8 @@ def relit_localiser_frames(paths: Sequence[Path], camera: str, stride: int, copi
     relighter, rng = Relighter(task, camera, size), np.random.default_rng([seed, 1])
     parts: list = []
     try:
-        for path in tqdm(paths, desc="relit localiser frames", unit="ep", mininterval=5, disable=quiet):
+        for path in tqdm(paths, desc="relit localiser frames", unit="ep", mininterval=refresh_interval(),
+                         disable=quiet):
             a = read_episode(Path(path), ("agent_pos", "environment_state"), camera, steps=slice(None, None, stride))
             for _ in range(copies):
                 lit = relighter.render(a["agent_pos"], a["environment_state"], rng)
@@ -258,7 +260,7 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
     if end_by is not None:
         budget_s = max(1.0, min(budget_s, end_by - time.time()))  # past it already: a second, then the weights
     t0, step, curve = time.perf_counter(), 0, []
-    bar = tqdm(desc="localiser", unit="step", mininterval=5, disable=quiet)
+    bar = tqdm(desc="localiser", unit="step", mininterval=refresh_interval(), disable=quiet)
     while (elapsed := time.perf_counter() - t0) < budget_s:
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
@@ -295,8 +297,12 @@ def summary_line(log: dict) -> str:
     """One line for people: steps, minutes and held-out error of a `train_localiser` log."""
     err = log["held_out_mm"]
     cut = ", its budget cut to fit the command's deadline" if log.get("budget_cut") else ""
-    return (f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min{cut}, held-out cube position error "
-            f"{err['mean']:.1f} mm (p90 {err['p90']:.1f})")
+    before = ""
+    if "load_s" in log:  # written by `run_assets.ensure_localiser`
+        relit = f", relit in {log['relight_s'] / 60:.1f}" if log.get("relight_s", 0) >= 1 else ""
+        before = f" (after its frames: read in {log['load_s'] / 60:.1f} min{relit})"
+    return (f"localiser: {log['steps']} steps in {log['train_s'] / 60:.1f} min{cut}{before}, held-out cube position "
+            f"error {err['mean']:.1f} mm (p90 {err['p90']:.1f})")
 
 
 def write_log(folder: Path, log: dict) -> None:

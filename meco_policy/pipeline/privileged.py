@@ -32,6 +32,7 @@ from torch import nn
 from tqdm import tqdm
 
 from meco_envs.dataset import LowDimEpisode
+from meco_envs.progress import refresh_interval
 from meco_envs.tasks import parse_stack_instruction
 from meco_policy.errors import ConfigError
 from meco_policy.model.state_targets import CUBE_FEATURE_DIM, cube_features
@@ -159,7 +160,8 @@ def train_privileged(
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     scale = torch.as_tensor(stats["act_std"])
     t0, loss_value, step = time.perf_counter(), float("nan"), 0
-    bar = tqdm(range(cfg.steps), desc=f"privileged {task}", unit="step", disable=quiet, mininterval=5)
+    bar = tqdm(range(cfg.steps), desc=f"privileged {task}", unit="step", disable=quiet,
+               mininterval=refresh_interval())
     for step in bar:
         idx = torch.from_numpy(rng.integers(0, len(x), cfg.batch_size))
         loss = ((model(xt[idx]) - yt[idx]).abs() / scale).mean()

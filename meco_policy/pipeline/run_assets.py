@@ -337,11 +337,13 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
         raise CacheError(f"{dataset_dir}: no episodes to train the localiser on")
     train_files, held_files = split_paths(episodes, seed)
     stride = model_cfg.localiser.frame_stride
+    started = time.perf_counter()
     try:
         reference = reference_pose(train_files, camera) if model_cfg.localiser.frame == "camera" else None
         frame = model_cfg.localiser.frame
         train = load_localiser_frames(train_files, camera, stride, reference, frame)
         held = load_localiser_frames(held_files, camera, stride, reference, frame)
+        loaded = time.perf_counter()
         if model_cfg.localiser.relit_copies:
             train = joined(train, relit_localiser_frames(train_files, camera, stride, model_cfg.localiser.relit_copies,
                                                          seed, quiet=quiet))
@@ -349,8 +351,10 @@ def ensure_localiser(dataset_dir: Path, model_cfg: MecoConfig, camera: str, seed
         raise CacheError(f"{dataset_dir}: the localiser (localiser.enabled) trains on obs/environment_state (and "
                          f"the camera calibration in the camera and image frames): {exc}; re-collect with `python -m "
                          "meco_envs.collect` or set localiser.enabled to false") from exc
+    prepared = time.perf_counter()
     net, log = train_localiser(train, held, model_cfg.localiser, seed, quiet=quiet, reference=reference,
                                end_by=end_by)
+    log.update(load_s=loaded - started, relight_s=prepared - loaded)
     if not quiet and log["held_out_mm"]:
         print(summary_line(log))
     tmp = folder.with_name(folder.name + ".tmp")

@@ -523,6 +523,7 @@ def test_the_deadline_cuts_the_budget_of_a_localiser_trained_beside_the_wam(tmp_
     log = json.loads((result.checkpoint / "localiser_log.json").read_text())
     assert log["budget_cut"] and log["budget_s"] < deadline_s and log["train_s"] < deadline_s
     assert "cut to fit the command's deadline" in summary_line(log)
+    assert log["load_s"] > 0 and log["relight_s"] >= 0 and "read in" in summary_line(log)  # its frames, timed
 
 
 def test_a_localiser_without_an_end_keeps_its_own_budget_and_one_past_its_end_trains_a_second():
