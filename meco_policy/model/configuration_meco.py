@@ -469,6 +469,10 @@ class LocaliserConfig:
         hard_share: Share of each batch drawn in proportion to each frame's last L1 loss (frames not drawn yet
             first), so rare frames the localiser gets wrong come back more often. At 0.5 on sort seed 2 it left
             the first frame at 42 mm and 16 % SR (README).
+        map_loss: ``cube_keypoints`` only: weight of a cross-entropy that pulls keypoint maps 0-2 towards a
+            Gaussian of `localiser_training.MAP_SIGMA_CELLS` cells about each cube centre's true pixel
+            (`localiser_training.cube_map_loss`), beside the L1 on the positions: dense supervision of where
+            each cube is, so those maps peak on their cube instead of spreading over the image. 0: the L1 alone.
         ema_decay: Decay of an exponential moving average of its weights (`torch.optim.swa_utils.AveragedModel`),
             which the held-out error and the saved weights use; 0 keeps the raw weights.
     """
@@ -490,6 +494,7 @@ class LocaliserConfig:
     global_context: bool = False
     start_share: float = 0.0
     hard_share: float = 0.0
+    map_loss: float = 0.0
     ema_decay: float = 0.0
 
     def __post_init__(self) -> None:
@@ -513,6 +518,10 @@ class LocaliserConfig:
             _check(math.isfinite(value) and 0 <= value <= 1, f"localiser.{name}: expected in [0, 1], got {value}")
         _check(self.start_share + self.hard_share <= 1,
                f"localiser.start_share + hard_share: expected <= 1, got {self.start_share + self.hard_share}")
+        _check(math.isfinite(self.map_loss) and self.map_loss >= 0,
+               f"localiser.map_loss: expected finite >= 0, got {self.map_loss}")
+        _check(not self.map_loss or self.cube_keypoints,
+               "localiser.map_loss: supervises the cube keypoints' maps; needs cube_keypoints (and the image frame)")
         _check(math.isfinite(self.ema_decay) and 0 <= self.ema_decay < 1,
                f"localiser.ema_decay: expected in [0, 1), got {self.ema_decay}")
 

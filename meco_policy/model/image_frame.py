@@ -56,3 +56,20 @@ def image_to_base(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: 
     reach = torch.clamp((height - origin[..., 2]) / down, 0.0, None)
     reach = torch.minimum(reach, MAX_RAY_M / ray.norm(dim=-1))
     return with_positions_m(features, origin + reach[..., None] * ray)
+
+
+def cube_pixels(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
+                image_hw: tuple[int, int]) -> torch.Tensor:
+    """(B, 15) base-frame features -> (B, 3, 2) each cube centre's pixel (u, v), normalised to [-1, 1] over the
+    pixel centres as `image_to_base` reads them (float64; a centre behind the camera gives no finite pixel).
+
+    Raises:
+        ShapeError: mismatched shapes or a non-finite calibration.
+    """
+    _check(features, intrinsics, extrinsics)
+    ext = extrinsics.double()
+    in_camera = (feature_positions_m(features) - ext[:, None, :3, 3]) @ ext[:, :3, :3]  # R^T (p - t), row form
+    pix = in_camera @ intrinsics.double().transpose(1, 2)
+    h, w = image_hw
+    u, v = pix[..., 0] / pix[..., 2], pix[..., 1] / pix[..., 2]
+    return torch.stack([2.0 * u / (w - 1) - 1.0, 2.0 * v / (h - 1) - 1.0], dim=-1)

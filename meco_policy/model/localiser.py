@@ -64,6 +64,11 @@ class CubeLocaliser(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, 15)."""
+        return self.read(images)[0]
+
+    def read(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 3, H, W) in [0, 1] -> (B, 15) features and (B, K, H / 4, W / 4) log-softmax of each keypoint map
+        over its cells (the soft-argmax's weights)."""
         if images.ndim != 4 or images.shape[1] != 3:
             raise ShapeError(f"images: expected (B, 3, H, W), got {tuple(images.shape)}")
         b = images.shape[0]
@@ -72,17 +77,18 @@ class CubeLocaliser(nn.Module):
         logits = maps.flatten(2)
         if self.peak_window and self.peak_window_on:
             logits = around_peak(logits, gh, gw, self.peak_window)
-        attn = torch.softmax(logits, dim=-1).view(b, k, gh, gw)
+        log_attn = torch.log_softmax(logits, dim=-1).view(b, k, gh, gw)
+        attn = log_attn.exp()
         gy = torch.linspace(-1, 1, gh, device=images.device).view(1, 1, gh, 1)
         gx = torch.linspace(-1, 1, gw, device=images.device).view(1, 1, 1, gw)
         kx, ky = (attn * gx).sum((2, 3)), (attn * gy).sum((2, 3))
         peak = maps.flatten(2).max(-1).values
         out = self.head(torch.cat([kx, ky, torch.tanh(peak / 10)], dim=1))
         if not self.cube_keypoints:
-            return out
+            return out, log_attn
         pixels = torch.stack([kx[:, :3], ky[:, :3]], dim=-1)  # (B, 3, 2): cube i's (u, v) is keypoint i's
         rest = torch.zeros(b, 3, FEATURES_PER_CUBE - 2, dtype=out.dtype, device=out.device)
-        return out + torch.cat([pixels, rest], dim=-1).reshape(b, CUBE_FEATURE_DIM)
+        return out + torch.cat([pixels, rest], dim=-1).reshape(b, CUBE_FEATURE_DIM), log_attn
 
     def keypoint_maps(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) in [0, 1] -> (B, K, H / 4, W / 4) keypoint map logits."""

@@ -21,7 +21,7 @@ from meco_envs.progress import refresh_interval
 from meco_policy.errors import ConfigError
 from meco_policy.model.camera_frame import base_to_reference
 from meco_policy.model.configuration_meco import LocaliserConfig
-from meco_policy.model.image_frame import image_to_base
+from meco_policy.model.image_frame import cube_pixels, image_to_base
 from meco_policy.model.localiser import CubeLocaliser, frames_to_input
 from meco_policy.model.state_targets import FEATURES_PER_CUBE, WORKSPACE_SCALE_M, state_head_targets
 from meco_policy.pipeline.windows import split_episodes
@@ -33,6 +33,8 @@ PEAK_WINDOW_WARMUP = 1 / 3
 """Fraction of the budget a `LocaliserConfig.peak_window` localiser trains with whole-map soft-argmax first."""
 START_STEPS = 4
 """Recorded steps at the start of an episode that `LocaliserConfig.start_share` draws from (the arm at home)."""
+MAP_SIGMA_CELLS = 0.6
+"""Std (map cells, 4 pixels each) of the target Gaussian of `LocaliserConfig.map_loss` about a cube's pixel."""
 
 
 class LocaliserFrames(NamedTuple):
@@ -183,12 +185,37 @@ def readout(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray,
     """`net`'s (len(idx), 15) features for `frames[idx]` in its targets' frame (an ``image``-frame net's pixels and
     heights lifted through each frame's calibration; differentiable). A `generator` jitters the frames first
     (`photometric_jitter`)."""
+    return readout_with_maps(net, frames, idx, generator)[0]
+
+
+def readout_with_maps(net: CubeLocaliser, frames: LocaliserFrames, idx: np.ndarray,
+                      generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`readout`, and the keypoint maps' log-softmax it read them from (`CubeLocaliser.read`)."""
     images = frames_to_input(frames.images[idx])
-    out = net(images if generator is None else photometric_jitter(images, generator))
+    out, log_maps = net.read(images if generator is None else photometric_jitter(images, generator))
     if net.frame != "image":
-        return out
+        return out, log_maps
     calib = (torch.from_numpy(frames.intrinsics[idx]), torch.from_numpy(frames.extrinsics[idx]))
-    return image_to_base(out, *calib, frames.images.shape[1:3])
+    return image_to_base(out, *calib, frames.images.shape[1:3]), log_maps
+
+
+def cube_map_loss(log_maps: torch.Tensor, frames: LocaliserFrames, idx: np.ndarray) -> torch.Tensor:
+    """(len(idx),) cross-entropy of keypoint maps 0-2 ((B, K, gh, gw) log-softmax over cells, `CubeLocaliser.read`)
+    against a Gaussian of `MAP_SIGMA_CELLS` cells around cube 0-2's true pixel (`image_frame.cube_pixels`), less
+    that Gaussian's own entropy (0 for a map that is the Gaussian), averaged over the cubes."""
+    calib = (torch.from_numpy(frames.intrinsics[idx]), torch.from_numpy(frames.extrinsics[idx]))
+    pixels = torch.nan_to_num(cube_pixels(torch.from_numpy(frames.targets[idx]), *calib, frames.images.shape[1:3])).float()
+    gh, gw = log_maps.shape[2:]
+    # in cells: the soft-argmax's grid puts cell 0 at -1 and the last at +1; far off the image, at its border
+    col = (pixels[..., 0].clamp(-1.5, 1.5) + 1) / 2 * (gw - 1)
+    row = (pixels[..., 1].clamp(-1.5, 1.5) + 1) / 2 * (gh - 1)
+    dist2 = ((torch.arange(gw).view(1, 1, 1, gw) - col[..., None, None]) ** 2
+             + (torch.arange(gh).view(1, 1, gh, 1) - row[..., None, None]) ** 2)
+    target = torch.softmax(-dist2.flatten(2) / (2 * MAP_SIGMA_CELLS ** 2), dim=-1)  # (B, 3, gh * gw)
+    logs = log_maps[:, :3].flatten(2).clamp(min=-1e4)  # a peak window's -inf cells hold no target mass
+    cross = -(target * logs).sum(-1)
+    own = -(target * target.clamp(min=1e-30).log()).sum(-1)
+    return (cross - own).mean(-1)
 
 
 class BatchSampler:
@@ -266,9 +293,12 @@ def train_localiser(train: LocaliserFrames, held: LocaliserFrames,
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * elapsed / budget_s)))
         net.peak_window_on = kept.peak_window_on = elapsed >= PEAK_WINDOW_WARMUP * budget_s
         idx = sampler.draw()
-        per_frame = (readout(net, train, idx, jitter) - torch.from_numpy(targets[idx])).abs().mean(-1)
+        read, log_maps = readout_with_maps(net, train, idx, jitter)
+        per_frame = (read - torch.from_numpy(targets[idx])).abs().mean(-1)
         sampler.update(idx, per_frame)
         loss = per_frame.mean()
+        if cfg.map_loss:
+            loss = loss + cfg.map_loss * cube_map_loss(log_maps, train, idx).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

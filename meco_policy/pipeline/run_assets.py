@@ -307,7 +307,7 @@ def resolve_localiser_frame(model_cfg: MecoConfig, dataset_dir: Path, camera: st
 
 LATER_LOCALISER_FIELDS = {"frame": "world", "augment": False, "peak_window": 0, "cube_keypoints": False,
                           "relit_copies": 0, "global_context": False, "start_share": 0.0, "hard_share": 0.0,
-                          "ema_decay": 0.0}
+                          "ema_decay": 0.0, "map_loss": 0.0}
 """Localiser config fields added after cached localisers were first named, with their defaults."""
 
 

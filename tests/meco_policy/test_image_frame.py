@@ -145,3 +145,66 @@ def test_an_image_frame_run_reads_the_calibration_from_the_observation(tmp_path)
     assert run.obs_type == run_arm.CAMERA_POSE_OBS_TYPE  # run_arm asks the virtual arm for its camera too
     policy.reset()
     assert np.isfinite(policy.select_action(run_arm.dummy_observation(run))).all()  # its warm-up observation
+
+
+def test_cube_pixels_are_opencvs_projection_and_lift_back_to_the_cubes():
+    from meco_policy.model.image_frame import cube_pixels
+
+    rng = np.random.default_rng(1)
+    feats, pose = _cubes(rng, 5), looking_down_pose()
+    pixels = cube_pixels(feats, *_calib(pose, 5), HW)
+    expected = _as_image_features(feats, pose).view(-1, 3, 5)[..., :2]
+    torch.testing.assert_close(pixels, expected, atol=1e-6, rtol=0)  # far below a pixel; OpenCV rounds otherwise
+    read = feats.clone().view(-1, 3, 5)
+    read[..., :2] = pixels
+    torch.testing.assert_close(image_to_base(read.view(-1, 15), *_calib(pose, 5), HW), feats, atol=1e-6, rtol=0)
+
+
+def _gaussian_log_maps(pixels: torch.Tensor, grid_hw: tuple[int, int], sigma: float, keypoints: int = 4) -> torch.Tensor:
+    """(B, K, gh, gw) log-softmax maps whose first three are Gaussians about `pixels` (B, 3, 2) in [-1, 1]."""
+    gh, gw = grid_hw
+    col, row = (pixels[..., 0] + 1) / 2 * (gw - 1), (pixels[..., 1] + 1) / 2 * (gh - 1)
+    d2 = (torch.arange(gw).view(1, 1, 1, gw) - col[..., None, None]) ** 2 + \
+        (torch.arange(gh).view(1, 1, gh, 1) - row[..., None, None]) ** 2
+    cubes = torch.log_softmax(-d2.flatten(2) / (2 * sigma ** 2), -1).view(len(pixels), 3, gh, gw)
+    return torch.cat([cubes, torch.full((len(pixels), keypoints - 3, gh, gw), -np.log(gh * gw))], 1).float()
+
+
+def test_the_cube_map_loss_is_zero_on_the_cubes_pixels_and_grows_with_the_distance_from_them():
+    from meco_policy.model.image_frame import cube_pixels
+    from meco_policy.pipeline.localiser_training import MAP_SIGMA_CELLS, LocaliserFrames, cube_map_loss
+
+    rng = np.random.default_rng(2)
+    feats, pose = _cubes(rng, 4), looking_down_pose()
+    frames = LocaliserFrames(np.zeros((4, *HW, 3), np.uint8), feats.float().numpy(),
+                             np.broadcast_to(K, (4, 3, 3)).copy(), np.broadcast_to(pose, (4, 4, 4)).copy())
+    idx, grid = np.arange(4), (HW[0] // 4, HW[1] // 4)
+    pixels = cube_pixels(feats, *_calib(pose, 4), HW)
+    cell = 2.0 / (grid[1] - 1)
+    losses = [cube_map_loss(_gaussian_log_maps(pixels + torch.tensor([off * cell, 0.0]), grid, MAP_SIGMA_CELLS),
+                            frames, idx) for off in (0, 1, 3)]
+    assert losses[0].shape == (4,) and losses[0].abs().max() < 1e-3
+    assert (losses[1] > 0.5).all() and (losses[2] > 2 * losses[1]).all()
+
+
+def test_a_localiser_trained_with_the_map_loss_puts_its_cube_maps_nearer_the_cubes(tmp_path):
+    from meco_policy.pipeline.localiser_training import cube_map_loss, readout_with_maps
+
+    data = write_synthetic_dataset(tmp_path / "ds", episodes=3, length=12, camera_pose=looking_down_pose())
+    frames = load_localiser_frames(sorted(data.glob("episode_*.h5")), "front", 2, frame="image")
+    idx = np.arange(len(frames.images))
+
+    def map_loss_after(weight: float) -> float:
+        cfg = LocaliserConfig(channels=8, keypoints=4, frame="image", train_minutes=0.02, batch_size=8, lr=2e-2,
+                              cube_keypoints=True, map_loss=weight)
+        net, log = train_localiser(frames, frames, cfg, seed=0, quiet=True)
+        assert log["steps"] > 0 and np.isfinite(log["held_out_mm"]["mean"])
+        with torch.no_grad():
+            return cube_map_loss(readout_with_maps(net, frames, idx)[1], frames, idx).mean().item()
+
+    with_loss, without = map_loss_after(1.0), map_loss_after(0.0)
+    assert with_loss < 0.8 * without
+    with pytest.raises(ConfigError, match="cube_keypoints"):
+        LocaliserConfig(frame="image", map_loss=0.01)
+    with pytest.raises(ConfigError, match="map_loss"):
+        LocaliserConfig(frame="image", cube_keypoints=True, map_loss=-1.0)
