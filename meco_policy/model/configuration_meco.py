@@ -453,8 +453,9 @@ class LocaliserConfig:
             11.8 and 34 % SR against 50 (README).
         cube_keypoints: ``image`` frame only: keypoints 0, 1 and 2 are the three cubes' centres. Their
             soft-argmax positions are added to the head's pixel outputs, so the head learns a correction, not the
-            position. Off: on r8's randomized data, 11.4 mm held-out against 11.8, and no gain in closed loop
-            (46 and 52 % SR on two 50-layout ranges against 50 and 58, README).
+            position. Alone, on r8's randomized data: 11.4 mm held-out against 11.8, and no gain in closed loop
+            (46 and 52 % SR on two 50-layout ranges against 50 and 58, README). With `map_loss` it is the
+            randomized ids' default (`configuration_policy.RANDOMIZED_LOCALISER`).
         relit_copies: ``image`` frame only: add this many copies of every training frame, its recorded state
             rendered again under a fresh draw of the randomized scene's colours, textures, light, distractors
             and camera jitter (`meco_envs.relight`), so the localiser sees more looks than the dataset has
@@ -473,6 +474,8 @@ class LocaliserConfig:
             Gaussian of `localiser_training.MAP_SIGMA_CELLS` cells about each cube centre's true pixel
             (`localiser_training.cube_map_loss`), beside the L1 on the positions: dense supervision of where
             each cube is, so those maps peak on their cube instead of spreading over the image. 0: the L1 alone.
+            At 0.03, under s50-t5-rand-meco's WAM: 9.6 mm held-out against 10.2, and 61.3 % SR over 150
+            layouts against 48.7 % (README, runs s51-loc-maploss and s51-loc-ctl).
         ema_decay: Decay of an exponential moving average of its weights (`torch.optim.swa_utils.AveragedModel`),
             which the held-out error and the saved weights use; 0 keeps the raw weights.
     """

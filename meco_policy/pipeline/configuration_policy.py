@@ -102,15 +102,20 @@ camera, the image frame under a moving one (README recipe rows r2 and r3: 10 % -
 stack with the same WAM weights). A tenth of each localiser batch comes from the episodes' first steps, where the
 arm is at home (README, sort seed 2: 4 % -> 78 % SR with the same WAM weights)."""
 
-RANDOMIZED_LOCALISER: dict[str, Any] = {"localiser.train_minutes": 40, "localiser.relit_copies": 1}
+RANDOMIZED_LOCALISER: dict[str, Any] = {"localiser.train_minutes": 40, "localiser.relit_copies": 1,
+                                        "localiser.cube_keypoints": True, "localiser.map_loss": 0.03}
 """Localiser overrides added to `CPU_RECIPE` on the randomized ids (`default_overrides`): 40 minutes instead of 30,
 and one more copy of every training frame re-rendered under a fresh scene draw. Swapped under t3-rand-meco's WAM
 they gave 65.3 % SR over 150 held-out layouts against its own localiser's 50.0 % (exact McNemar p 4e-4), and
 under t3-rand-fastwam's 66 % against 52 % over 100 (README, runs s48-t3m-loc40-relit and s48-t3f-loc40-relit);
-timed from nothing: README, runs s49-t4-rand-meco and s49-t4-rand-fastwam."""
+timed from nothing: README, runs s49-t4-rand-meco and s49-t4-rand-fastwam. Then the cube keypoints with their map
+loss (`LocaliserConfig.map_loss`): under s50-t5-rand-meco's WAM, 61.3 % over 150 layouts against 48.7 % for the
+same 37-minute localiser without them (p 0.007; README, runs s51-loc-maploss and s51-loc-ctl); not yet timed from
+nothing."""
 
 BEFORE_THE_OVERRIDE: dict[str, Any] = {"localiser.start_share": 0.0, "localiser.train_minutes": 30.0,
-                                       "localiser.relit_copies": 0}
+                                       "localiser.relit_copies": 0, "localiser.cube_keypoints": False,
+                                       "localiser.map_loss": 0.0}
 """Default overrides (`CPU_RECIPE`, `RANDOMIZED_LOCALISER`) added after runs were recorded, with the value a run
 that does not name them had."""
 

@@ -204,11 +204,15 @@ def test_the_randomized_ids_default_to_the_longer_relit_localiser_and_label_runs
     rand = "MecoStackCubesRandomized-v0"
     clean, randomized = json.loads(TrainConfig().model_overrides), json.loads(TrainConfig(env=rand).model_overrides)
     assert "localiser.relit_copies" not in clean and "localiser.train_minutes" not in clean
-    assert randomized == clean | {"localiser.relit_copies": 1, "localiser.train_minutes": 40}
+    assert randomized == clean | {"localiser.relit_copies": 1, "localiser.train_minutes": 40,
+                                  "localiser.cube_keypoints": True, "localiser.map_loss": 0.03}
     assert json.loads(TrainConfig(env=rand, model_overrides="{}").model_overrides) == {}  # a value given replaces it
 
     def row(overrides: dict) -> dict:
         r = _row("meco", 0, 50, model_overrides=json.dumps(overrides | {"localiser.frame": "image"}))
         return {**r, "env": rand, "train": {**r["train"], "env": rand}, "dataset_episodes": 2000}
     assert targets.recipe_label(row(randomized)) == "defaults"
-    assert targets.recipe_label(row(clean)) == "localiser.relit_copies=0, localiser.train_minutes=30.0"
+    assert targets.recipe_label(row(clean)) == ("localiser.cube_keypoints=False, localiser.map_loss=0.0, "
+                                                "localiser.relit_copies=0, localiser.train_minutes=30.0")
+    relit_only = clean | {"localiser.relit_copies": 1, "localiser.train_minutes": 40}  # s49's and s50's defaults
+    assert targets.recipe_label(row(relit_only)) == "localiser.cube_keypoints=False, localiser.map_loss=0.0"
