@@ -35,7 +35,7 @@ LENT_LOCALISER_RUNS = (
     "s1-sort-fastwam-loc-start", "s2-meco-stack-loc-start", "s2-fastwam-stack-loc-start",
     "s0-stack-fastwam-loc-meco", "s0-stack-meco-loc-fastwam", "s1-stack-meco-loc-fastwam", "s1-stack-fastwam-loc-meco",
     "s2-stack-meco-loc-fastwam", "s2-stack-fastwam-loc-meco", "s51-loc-ctl", "s51-loc-maploss", "s51-loc-ema",
-    "s51-loc-b32",
+    "s51-loc-b32", "s51-f-loc-ctl", "s51-f-loc-maploss",
 )
 """Runs that are another run's WAM with a retrained or lent localiser; the ladder and closed-loop lists show them."""
 

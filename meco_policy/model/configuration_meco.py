@@ -477,7 +477,9 @@ class LocaliserConfig:
             At 0.03, under s50-t5-rand-meco's WAM: 9.6 mm held-out against 10.2, and 61.3 % SR over 150
             layouts against 48.7 % (README, runs s51-loc-maploss and s51-loc-ctl).
         ema_decay: Decay of an exponential moving average of its weights (`torch.optim.swa_utils.AveragedModel`),
-            which the held-out error and the saved weights use; 0 keeps the raw weights.
+            which the held-out error and the saved weights use; 0 keeps the raw weights. Off: at 0.999 under
+            s50-t5-rand-meco's WAM, 10.9 mm held-out against 10.2 and 54.0 % SR over 150 layouts against 48.7
+            (p 0.33, README, run s51-loc-ema).
     """
 
     enabled: bool = True
