@@ -61,7 +61,8 @@ def image_to_base(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: 
 def cube_pixels(features: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor,
                 image_hw: tuple[int, int]) -> torch.Tensor:
     """(B, 15) base-frame features -> (B, 3, 2) each cube centre's pixel (u, v), normalised to [-1, 1] over the
-    pixel centres as `image_to_base` reads them (float64; a centre behind the camera gives no finite pixel).
+    pixel centres as `image_to_base` reads them (float64; a centre at depth 0 gives no finite pixel, one behind
+    the camera a mirrored one).
 
     Raises:
         ShapeError: mismatched shapes or a non-finite calibration.

@@ -23,6 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from meco_envs.dataset import episode_info, list_episodes, read_episode
+from meco_envs.progress import refresh_interval
 from meco_policy.errors import MecoPolicyError
 from meco_policy.model.state_targets import state_head_targets
 from meco_policy.pipeline.atomic import atomic_write_json
@@ -146,8 +147,6 @@ def build_cache(
     if not episode_files:
         raise CacheError("episode_files: expected at least one episode file")
     from tqdm import tqdm
-
-    from meco_envs.progress import refresh_interval
 
     eps = [_encode_episode(Path(p), camera, encode, teacher)
            for p in tqdm(episode_files, desc="encode frames", unit="ep", mininterval=refresh_interval())]

@@ -204,7 +204,8 @@ def cube_map_loss(log_maps: torch.Tensor, frames: LocaliserFrames, idx: np.ndarr
     against a Gaussian of `MAP_SIGMA_CELLS` cells around cube 0-2's true pixel (`image_frame.cube_pixels`), less
     that Gaussian's own entropy (0 for a map that is the Gaussian), averaged over the cubes."""
     calib = (torch.from_numpy(frames.intrinsics[idx]), torch.from_numpy(frames.extrinsics[idx]))
-    pixels = torch.nan_to_num(cube_pixels(torch.from_numpy(frames.targets[idx]), *calib, frames.images.shape[1:3])).float()
+    pixels = cube_pixels(torch.from_numpy(frames.targets[idx]), *calib, frames.images.shape[1:3])
+    pixels = torch.nan_to_num(pixels).float()  # a centre at depth 0 has no pixel: the middle, or clamped below
     gh, gw = log_maps.shape[2:]
     # in cells: the soft-argmax's grid puts cell 0 at -1 and the last at +1; far off the image, at its border
     col = (pixels[..., 0].clamp(-1.5, 1.5) + 1) / 2 * (gw - 1)
