@@ -20,18 +20,15 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from meco_envs.dataset import list_episodes, read_episode  # noqa: E402
-from meco_policy.model.localiser import WEIGHTS_FILE, frames_to_input, load_localiser, stored_config  # noqa: E402
+from meco_policy.model.localiser import WEIGHTS_FILE, around_peak, frames_to_input, load_localiser, stored_config  # noqa: E402,E501
 
 
 def mass_near_peak(log_maps: torch.Tensor, radius: int) -> torch.Tensor:
     """(B, K, gh, gw) log-softmax maps -> (B, K) weight within `radius` cells (either axis) of each map's peak."""
-    b, k, gh, gw = log_maps.shape
-    attn = log_maps.exp()
-    peak = attn.flatten(2).argmax(-1)
-    rows, cols = (peak // gw)[..., None, None], (peak % gw)[..., None, None]
-    near = ((torch.arange(gh).view(1, 1, gh, 1) - rows).abs() <= radius) & \
-        ((torch.arange(gw).view(1, 1, 1, gw) - cols).abs() <= radius)
-    return (attn * near).sum((2, 3))
+    gh, gw = log_maps.shape[2:]
+    logs = log_maps.flatten(2)
+    near = torch.isfinite(around_peak(logs, gh, gw, radius))  # the window a peak-window localiser reads
+    return (logs.exp() * near).sum(-1)
 
 
 def main(argv: list[str] | None = None) -> int:
